@@ -1,0 +1,107 @@
+"""Marginal and relative covariances of poses, recovered from ``H`` without a dense inverse.
+
+``H`` is the information matrix of the poses at the linearization point (the graph's current
+estimate, normally the optimum). The marginal covariance of pose ``k`` is the ``(k, k)`` block
+of ``H^-1`` with the gauge fixed; it is obtained from one sparse factorization and ``d``
+solves per pose (a block of columns of ``H^-1``), never by inverting ``H``. Covariances are in
+the tangent parameterization of :mod:`graph_slam_backend.conventions`; for 3D the rotation part
+is over the quaternion vector part (see :mod:`graph_slam_backend.information` to convert to a
+ROS covariance).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graph_slam_backend.graph import GraphError, PoseGraph
+from graph_slam_backend.linear_solvers import make_linear_solver
+from graph_slam_backend.linear_system import build_pattern, edge_blocks, fill
+from graph_slam_backend.residuals import linearize
+from graph_slam_backend.solver import gauge_fixed
+
+_BATCH_POSES = 256
+"""Poses whose columns of ``H^-1`` are solved for at once (bounds the dense right side)."""
+
+
+def _factorized_information(graph: PoseGraph, fixed: np.ndarray, linear_solver: str):
+    pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, graph.tangent_size)
+    errors, a, b = linearize(graph)
+    h_blocks, g_blocks = edge_blocks(a, b, graph.information, errors)
+    h_data, _ = fill(pattern, h_blocks, g_blocks)
+    solver = make_linear_solver(linear_solver)
+    solver.analyze(pattern)
+    solver.factorize(h_data)
+    return pattern, solver
+
+
+def _blocks_of_inverse(pattern, solver, indices: np.ndarray, d: int) -> np.ndarray:
+    """Return the diagonal blocks ``(K, d, d)`` of ``H^-1`` for free poses ``indices``."""
+    out = np.empty((indices.shape[0], d, d))
+    for start in range(0, indices.shape[0], _BATCH_POSES):
+        chunk = indices[start:start + _BATCH_POSES]
+        cols = (pattern.slot[chunk][:, None] * d + np.arange(d)).reshape(-1)
+        rhs = np.zeros((pattern.num_vars, cols.shape[0]))
+        rhs[cols, np.arange(cols.shape[0])] = 1.0
+        x = solver.solve(rhs)
+        picked = x[cols].reshape(chunk.shape[0], d, chunk.shape[0], d)
+        k = np.arange(chunk.shape[0])
+        block = picked[k, :, k, :]
+        out[start:start + chunk.shape[0]] = 0.5 * (block + np.swapaxes(block, 1, 2))
+    return out
+
+
+def marginal_covariances(graph: PoseGraph, indices, linear_solver: str = "auto") -> np.ndarray:
+    """Return the marginal covariances ``(K, d, d)`` of poses at the graph's estimate.
+
+    The gauge is the graph's fixed poses (the first pose when none is fixed); a fixed pose has
+    a zero covariance.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+        The graph, linearized at its current poses.
+    indices : array_like of int
+        Internal pose indices.
+    linear_solver : str
+        See :func:`graph_slam_backend.linear_solvers.make_linear_solver`.
+
+    Returns
+    -------
+    np.ndarray
+        Covariance blocks in the tangent parameterization.
+
+    """
+    indices = np.asarray(indices, np.int64).reshape(-1)
+    _check_indices(graph, indices)
+    fixed = gauge_fixed(graph)
+    d = graph.tangent_size
+    out = np.zeros((indices.shape[0], d, d))
+    free = ~fixed[indices]
+    if free.any():
+        pattern, solver = _factorized_information(graph, fixed, linear_solver)
+        out[free] = _blocks_of_inverse(pattern, solver, indices[free], d)
+    return out
+
+
+def relative_covariance(graph: PoseGraph, i: int, j: int, linear_solver: str = "auto"
+                        ) -> np.ndarray:
+    """Return the covariance ``(d, d)`` of pose ``j`` relative to pose ``i``.
+
+    The rows and columns of pose ``i`` are suppressed from ``H`` (``i`` becomes the gauge,
+    replacing the automatic first-pose gauge); the result is the ``(j, j)`` block of the inverse
+    of what remains. Poses the graph itself holds fixed stay fixed.
+    """
+    _check_indices(graph, np.array([i, j]))
+    if i == j:
+        raise GraphError("relative covariance of a pose to itself")
+    fixed = graph.fixed.copy()
+    fixed[i] = True
+    if fixed[j]:
+        return np.zeros((graph.tangent_size, graph.tangent_size))
+    pattern, solver = _factorized_information(graph, fixed, linear_solver)
+    return _blocks_of_inverse(pattern, solver, np.array([j]), graph.tangent_size)[0]
+
+
+def _check_indices(graph: PoseGraph, indices: np.ndarray) -> None:
+    if indices.size and (indices.min() < 0 or indices.max() >= graph.num_poses):
+        raise GraphError(f"pose index out of range 0..{graph.num_poses - 1}")

@@ -1,0 +1,304 @@
+"""Reading and writing g2o files: ``VERTEX_SE2``, ``EDGE_SE2``, ``VERTEX_SE3:QUAT``,
+``EDGE_SE3:QUAT`` and ``FIX``.
+
+Information matrices are stored in g2o files as their upper triangle, row by row. Unknown
+tags are counted and reported (a warning through :mod:`logging` and in
+:attr:`G2oReport.unknown_tags`); malformed lines raise :class:`G2oParseError` naming the line.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from graph_slam_backend import se3
+from graph_slam_backend.graph import EdgeKind, GraphError, PoseGraph
+
+LOG = logging.getLogger(__name__)
+
+_VERTEX_TAGS = {"VERTEX_SE2": 2, "VERTEX_SE3:QUAT": 3}
+_EDGE_TAGS = {"EDGE_SE2": 2, "EDGE_SE3:QUAT": 3}
+_POSE_FIELDS = {2: 3, 3: 7}
+_TRIANGLE_FIELDS = {2: 6, 3: 21}
+
+
+class G2oParseError(ValueError):
+    """A g2o file that cannot be read; ``line_number`` is 1-based (0 when not line-bound)."""
+
+    def __init__(self, message: str, line_number: int = 0) -> None:
+        self.line_number = line_number
+        prefix = f"line {line_number}: " if line_number else ""
+        super().__init__(prefix + message)
+
+
+@dataclass
+class G2oReport:
+    """What :func:`read_g2o` saw besides the graph."""
+
+    unknown_tags: dict[str, int] = field(default_factory=dict)
+    indefinite_information: int = 0
+    vertices: int = 0
+    edges: int = 0
+
+
+def _floats(tokens: list[str], count: int, line_number: int, tag: str) -> list[float]:
+    if len(tokens) != count:
+        raise G2oParseError(f"{tag} needs {count} numbers after the tag, got {len(tokens)}",
+                            line_number)
+    try:
+        values = [float(t) for t in tokens]
+    except ValueError as exc:
+        raise G2oParseError(f"{tag}: {exc}", line_number) from None
+    if not all(math.isfinite(v) for v in values):
+        raise G2oParseError(f"{tag}: NaN or inf value", line_number)
+    return values
+
+
+def _vertex_id(token: str, line_number: int, tag: str) -> int:
+    try:
+        value = int(token)
+    except ValueError:
+        raise G2oParseError(f"{tag}: vertex id {token!r} is not an integer", line_number) from None
+    if value < 0:
+        raise G2oParseError(f"{tag}: vertex id {value} is negative", line_number)
+    return value
+
+
+def _upper_to_matrix(values: np.ndarray, d: int) -> np.ndarray:
+    """Expand upper-triangular rows ``(M, d(d+1)/2)`` to symmetric ``(M, d, d)``."""
+    rows, cols = np.triu_indices(d)
+    out = np.zeros((values.shape[0], d, d))
+    out[:, rows, cols] = values
+    out[:, cols, rows] = values
+    return out
+
+
+def _check_quaternions(q: np.ndarray, lines: list[int], what: str) -> np.ndarray:
+    norms = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-3)
+    if bad.size:
+        raise G2oParseError(f"{what} quaternion has norm {norms[bad[0]]:.6g}, not 1",
+                            lines[bad[0]])
+    return se3.renormalize_quat(q)
+
+
+def parse_g2o(text: str, indefinite: str = "repair") -> tuple[PoseGraph, G2oReport]:
+    """Parse g2o text into a :class:`PoseGraph`.
+
+    ``indefinite`` says what to do with information matrices that are not positive definite:
+    ``"repair"``, ``"keep"`` or ``"error"`` (see :func:`_handle_indefinite`).
+
+    Raises
+    ------
+    G2oParseError
+        On a malformed line, mixed 2D/3D content, a duplicate or unknown vertex, a non-unit
+        quaternion, or an information matrix that is not positive definite.
+
+    """
+    if indefinite not in INDEFINITE_POLICIES:
+        raise ValueError(f"indefinite must be one of {INDEFINITE_POLICIES}, got {indefinite!r}")
+    report = G2oReport()
+    dim = None
+    v_ids, v_vals, v_lines = [], [], []
+    e_ids, e_vals, e_lines = [], [], []
+    fixed_ids: list[tuple[int, int]] = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        tokens = raw.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        tag = tokens[0]
+        kind = _VERTEX_TAGS.get(tag) or _EDGE_TAGS.get(tag)
+        if kind is not None:
+            if dim is None:
+                dim = kind
+            elif dim != kind:
+                raise G2oParseError(f"{tag} mixes {kind}D with earlier {dim}D content", number)
+        if tag in _VERTEX_TAGS:
+            if len(tokens) < 2:
+                raise G2oParseError(f"{tag} has no vertex id", number)
+            v_ids.append(_vertex_id(tokens[1], number, tag))
+            v_vals.append(_floats(tokens[2:], _POSE_FIELDS[dim], number, tag))
+            v_lines.append(number)
+        elif tag in _EDGE_TAGS:
+            if len(tokens) < 3:
+                raise G2oParseError(f"{tag} needs two vertex ids", number)
+            e_ids.append((_vertex_id(tokens[1], number, tag), _vertex_id(tokens[2], number, tag)))
+            e_vals.append(_floats(tokens[3:], _POSE_FIELDS[dim] + _TRIANGLE_FIELDS[dim],
+                                  number, tag))
+            e_lines.append(number)
+        elif tag == "FIX":
+            if len(tokens) < 2:
+                raise G2oParseError("FIX names no vertex", number)
+            fixed_ids.extend((_vertex_id(t, number, tag), number) for t in tokens[1:])
+        else:
+            report.unknown_tags[tag] = report.unknown_tags.get(tag, 0) + 1
+    if report.unknown_tags:
+        LOG.warning("g2o: skipped unknown tags %s", report.unknown_tags)
+    if dim is None:
+        if fixed_ids:
+            raise G2oParseError("FIX names a vertex that does not exist", fixed_ids[0][1])
+        raise G2oParseError("no VERTEX_SE2 or VERTEX_SE3:QUAT found")
+    graph = _build_graph(dim, v_ids, v_vals, v_lines, e_ids, e_vals, e_lines, fixed_ids,
+                         report, indefinite)
+    report.vertices, report.edges = graph.num_poses, graph.num_edges
+    return graph, report
+
+
+def _build_graph(dim: int, v_ids: list, v_vals: list, v_lines: list, e_ids: list,
+                 e_vals: list, e_lines: list, fixed_ids: list, report: G2oReport,
+                 indefinite: str) -> PoseGraph:
+    graph = PoseGraph(dim)
+    p = _POSE_FIELDS[dim]
+    poses = np.array(v_vals, float).reshape(-1, p)
+    ids = np.array(v_ids, np.int64)
+    order, first = np.unique(ids, return_index=True)
+    if order.shape[0] != ids.shape[0]:
+        seen = np.zeros(ids.shape[0], bool)
+        seen[first] = True
+        dup = int(np.flatnonzero(~seen)[0])
+        raise G2oParseError(f"vertex id {ids[dup]} defined twice", v_lines[dup])
+    if dim == 3:
+        poses[:, 3:] = _check_quaternions(poses[:, 3:], v_lines, "vertex")
+    graph.add_poses(poses, ids)
+    edges = np.array(e_vals, float).reshape(-1, p + _TRIANGLE_FIELDS[dim])
+    ij = np.array(e_ids, np.int64).reshape(-1, 2)
+    if ij.shape[0]:
+        lookup = np.searchsorted(order, ij)
+        lookup = np.minimum(lookup, order.shape[0] - 1)
+        known = order[lookup] == ij
+        if not known.all():
+            row = int(np.flatnonzero(~known.all(1))[0])
+            missing = ij[row][~known[row]][0]
+            raise G2oParseError(f"edge refers to unknown vertex {missing}", e_lines[row])
+        index_of_sorted = np.argsort(ids)  # internal index of each sorted id
+        ij = index_of_sorted[lookup]
+        meas = edges[:, :p]
+        if dim == 3:
+            meas[:, 3:] = _check_quaternions(meas[:, 3:], e_lines, "edge")
+        info = _upper_to_matrix(edges[:, p:], graph.tangent_size)
+        info, report.indefinite_information = _handle_indefinite(info, e_lines, indefinite)
+        graph.add_edges(ij[:, 0], ij[:, 1], meas, info, _edge_kinds(graph, ij),
+                        check_definite=False)
+    for vertex_id, number in fixed_ids:
+        if not graph.has_vertex(vertex_id):
+            raise G2oParseError(f"FIX names unknown vertex {vertex_id}", number)
+        graph.set_fixed([graph.index_of(vertex_id)])
+    return graph
+
+
+def _edge_kinds(graph: PoseGraph, ij: np.ndarray) -> np.ndarray:
+    """Call an edge odometry when its vertex ids are consecutive, else a loop closure."""
+    ids = graph.vertex_ids
+    consecutive = np.abs(ids[ij[:, 0]] - ids[ij[:, 1]]) == 1
+    return np.where(consecutive, EdgeKind.ODOMETRY, EdgeKind.LOOP_CLOSURE).astype(np.int8)
+
+
+INDEFINITE_POLICIES = ("repair", "keep", "error")
+
+
+def nearest_positive_definite(info: np.ndarray, floor: float = 1e-9) -> np.ndarray:
+    """Clip the eigenvalues of symmetric matrices ``(M, d, d)`` to ``floor * max eigenvalue``."""
+    values, vectors = np.linalg.eigh(info)
+    top = np.maximum(values[:, -1:], 0.0)
+    values = np.maximum(values, floor * np.where(top > 0.0, top, 1.0))
+    return (vectors * values[:, None, :]) @ np.swapaxes(vectors, 1, 2)
+
+
+def _handle_indefinite(info: np.ndarray, lines: list[int], policy: str
+                       ) -> tuple[np.ndarray, int]:
+    """Apply the policy to information matrices that are not positive definite.
+
+    Published files have them (cubicle.g2o: 5021 edges), and with them chi2 has no minimum.
+    ``repair`` (default) replaces each with the nearest positive definite matrix (eigenvalues
+    clipped); ``keep`` uses them as given, as g2o does; ``error`` refuses the file. Any of them
+    is counted and warned about with the first line.
+    """
+    eig_min = np.linalg.eigvalsh(info)[:, 0]
+    bad = np.flatnonzero(~(eig_min > 0.0))
+    if not bad.size:
+        return info, 0
+    if policy == "error":
+        raise G2oParseError("information matrix is not positive definite", lines[bad[0]])
+    LOG.warning("g2o: %d edges have an information matrix that is not positive definite "
+                "(first at line %d); %s", bad.size, lines[bad[0]],
+                "kept as given" if policy == "keep" else "replaced by the nearest positive "
+                "definite matrix")
+    if policy == "repair":
+        info = info.copy()
+        info[bad] = nearest_positive_definite(info[bad])
+    return info, int(bad.size)
+
+
+def read_g2o(path: str | os.PathLike, report: G2oReport | None = None,
+             indefinite: str = "repair") -> PoseGraph:
+    """Read a g2o file.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file.
+    report : G2oReport, optional
+        Filled with what was seen (unknown tags, counts).
+    indefinite : str
+        Policy for information matrices that are not positive definite (see
+        :func:`parse_g2o`).
+
+    Returns
+    -------
+    PoseGraph
+        The graph, poses in file order, FIX vertices held fixed.
+
+    """
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as exc:
+        raise G2oParseError(f"{path} is not a text file: {exc}") from None
+    graph, seen = parse_g2o(text, indefinite)
+    if report is not None:
+        report.__dict__.update(seen.__dict__)
+    return graph
+
+
+def format_g2o(graph: PoseGraph) -> str:
+    """Return the g2o text of a graph (17 significant digits: values round-trip exactly)."""
+    vtag = "VERTEX_SE2" if graph.dim == 2 else "VERTEX_SE3:QUAT"
+    etag = "EDGE_SE2" if graph.dim == 2 else "EDGE_SE3:QUAT"
+    rows, cols = np.triu_indices(graph.tangent_size)
+    lines = []
+    ids = graph.vertex_ids
+    for vid, pose in zip(ids.tolist(), graph.poses.tolist(), strict=True):
+        lines.append(" ".join([vtag, str(vid)] + [repr(v) for v in pose]))
+    upper = graph.information[:, rows, cols]
+    for i, j, z, inf in zip(ids[graph.edge_i].tolist(), ids[graph.edge_j].tolist(),
+                            graph.measurements.tolist(), upper.tolist(), strict=True):
+        lines.append(" ".join([etag, str(i), str(j)] + [repr(v) for v in z + inf]))
+    fixed = ids[graph.fixed].tolist()
+    if fixed:
+        lines.append("FIX " + " ".join(str(v) for v in fixed))
+    return "\n".join(lines) + "\n"
+
+
+def write_g2o(graph: PoseGraph, path: str | os.PathLike) -> None:
+    """Write a graph as g2o, atomically (a temporary file in the same folder, then rename)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(format_g2o(graph))
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+__all__ = ["G2oParseError", "G2oReport", "parse_g2o", "read_g2o", "format_g2o", "write_g2o",
+           "GraphError"]

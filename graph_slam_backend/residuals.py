@@ -1,0 +1,115 @@
+"""Edge errors ``e_ij = t2v(Z_ij^-1 X_i^-1 X_j)`` and their analytic Jacobians, for all edges.
+
+2D follows g2o's ``EDGE_SE2`` with component-wise increments; 3D follows g2o's
+``EDGE_SE3:QUAT`` with right-multiplied increments whose rotation part is a quaternion vector
+part (see :mod:`graph_slam_backend.conventions`). ``A`` is ``de/d(dx_i)``, ``B`` is
+``de/d(dx_j)``, both at ``dx = 0``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graph_slam_backend import se2, se3
+from graph_slam_backend.graph import PoseGraph
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Return the cross-product matrices ``[v]x`` of vectors ``(..., 3)``."""
+    z = np.zeros(v.shape[:-1])
+    x, y, w = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1),
+                     np.stack([-y, x, z], -1)], -2)
+
+
+def errors_se2(xi: np.ndarray, xj: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Return the ``EDGE_SE2`` errors, shape ``(M, 3)``."""
+    return se2.between(z, se2.between(xi, xj))
+
+
+def linearize_se2(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return errors ``(M, 3)`` and Jacobians ``A, B`` ``(M, 3, 3)`` of ``EDGE_SE2`` edges."""
+    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
+    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+    # Rotation R_z^T R_i^T, applied to (t_j - t_i), gives the error translation.
+    c, s = ci * cz - si * sz, si * cz + ci * sz  # cos, sin of theta_i + theta_z
+    m = z.shape[0]
+    e = np.empty((m, 3))
+    e[:, 0] = c * dx + s * dy - (cz * z[:, 0] + sz * z[:, 1])
+    e[:, 1] = -s * dx + c * dy - (-sz * z[:, 0] + cz * z[:, 1])
+    e[:, 2] = se2.wrap_angle(xj[:, 2] - xi[:, 2] - z[:, 2])
+    b = np.zeros((m, 3, 3))
+    b[:, 0, 0], b[:, 0, 1], b[:, 1, 0], b[:, 1, 1], b[:, 2, 2] = c, s, -s, c, 1.0
+    a = -b
+    a[:, 0, 2] = -s * dx + c * dy
+    a[:, 1, 2] = -c * dx - s * dy
+    return e, a, b
+
+
+def errors_se3(xi: np.ndarray, xj: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Return the ``EDGE_SE3:QUAT`` errors, shape ``(M, 6)``."""
+    return se3.error_vector(se3.between(z, se3.between(xi, xj)))
+
+
+def linearize_se3(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return errors ``(M, 6)`` and Jacobians ``A, B`` ``(M, 6, 6)`` of ``EDGE_SE3:QUAT`` edges.
+
+    With ``E = Z^-1 X_i^-1 X_j = (R_E, t_E)``, canonical quaternion ``(v, w)`` of ``R_E`` and
+    ``R_z`` the measurement rotation:
+
+    * ``de_t/d(dt_j) = R_E``, ``de_r/d(dv_j) = w I + [v]x``;
+    * ``de_t/d(dt_i) = -R_z^T``, ``de_t/d(dv_i) = 2 ([t_E]x R_z^T + R_z^T [t_z]x)``,
+      ``de_r/d(dv_i) = -(w I - [v]x) R_z^T``.
+    """
+    err_pose = se3.between(z, se3.between(xi, xj))
+    q = se3.canonical_quat(err_pose[:, 3:])
+    v, w = q[:, :3], q[:, 3:]
+    e = np.concatenate([err_pose[:, :3], v], 1)
+    r_e = se3.quat_to_matrix(q)
+    r_zt = np.swapaxes(se3.quat_to_matrix(z[:, 3:]), 1, 2)
+    eye = np.eye(3)
+    m = z.shape[0]
+    a = np.zeros((m, 6, 6))
+    b = np.zeros((m, 6, 6))
+    b[:, :3, :3] = r_e
+    sv = _skew(v)
+    b[:, 3:, 3:] = w[:, :, None] * eye + sv
+    a[:, :3, :3] = -r_zt
+    a[:, :3, 3:] = 2.0 * (_skew(err_pose[:, :3]) @ r_zt + r_zt @ _skew(z[:, :3]))
+    a[:, 3:, 3:] = -(w[:, :, None] * eye - sv) @ r_zt
+    return e, a, b
+
+
+def edge_errors(graph: PoseGraph, poses: np.ndarray | None = None) -> np.ndarray:
+    """Return the error of every edge at ``poses`` (default: the graph's estimate)."""
+    x = graph.poses if poses is None else poses
+    xi, xj = x[graph.edge_i], x[graph.edge_j]
+    fn = errors_se2 if graph.dim == 2 else errors_se3
+    return fn(xi, xj, graph.measurements)
+
+
+def linearize(graph: PoseGraph, poses: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return errors and Jacobians ``A, B`` of every edge at ``poses``."""
+    x = graph.poses if poses is None else poses
+    xi, xj = x[graph.edge_i], x[graph.edge_j]
+    fn = linearize_se2 if graph.dim == 2 else linearize_se3
+    return fn(xi, xj, graph.measurements)
+
+
+def weighted_squares(errors: np.ndarray, information: np.ndarray) -> np.ndarray:
+    """Return ``e^T Omega e`` per edge, shape ``(M,)``."""
+    return np.einsum("mi,mij,mj->m", errors, information, errors)
+
+
+def chi2(graph: PoseGraph, poses: np.ndarray | None = None) -> float:
+    """Return ``sum e^T Omega e`` over all edges, the number g2o reports as chi2."""
+    return float(np.sum(weighted_squares(edge_errors(graph, poses), graph.information)))
+
+
+def retract(dim: int, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Apply tangent increments ``(N, d)`` to poses ``(N, p)`` with the graph's convention."""
+    return se2.retract(poses, delta) if dim == 2 else se3.retract(poses, delta)

@@ -1,0 +1,202 @@
+"""Batch-first SE(3) functions on poses ``(x, y, z, qx, qy, qz, qw)``.
+
+Quaternions are ``(x, y, z, w)`` (ROS and g2o order) and are Hamilton quaternions: the
+rotation matrix of ``p * q`` is ``R(p) @ R(q)``. See :mod:`graph_slam_backend.conventions`.
+"""
+
+import numpy as np
+
+
+def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Return the Hamilton product ``p * q`` of quaternions ``(..., 4)`` in ``xyzw`` order."""
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    pv, pw = p[..., :3], p[..., 3:]
+    qv, qw = q[..., :3], q[..., 3:]
+    v = pw * qv + qw * pv + np.cross(pv, qv)
+    w = pw * qw - np.sum(pv * qv, -1, keepdims=True)
+    return np.concatenate([v, w], -1)
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Return the conjugate (the inverse of a unit quaternion), shape ``(..., 4)``."""
+    q = np.asarray(q, float)
+    return np.concatenate([-q[..., :3], q[..., 3:]], -1)
+
+
+def normalize_quat(q: np.ndarray) -> np.ndarray:
+    """Return unit quaternions; the input must not contain zero quaternions."""
+    q = np.asarray(q, float)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def renormalize_quat(q: np.ndarray, tolerance: float = 1e-12) -> np.ndarray:
+    """Normalize quaternions whose norm is off 1 by more than ``tolerance``; keep the rest.
+
+    Keeping already-unit quaternions bit for bit lets files round-trip exactly.
+    """
+    q = np.asarray(q, float)
+    norms = np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(np.abs(norms - 1.0) > tolerance, q / norms, q)
+
+
+def canonical_quat(q: np.ndarray) -> np.ndarray:
+    """Return the quaternions with ``w >= 0`` (the same rotations)."""
+    q = np.asarray(q, float)
+    return np.where(q[..., 3:] < 0.0, -q, q)
+
+
+def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``(..., 3)`` by unit quaternions ``(..., 4)``."""
+    q, v = np.asarray(q, float), np.asarray(v, float)
+    qv, qw = q[..., :3], q[..., 3:]
+    t = 2.0 * np.cross(qv, v)
+    return v + qw * t + np.cross(qv, t)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Return rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)``."""
+    q = np.asarray(q, float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    rows = [
+        [1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)],
+        [2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)],
+        [2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)],
+    ]
+    return np.stack([np.stack(r, -1) for r in rows], -2)
+
+
+def matrix_to_quat(m: np.ndarray) -> np.ndarray:
+    """Return unit quaternions ``(..., 4)`` with ``w >= 0`` of rotation matrices ``(..., 3, 3)``.
+
+    Uses the numerically stable branch (largest of ``w, x, y, z``) per matrix.
+    """
+    m = np.asarray(m, float)
+    batch = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr], -1)
+    case = np.argmax(diag, -1)
+    q = np.empty((m.shape[0], 4))
+    # w largest
+    s = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2.0
+    w_case = np.stack(
+        [(m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
+         (m[:, 1, 0] - m[:, 0, 1]) / s, 0.25 * s], -1)
+    # x, y, z largest
+    sx = np.sqrt(np.maximum(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], 1e-300)) * 2.0
+    x_case = np.stack(
+        [0.25 * sx, (m[:, 0, 1] + m[:, 1, 0]) / sx, (m[:, 0, 2] + m[:, 2, 0]) / sx,
+         (m[:, 2, 1] - m[:, 1, 2]) / sx], -1)
+    sy = np.sqrt(np.maximum(1.0 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2], 1e-300)) * 2.0
+    y_case = np.stack(
+        [(m[:, 0, 1] + m[:, 1, 0]) / sy, 0.25 * sy, (m[:, 1, 2] + m[:, 2, 1]) / sy,
+         (m[:, 0, 2] - m[:, 2, 0]) / sy], -1)
+    sz = np.sqrt(np.maximum(1.0 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1], 1e-300)) * 2.0
+    z_case = np.stack(
+        [(m[:, 0, 2] + m[:, 2, 0]) / sz, (m[:, 1, 2] + m[:, 2, 1]) / sz, 0.25 * sz,
+         (m[:, 1, 0] - m[:, 0, 1]) / sz], -1)
+    q[:] = w_case
+    for k, branch in enumerate((x_case, y_case, z_case)):
+        sel = case == k
+        q[sel] = branch[sel]
+    return canonical_quat(normalize_quat(q)).reshape(batch + (4,))
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Compose poses ``a * b``, shape ``(..., 7)``."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    t = a[..., :3] + rotate(a[..., 3:], b[..., :3])
+    return np.concatenate([t, quat_multiply(a[..., 3:], b[..., 3:])], -1)
+
+
+def inverse(a: np.ndarray) -> np.ndarray:
+    """Invert poses, shape ``(..., 7)``."""
+    a = np.asarray(a, float)
+    qi = quat_conjugate(a[..., 3:])
+    return np.concatenate([-rotate(qi, a[..., :3]), qi], -1)
+
+
+def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return ``a^-1 * b``, the pose of ``b`` in the frame of ``a``."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    qi = quat_conjugate(a[..., 3:])
+    t = rotate(qi, b[..., :3] - a[..., :3])
+    return np.concatenate([t, quat_multiply(qi, b[..., 3:])], -1)
+
+
+def quat_from_vector_part(v: np.ndarray) -> np.ndarray:
+    """Return unit quaternions ``(v, sqrt(1 - |v|^2))`` from vector parts ``(..., 3)``.
+
+    Vector parts longer than one are scaled back onto the unit sphere (``w = 0``).
+    """
+    v = np.asarray(v, float)
+    n2 = np.sum(v * v, -1, keepdims=True)
+    scale = np.where(n2 > 1.0, 1.0 / np.sqrt(np.maximum(n2, 1.0)), 1.0)
+    v = v * scale
+    w = np.sqrt(np.maximum(1.0 - np.sum(v * v, -1, keepdims=True), 0.0))
+    return np.concatenate([v, w], -1)
+
+
+def retract(a: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Apply tangent increments ``(..., 6)`` on the right, as g2o's ``VertexSE3``.
+
+    ``a * v2t(delta)`` with ``delta = (dt, qv)``; the result's quaternion is renormalized.
+    """
+    delta = np.asarray(delta, float)
+    step = np.concatenate([delta[..., :3], quat_from_vector_part(delta[..., 3:])], -1)
+    out = compose(a, step)
+    out[..., 3:] = normalize_quat(out[..., 3:])
+    return out
+
+
+def error_vector(pose: np.ndarray) -> np.ndarray:
+    """Return g2o's ``toVectorMQT``: translation and quaternion vector part with ``w >= 0``."""
+    pose = np.asarray(pose, float)
+    q = canonical_quat(pose[..., 3:])
+    return np.concatenate([pose[..., :3], q[..., :3]], -1)
+
+
+def from_rotation_vector(rotvec: np.ndarray) -> np.ndarray:
+    """Return unit quaternions of rotation vectors ``(..., 3)`` (axis times angle)."""
+    rotvec = np.asarray(rotvec, float)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(half)/angle, with its series near zero.
+    k = np.where(angle > 1e-8, np.sin(half) / np.where(angle > 1e-8, angle, 1.0),
+                 0.5 - angle**2 / 48.0)
+    return np.concatenate([rotvec * k, np.cos(half)], -1)
+
+
+def to_rotation_vector(q: np.ndarray) -> np.ndarray:
+    """Return rotation vectors ``(..., 3)`` of unit quaternions, angle in ``[0, pi]``."""
+    q = canonical_quat(q)
+    v, w = q[..., :3], q[..., 3:]
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(n, w)
+    k = np.where(n > 1e-12, angle / np.where(n > 1e-12, n, 1.0), 2.0 / np.maximum(w, 1e-300))
+    return v * k
+
+
+def identity(shape: tuple = ()) -> np.ndarray:
+    """Return identity poses of the given batch shape."""
+    out = np.zeros(tuple(shape) + (7,))
+    out[..., 6] = 1.0
+    return out
+
+
+def to_matrix(a: np.ndarray) -> np.ndarray:
+    """Return homogeneous 4x4 matrices of poses, shape ``(..., 4, 4)``."""
+    a = np.asarray(a, float)
+    out = np.zeros(a.shape[:-1] + (4, 4))
+    out[..., :3, :3] = quat_to_matrix(a[..., 3:])
+    out[..., :3, 3] = a[..., :3]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def from_matrix(m: np.ndarray) -> np.ndarray:
+    """Return poses ``(..., 7)`` of homogeneous 4x4 matrices."""
+    m = np.asarray(m, float)
+    return np.concatenate([m[..., :3, 3], matrix_to_quat(m[..., :3, :3])], -1)

@@ -1,0 +1,373 @@
+"""Gauss-Newton with a damped (Levenberg-Marquardt) fallback, over the sparse normal equations.
+
+The result is an :class:`OptimizationResult` with a status and a chi2 history, in the manner of
+``scipy.optimize``. Stopping rules, checked after every accepted step:
+
+* ``converged``: the relative chi2 decrease of the step, actual or predicted by the linear
+  model, fell below ``relative_tolerance``; or chi2 fell below ``absolute_tolerance``; or the
+  largest step component fell below ``step_tolerance``; or LM's damping grew past
+  ``max_damping`` without finding a decrease (nothing left to gain at this precision).
+* ``max_iterations``: the iteration budget ran out first.
+* ``stopped``: the callback returned ``True``.
+* ``failed``: the linear system could not be solved or the step was not finite. The returned
+  poses are then the last good estimate (never a non-finite one).
+
+``algorithm="gn"`` takes every Gauss-Newton step, as g2o's GN does; ``"lm"`` damps from the
+start; ``"auto"`` (default) takes Gauss-Newton steps, and when they increase chi2 (beyond one
+tentative climb, see :attr:`SolverConfig.gn_increase_limit`) restores the best estimate and
+continues with LM. The returned estimate is always the best one seen.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from graph_slam_backend.graph import PoseGraph
+from graph_slam_backend.initialization import chordal_initialization
+from graph_slam_backend.linear_solvers import NotPositiveDefiniteError, make_linear_solver
+from graph_slam_backend.linear_system import (
+    SparsityPattern,
+    build_pattern,
+    edge_blocks,
+    expand_step,
+    fill,
+)
+from graph_slam_backend.residuals import linearize, retract, weighted_squares
+
+Callback = Callable[[int, float, np.ndarray], bool | None]
+
+
+@dataclass
+class SolverConfig:
+    """Settings of :func:`optimize`.
+
+    Attributes
+    ----------
+    algorithm : str
+        ``"auto"`` (GN, LM after the first increase), ``"gn"`` or ``"lm"``.
+    max_iterations : int
+        Iteration budget (linear solves).
+    relative_tolerance : float
+        Stop when a step lowers chi2 by less than this fraction (actual or predicted).
+    absolute_tolerance : float
+        Stop when chi2 is below this.
+    step_tolerance : float
+        Stop when the largest step component is below this.
+    initialization : str
+        ``"chordal"`` (use the chordal estimate when its chi2 is lower than the given
+        estimate's) or ``"none"`` (start from the graph's poses: warm start).
+    linear_solver : str
+        ``"auto"``, ``"scipy"`` or ``"cholmod"`` (see :mod:`graph_slam_backend.linear_solvers`).
+    initial_damping : float
+        LM's first damping factor ``lambda``; the damped system is
+        ``H + lambda diag(H)`` (Marquardt's scale-free form).
+    max_damping : float
+        LM gives up increasing ``lambda`` past this value.
+    gn_increase_limit : int
+        With ``"auto"``: how many chi2-raising Gauss-Newton steps in a row are taken
+        tentatively before falling back to LM from the best estimate.
+    gn_increase_factor : float
+        With ``"auto"``: a Gauss-Newton step that raises chi2 above this multiple of the best
+        chi2 falls back to LM at once.
+    callback : callable, optional
+        ``callback(iteration, chi2, poses)`` after every iteration; return ``True`` to stop.
+
+    """
+
+    algorithm: str = "auto"
+    max_iterations: int = 100
+    relative_tolerance: float = 1e-9
+    absolute_tolerance: float = 1e-12
+    step_tolerance: float = 1e-12
+    initialization: str = "chordal"
+    linear_solver: str = "auto"
+    initial_damping: float = 1e-5
+    max_damping: float = 1e10
+    gn_increase_limit: int = 2
+    gn_increase_factor: float = 10.0
+    callback: Callback | None = None
+
+    def __post_init__(self) -> None:
+        """Validate the settings."""
+        if self.algorithm not in ("auto", "gn", "lm"):
+            raise ValueError(f"algorithm must be auto, gn or lm, got {self.algorithm!r}")
+        if self.initialization not in ("chordal", "none"):
+            raise ValueError(f"initialization must be chordal or none, got "
+                             f"{self.initialization!r}")
+        if self.max_iterations < 0:
+            raise ValueError("max_iterations must be >= 0")
+        for name in ("relative_tolerance", "absolute_tolerance", "step_tolerance",
+                     "initial_damping", "max_damping"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0")
+
+
+@dataclass
+class OptimizationResult:
+    """Outcome of :func:`optimize`.
+
+    Attributes
+    ----------
+    poses : np.ndarray
+        The estimate, shape ``(N, pose_size)``; the graph itself is not modified.
+    status : str
+        ``"converged"``, ``"max_iterations"``, ``"stopped"`` or ``"failed"``.
+    message : str
+        Why it stopped, in words.
+    iterations : int
+        Linear solves performed (rejected LM steps included).
+    chi2_initial : float
+        chi2 of the graph's estimate before anything ran.
+    chi2_final : float
+        chi2 of :attr:`poses`.
+    chi2_history : list of float
+        chi2 at the start of iterating (after initialization) and after every iteration.
+    time_s : float
+        Wall time of the optimization (initialization included).
+    initialization : str
+        ``"chordal"`` if the chordal estimate was used, else ``"none"``.
+    algorithm : str
+        ``"gn"`` or ``"lm"``: what the last iteration used.
+    linear_solver : str
+        Which sparse solver ran.
+
+    """
+
+    poses: np.ndarray
+    status: str
+    message: str
+    iterations: int
+    chi2_initial: float
+    chi2_final: float
+    chi2_history: list[float] = field(default_factory=list)
+    time_s: float = 0.0
+    initialization: str = "none"
+    algorithm: str = "gn"
+    linear_solver: str = "scipy"
+
+    @property
+    def success(self) -> bool:
+        """Whether the optimization converged."""
+        return self.status == "converged"
+
+
+def gauge_fixed(graph: PoseGraph) -> np.ndarray:
+    """Return the poses to hold fixed: the graph's own, or the first pose when none is."""
+    fixed = graph.fixed.copy()
+    if graph.num_poses and not fixed.any():
+        fixed[0] = True
+    return fixed
+
+
+class _Linearization:
+    """The errors, chi2 and normal equations of the graph at one estimate."""
+
+    def __init__(self, graph: PoseGraph, pattern: SparsityPattern, poses: np.ndarray) -> None:
+        self.poses = poses
+        self.errors, self._a, self._b = linearize(graph, poses)
+        self.chi2 = float(np.sum(weighted_squares(self.errors, graph.information)))
+        self._graph = graph
+        self._pattern = pattern
+        self._system: tuple[np.ndarray, np.ndarray] | None = None
+
+    def system(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(H data, b)`` (computed on first use)."""
+        if self._system is None:
+            h, g = edge_blocks(self._a, self._b, self._graph.information, self.errors)
+            self._system = fill(self._pattern, h, g)
+        return self._system
+
+
+def optimize(graph: PoseGraph, config: SolverConfig | None = None) -> OptimizationResult:
+    """Minimize ``chi2 = sum e^T Omega e`` over the poses of a graph.
+
+    Parameters
+    ----------
+    graph : PoseGraph
+        The graph; its poses are the initial estimate. It is not modified.
+    config : SolverConfig, optional
+        Settings; the defaults suit batch optimization of a g2o file.
+
+    Returns
+    -------
+    OptimizationResult
+        The estimate and how it was reached.
+
+    """
+    config = config or SolverConfig()
+    start = time.perf_counter()
+    fixed = gauge_fixed(graph)
+    pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, graph.tangent_size)
+    solver = make_linear_solver(config.linear_solver)
+    current = _Linearization(graph, pattern, graph.poses.copy())
+    chi2_initial = current.chi2
+    used_init = "none"
+    if config.initialization == "chordal" and graph.num_edges and np.isfinite(chi2_initial):
+        try:
+            guess = chordal_initialization(graph, fixed, solver)
+        except NotPositiveDefiniteError:
+            guess = None
+        if guess is not None and np.all(np.isfinite(guess)):
+            candidate = _Linearization(graph, pattern, guess)
+            if candidate.chi2 < current.chi2:
+                current, used_init = candidate, "chordal"
+    solver.analyze(pattern)
+    run = _Iterations(graph, pattern, solver, config)
+    status, message = run.iterate(current)
+    best = run.best
+    return OptimizationResult(
+        poses=best.poses, status=status, message=message, iterations=run.iterations,
+        chi2_initial=chi2_initial, chi2_final=best.chi2, chi2_history=run.history,
+        time_s=time.perf_counter() - start, initialization=used_init,
+        algorithm="lm" if run.damped else "gn", linear_solver=solver.name)
+
+
+class _Iterations:
+    """The iteration loop of :func:`optimize`, with its state."""
+
+    def __init__(self, graph: PoseGraph, pattern: SparsityPattern, solver, config: SolverConfig
+                 ) -> None:
+        self.graph, self.pattern, self.solver, self.config = graph, pattern, solver, config
+        self.damped = config.algorithm == "lm"
+        self.damping = 0.0
+        self.nu = 2.0
+        self.iterations = 0
+        self.history: list[float] = []
+        self.current: _Linearization | None = None
+        self.best: _Linearization | None = None
+        self.increases = 0
+
+    def _step(self, h_data: np.ndarray, grad: np.ndarray) -> np.ndarray:
+        """Solve ``(H + damping I) dx = -b``."""
+        if self.damping:
+            h_data = h_data.copy()
+            diag = h_data[self.pattern.diagonal_position]
+            h_data[self.pattern.diagonal_position] += self.damping * self._scaling(diag)
+        self.solver.factorize(h_data)
+        return self.solver.solve(-grad)
+
+    @staticmethod
+    def _scaling(diag: np.ndarray) -> np.ndarray:
+        """Marquardt's scaling: damp each variable by its own curvature (floored)."""
+        return np.maximum(diag, 1e-12 * float(diag.max()) if diag.size else 0.0)
+
+    def _start_damping(self, h_data: np.ndarray) -> None:
+        self.damped = True
+        self.damping = self.config.initial_damping
+        self.nu = 2.0
+
+    def iterate(self, current: _Linearization) -> tuple[str, str]:
+        """Run until a stopping rule holds; return ``(status, message)``."""
+        cfg = self.config
+        self.current = self.best = current
+        self.history.append(current.chi2)
+        if not np.isfinite(current.chi2):
+            return "failed", "the initial estimate has a non-finite chi2"
+        if self.pattern.num_vars == 0 or current.chi2 <= cfg.absolute_tolerance:
+            return "converged", "nothing to optimize"
+        if self.damped:
+            self._start_damping(current.system()[0])
+        while self.iterations < cfg.max_iterations:
+            h_data, grad = self.current.system()
+            try:
+                dx = self._step(h_data, grad)
+            except NotPositiveDefiniteError as exc:
+                if cfg.algorithm == "gn":
+                    return "failed", f"linear system not positive definite: {exc}"
+                if not self.damped:
+                    self._start_damping(h_data)
+                else:
+                    self.damping *= self.nu
+                    self.nu *= 2.0
+                self.iterations += 1
+                continue
+            self.iterations += 1
+            if not np.all(np.isfinite(dx)):
+                return "failed", "the step is not finite"
+            verdict = self._try_step(dx, grad)
+            if verdict is not None:
+                return verdict
+        return "max_iterations", f"stopped after {cfg.max_iterations} iterations"
+
+    def _try_step(self, dx: np.ndarray, grad: np.ndarray) -> tuple[str, str] | None:
+        """Evaluate a step, accept or reject it, and check the stopping rules."""
+        cfg = self.config
+        old = self.current
+        increments = expand_step(self.pattern, dx, self.graph.num_poses)
+        candidate = _Linearization(self.graph, self.pattern,
+                                   retract(self.graph.dim, old.poses, increments))
+        predicted = float(-grad @ dx)
+        if self.damping:
+            diag = old.system()[0][self.pattern.diagonal_position]
+            predicted += self.damping * float(dx @ (self._scaling(diag) * dx))
+        actual = old.chi2 - candidate.chi2
+        finite = bool(np.isfinite(candidate.chi2))
+        accept, tentative = self._judge(candidate, finite)
+        if self.damped:
+            self._update_damping(accept, actual, predicted)
+        if accept:
+            self.current = candidate
+            if candidate.chi2 <= self.best.chi2:
+                self.best = candidate
+        self.history.append(self.current.chi2)
+        if cfg.callback is not None and cfg.callback(self.iterations, self.current.chi2,
+                                                     self.current.poses):
+            return "stopped", "the callback asked to stop"
+        if not finite and cfg.algorithm == "gn":
+            return "failed", "the Gauss-Newton step gave a non-finite chi2"
+        if self.damped and self.damping > cfg.max_damping:
+            return "converged", "no decrease found even with large damping"
+        if not accept or tentative:
+            return None
+        return self._converged(old.chi2, actual, predicted, dx)
+
+    def _judge(self, candidate: _Linearization, finite: bool) -> tuple[bool, bool]:
+        """Return ``(accept, tentative)`` for a candidate step.
+
+        ``gn`` accepts every finite step. ``lm`` accepts decreases. ``auto`` accepts Gauss-Newton
+        steps that lower chi2; a step that raises it is taken tentatively (Gauss-Newton often
+        climbs once on the way into the basin) up to ``gn_increase_limit`` times in a row while
+        chi2 stays within ``gn_increase_factor`` of the best; otherwise the best estimate is
+        restored and the damped (LM) iterations take over.
+        """
+        cfg = self.config
+        if cfg.algorithm == "gn":
+            return finite, False
+        if self.damped:
+            return finite and candidate.chi2 <= self.current.chi2, False
+        if finite and candidate.chi2 <= self.best.chi2:
+            self.increases = 0
+            return True, False
+        if (finite and self.increases < cfg.gn_increase_limit
+                and candidate.chi2 <= cfg.gn_increase_factor * self.best.chi2):
+            self.increases += 1
+            return True, True
+        self.current = self.best
+        self._start_damping(self.best.system()[0])
+        return False, False
+
+    def _converged(self, chi2_old: float, actual: float, predicted: float, dx: np.ndarray
+                   ) -> tuple[str, str] | None:
+        cfg = self.config
+        if self.current.chi2 <= cfg.absolute_tolerance:
+            return "converged", "chi2 below absolute_tolerance"
+        rel = cfg.relative_tolerance * chi2_old
+        if abs(actual) <= rel or 0.0 <= predicted <= rel:
+            return "converged", "relative chi2 decrease below relative_tolerance"
+        if float(np.max(np.abs(dx))) <= cfg.step_tolerance:
+            return "converged", "step below step_tolerance"
+        return None
+
+    def _update_damping(self, accepted: bool, actual: float, predicted: float) -> None:
+        """Nielsen's rule: shrink on a good step, grow geometrically on a rejected one."""
+        if accepted and predicted > 0.0:
+            rho = actual / predicted
+            self.damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            self.nu = 2.0
+        elif not accepted:
+            self.damping *= self.nu
+            self.nu *= 2.0
