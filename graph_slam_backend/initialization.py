@@ -2,13 +2,18 @@
 
 For every edge ``R_j = R_i R_z``. Relaxing the rotations to free matrices makes this linear
 (the chordal relaxation); each solution is projected back to a rotation, and the translations
-then follow from the now linear translation errors. Both stages reuse the sparse assembly of
-:mod:`graph_slam_backend.linear_system` (with ``A``, ``B`` of the linear residual), so they are
-two sparse solves. This is the known cure for initial guesses from which plain Gauss-Newton
-diverges (torus, cubicle, sphere with big noise).
+then follow from the now linear translation errors ``R_z^T (R_i^T (t_j - t_i) - t_z)``. Both
+stages are :class:`LinearProblem` s over the same sparse structure (``d = 2`` in 2D: the
+``(cos, sin)`` of each heading; ``d = 3`` in 3D: each row of each rotation matrix), so the
+whole initialization is one symbolic analysis and two (2D) or two (3D, three right sides for
+the rotations) sparse solves. This is the known cure for initial guesses from which plain
+Gauss-Newton diverges (torus, cubicle, sphere with big noise). Edge weights are accepted so
+that :mod:`graph_slam_backend.gnc` can run graduated non-convexity on these convex stages.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,30 +23,72 @@ from graph_slam_backend.linear_solvers import SparseCholesky
 from graph_slam_backend.linear_system import build_pattern, edge_blocks, expand_step, fill
 
 
-def _linear_least_squares(graph: PoseGraph, fixed: np.ndarray, a: np.ndarray, b: np.ndarray,
-                          information: np.ndarray, known: list[np.ndarray],
-                          solver: SparseCholesky) -> list[np.ndarray]:
-    """Minimize ``sum |A u_i + B u_j|^2_Omega`` over the free ``u``, for several right sides.
+@dataclass
+class LinearProblem:
+    """``min sum_k |A_k u_i + B_k u_j + c_k|^2_(Omega_k)`` over the free rows of ``u``.
 
-    ``known`` holds, per right side, ``(N, d)`` values whose fixed rows are the held poses'
-    values (free rows are ignored). Returns the completed ``(N, d)`` arrays.
+    Attributes
+    ----------
+    a, b : np.ndarray
+        ``(M, d, d)`` per edge.
+    information : np.ndarray
+        ``(M, d, d)`` per edge.
+    known : list of np.ndarray
+        One ``(N, d)`` array per right side; its rows for fixed poses are their values.
+    offset : np.ndarray or None
+        ``c``, ``(M, d)`` (the same for every right side), or ``None`` for zero.
+
     """
-    d = a.shape[-1]
-    pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, d)
-    solver.analyze(pattern)
-    out = []
-    for k, u0 in enumerate(known):
-        u0 = np.where(fixed[:, None], u0, 0.0)
-        e0 = (a @ u0[graph.edge_i][:, :, None] + b @ u0[graph.edge_j][:, :, None])[..., 0]
-        h_blocks, g_blocks = edge_blocks(a, b, information, e0)
-        h_data, grad = fill(pattern, h_blocks, g_blocks)
-        if k == 0:
-            solver.factorize(h_data)
-        out.append(u0 + expand_step(pattern, solver.solve(-grad), graph.num_poses))
-    return out
+
+    a: np.ndarray
+    b: np.ndarray
+    information: np.ndarray
+    known: list[np.ndarray]
+    offset: np.ndarray | None = None
+
+    def residuals(self, solutions: list[np.ndarray], edge_i: np.ndarray, edge_j: np.ndarray
+                  ) -> np.ndarray:
+        """Return ``sum over right sides of r^T Omega r`` per edge, shape ``(M,)``."""
+        total = 0.0
+        for u in solutions:
+            r = (self.a @ u[edge_i][:, :, None] + self.b @ u[edge_j][:, :, None])[..., 0]
+            if self.offset is not None:
+                r = r + self.offset
+            total = total + np.einsum("mi,mij,mj->m", r, self.information, r)
+        return total
 
 
-def _project_rotations(m: np.ndarray) -> np.ndarray:
+class LinearStage:
+    """The sparse structure and symbolic factorization shared by the linear problems."""
+
+    def __init__(self, graph: PoseGraph, fixed: np.ndarray, d: int, solver: SparseCholesky
+                 ) -> None:
+        self.graph, self.fixed, self.solver = graph, fixed, solver
+        self.pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, d)
+        solver.analyze(self.pattern)
+
+    def solve(self, problem: LinearProblem, weights: np.ndarray | None = None
+              ) -> list[np.ndarray]:
+        """Solve a problem (optionally with per-edge weights); return the completed ``u``."""
+        graph, fixed = self.graph, self.fixed
+        info = problem.information if weights is None else (
+            problem.information * weights[:, None, None])
+        out = []
+        for k, u0 in enumerate(problem.known):
+            u0 = np.where(fixed[:, None], u0, 0.0)
+            e0 = (problem.a @ u0[graph.edge_i][:, :, None]
+                  + problem.b @ u0[graph.edge_j][:, :, None])[..., 0]
+            if problem.offset is not None:
+                e0 = e0 + problem.offset
+            h_data, grad = fill(self.pattern, *edge_blocks(problem.a, problem.b, info, e0))
+            if k == 0:
+                self.solver.factorize(h_data)
+            out.append(u0 + expand_step(self.pattern, self.solver.solve(-grad),
+                                        graph.num_poses))
+        return out
+
+
+def project_rotations(m: np.ndarray) -> np.ndarray:
     """Return the nearest rotation matrices (Frobenius norm) to ``(N, 3, 3)`` matrices."""
     u, _, vt = np.linalg.svd(m)
     det = np.linalg.det(u @ vt)
@@ -49,78 +96,84 @@ def _project_rotations(m: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def chordal_se2(graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky) -> np.ndarray:
-    """Return a chordal initial estimate ``(N, 3)`` of a 2D graph; fixed poses keep theirs."""
-    x = graph.poses
-    z = graph.measurements
-    m = graph.num_edges
-    weight = graph.information[:, 2, 2]
-    rz = se2.rotation_matrix(z[:, 2])
-    eye2 = np.broadcast_to(np.eye(2), (m, 2, 2))
-    known = np.stack([np.cos(x[:, 2]), np.sin(x[:, 2])], 1)
-    (u,) = _linear_least_squares(graph, fixed, -rz, eye2, weight[:, None, None] * eye2,
-                                 [known], solver)
-    theta = np.where(fixed, x[:, 2], np.arctan2(u[:, 1], u[:, 0]))
-    ri_t = np.swapaxes(se2.rotation_matrix(theta[graph.edge_i]), 1, 2)
-    rot = np.swapaxes(rz, 1, 2) @ ri_t
-    info_t = graph.information[:, :2, :2]
-    t = _translations(graph, fixed, rot, info_t, x[:, :2], solver)
-    return np.column_stack([t, theta])
-
-
-def _translations(graph: PoseGraph, fixed: np.ndarray, rot: np.ndarray, info_t: np.ndarray,
-                  known: np.ndarray, solver: SparseCholesky) -> np.ndarray:
-    """Solve ``min sum |rot (t_j - t_i) - R_z^T t_z|^2`` for the free translations.
-
-    ``rot`` is ``R_z^T R_i^T`` per edge; the constant ``-R_z^T t_z`` is handled by shifting
-    the residual: the linear solve sees ``A u_i + B u_j + c``.
-    """
-    d = rot.shape[-1]
-    z_t = graph.measurements[:, :d]
-    rz_t = _measurement_rotation_transposed(graph)
-    c = (rz_t @ z_t[:, :, None])[..., 0]
-    pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, d)
-    solver.analyze(pattern)
-    u0 = np.where(fixed[:, None], known, 0.0)
-    e0 = (rot @ (u0[graph.edge_j] - u0[graph.edge_i])[:, :, None])[..., 0] - c
-    h_blocks, g_blocks = edge_blocks(-rot, rot, info_t, e0)
-    h_data, grad = fill(pattern, h_blocks, g_blocks)
-    solver.factorize(h_data)
-    return u0 + expand_step(pattern, solver.solve(-grad), graph.num_poses)
-
-
-def _measurement_rotation_transposed(graph: PoseGraph) -> np.ndarray:
-    """Return ``R_z^T`` of every edge measurement."""
+def measurement_rotations_transposed(graph: PoseGraph) -> np.ndarray:
+    """Return ``R_z^T`` of every edge measurement, ``(M, d, d)``."""
     z = graph.measurements
     if graph.dim == 2:
         return np.swapaxes(se2.rotation_matrix(z[:, 2]), 1, 2)
     return np.swapaxes(se3.quat_to_matrix(z[:, 3:]), 1, 2)
 
 
-def chordal_se3(graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky) -> np.ndarray:
-    """Return a chordal initial estimate ``(N, 7)`` of a 3D graph; fixed poses keep theirs."""
+def rotation_problem(graph: PoseGraph) -> tuple[LinearProblem, float]:
+    """Return the chordal rotation problem and the factor that turns its residual into chi2.
+
+    2D: ``(cos, sin)`` of ``theta_j`` equals ``R(theta_z)`` times that of ``theta_i``,
+    weighted by the heading information; the residual is ``Omega_tt * dtheta^2`` to first
+    order (factor 1). 3D: as columns, row ``k`` of ``R_j`` equals ``R_z^T`` times row ``k`` of
+    ``R_i``, weighted by the mean rotation information ``w = tr(Omega_rr) / 3`` (over the
+    quaternion vector part, four times the information of the angle); the summed residual
+    ``w |R_j - R_i R_z|_F^2 = 2 w theta^2 = 8 (tr(Omega_angle) / 3) theta^2``, factor 1/8.
+    """
     x = graph.poses
     m = graph.num_edges
-    rz_t = _measurement_rotation_transposed(graph)
-    info = graph.information
-    weight = np.trace(info[:, 3:, 3:], axis1=1, axis2=2) / 3.0
-    eye3 = np.broadcast_to(np.eye(3), (m, 3, 3))
-    r_known = se3.quat_to_matrix(x[:, 3:])
-    # Row k of R_j equals row k of R_i times R_z: as columns, r_j = R_z^T r_i.
-    rows = _linear_least_squares(graph, fixed, -rz_t, eye3, weight[:, None, None] * eye3,
-                                 [r_known[:, k, :] for k in range(3)], solver)
-    rotations = _project_rotations(np.stack(rows, 1))
-    rotations[fixed] = r_known[fixed]
-    rot = rz_t @ np.swapaxes(rotations[graph.edge_i], 1, 2)
-    t = _translations(graph, fixed, rot, info[:, :3, :3], x[:, :3], solver)
-    quats = se3.matrix_to_quat(rotations)
-    quats[fixed] = x[fixed, 3:]
-    return np.concatenate([t, quats], 1)
+    d = 2 if graph.dim == 2 else 3
+    eye = np.broadcast_to(np.eye(d), (m, d, d))
+    if graph.dim == 2:
+        a = -se2.rotation_matrix(graph.measurements[:, 2])
+        weight = graph.information[:, 2, 2]
+        known = [np.stack([np.cos(x[:, 2]), np.sin(x[:, 2])], 1)]
+        factor = 1.0
+    else:
+        a = -measurement_rotations_transposed(graph)
+        weight = np.trace(graph.information[:, 3:, 3:], axis1=1, axis2=2) / 3.0
+        r_known = se3.quat_to_matrix(x[:, 3:])
+        known = [r_known[:, k, :] for k in range(3)]
+        factor = 1.0 / 8.0
+    return LinearProblem(a, eye.copy(), weight[:, None, None] * eye, known), factor
+
+
+def rotations_from(graph: PoseGraph, fixed: np.ndarray, solutions: list[np.ndarray]
+                   ) -> np.ndarray:
+    """Project relaxed solutions to rotations: headings ``(N,)`` in 2D, ``(N, 3, 3)`` in 3D."""
+    x = graph.poses
+    if graph.dim == 2:
+        (u,) = solutions
+        return np.where(fixed, x[:, 2], np.arctan2(u[:, 1], u[:, 0]))
+    rotations = project_rotations(np.stack(solutions, 1))
+    rotations[fixed] = se3.quat_to_matrix(x[fixed, 3:])
+    return rotations
+
+
+def translation_problem(graph: PoseGraph, rotations: np.ndarray) -> LinearProblem:
+    """Return the translation problem given the rotations (headings in 2D, matrices in 3D)."""
+    d = graph.dim
+    rz_t = measurement_rotations_transposed(graph)
+    if d == 2:
+        ri = se2.rotation_matrix(rotations[graph.edge_i])
+    else:
+        ri = rotations[graph.edge_i]
+    rot = rz_t @ np.swapaxes(ri, 1, 2)
+    offset = -(rz_t @ graph.measurements[:, :d, None])[..., 0]
+    info = graph.information[:, :d, :d]
+    return LinearProblem(-rot, rot, info, [graph.poses[:, :d]], offset)
+
+
+def poses_from(graph: PoseGraph, fixed: np.ndarray, rotations: np.ndarray,
+               translations: np.ndarray) -> np.ndarray:
+    """Assemble poses from rotations and translations; fixed poses keep their values."""
+    if graph.dim == 2:
+        out = np.column_stack([translations, rotations])
+    else:
+        out = np.concatenate([translations, se3.matrix_to_quat(rotations)], 1)
+    out[fixed] = graph.poses[fixed]
+    return out
 
 
 def chordal_initialization(graph: PoseGraph, fixed: np.ndarray,
                            solver: SparseCholesky) -> np.ndarray:
     """Return a chordal initial estimate of the graph's poses (2D or 3D)."""
-    if graph.dim == 2:
-        return chordal_se2(graph, fixed, solver)
-    return chordal_se3(graph, fixed, solver)
+    stage = LinearStage(graph, fixed, 2 if graph.dim == 2 else 3, solver)
+    problem, _ = rotation_problem(graph)
+    rotations = rotations_from(graph, fixed, stage.solve(problem))
+    (translations,) = stage.solve(translation_problem(graph, rotations))
+    return poses_from(graph, fixed, rotations, translations)

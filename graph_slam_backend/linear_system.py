@@ -29,14 +29,14 @@ class SparsityPattern:
         Per pose, its position among the free poses, or -1 when held fixed.
     indptr, indices : np.ndarray
         CSC structure of ``H``.
-    entry_mask : np.ndarray
-        Which of the ``M * 4 * d * d`` block entries (blocks ii, ij, ji, jj) are kept.
     entry_position : np.ndarray
-        For every kept entry, its position in the CSC data array.
+        For each of the ``M * 4 * d * d`` block entries (blocks ii, ij, ji, jj, row-major),
+        its position in the CSC data array, or ``nnz`` when it touches a fixed pose.
     diagonal_position : np.ndarray
         Position of every diagonal entry of ``H`` in the CSC data array.
-    gradient_mask, gradient_position : np.ndarray
-        The same for the ``M * 2 * d`` entries of ``b`` (blocks i, j).
+    gradient_position : np.ndarray
+        For each of the ``M * 2 * d`` entries of ``b`` (blocks i, j), its position in ``b``,
+        or ``num_vars`` for a fixed pose.
 
     """
 
@@ -45,10 +45,8 @@ class SparsityPattern:
     slot: np.ndarray
     indptr: np.ndarray
     indices: np.ndarray
-    entry_mask: np.ndarray
     entry_position: np.ndarray
     diagonal_position: np.ndarray
-    gradient_mask: np.ndarray
     gradient_position: np.ndarray
 
     @property
@@ -65,6 +63,11 @@ class SparsityPattern:
 def build_pattern(edge_i: np.ndarray, edge_j: np.ndarray, fixed: np.ndarray,
                   tangent_size: int) -> SparsityPattern:
     """Compute the sparsity pattern of ``H`` for edges between poses, some held fixed.
+
+    The work is done on pose blocks (one ``unique`` over ``4 M`` block keys), then every
+    block is expanded into its ``d x d`` entries with arithmetic only: in CSC order a block
+    column with ``k`` distinct block rows holds, for each of its ``d`` scalar columns, ``k * d``
+    entries, block rows ascending.
 
     Parameters
     ----------
@@ -85,38 +88,46 @@ def build_pattern(edge_i: np.ndarray, edge_j: np.ndarray, fixed: np.ndarray,
     free = ~np.asarray(fixed, bool)
     slot = np.cumsum(free) - 1
     slot[~free] = -1
-    num_vars = int(free.sum()) * d
-    si, sj = slot[edge_i], slot[edge_j]
-    # Block (row pose, col pose) for the blocks ii, ij, ji, jj of every edge: (M, 4).
-    row_pose = np.stack([si, si, sj, sj], 1)
-    col_pose = np.stack([si, sj, si, sj], 1)
+    num_free = int(free.sum())
+    num_vars = num_free * d
+    si, sj = slot[np.asarray(edge_i)], slot[np.asarray(edge_j)]
+    # Block (row pose, col pose) of the blocks ii, ij, ji, jj of every edge: (M, 4).
+    row_pose = np.stack([si, si, sj, sj], 1).reshape(-1)
+    col_pose = np.stack([si, sj, si, sj], 1).reshape(-1)
+    kept = (row_pose >= 0) & (col_pose >= 0)
+    width = max(num_free, 1)
+    keys = col_pose[kept].astype(np.int64) * width + row_pose[kept]
+    diag = np.arange(num_free, dtype=np.int64) * (width + 1)  # every free pose's own block
+    blocks, inverse = np.unique(np.concatenate([keys, diag]), return_inverse=True)
+    block_col, block_row = blocks // width, blocks % width
+    per_col = np.bincount(block_col, minlength=num_free)  # k per block column
+    first_block = np.concatenate([[0], np.cumsum(per_col)[:-1]])
+    rank = np.arange(blocks.shape[0]) - first_block[block_col]
+    # Entry (block u, row r, col c) lands at start[u] + c * k * d + rank * d + r.
+    start = first_block[block_col] * d * d
     r = np.arange(d)
-    rows = row_pose[:, :, None, None] * d + r[None, None, :, None]
-    cols = col_pose[:, :, None, None] * d + r[None, None, None, :]
-    rows, cols = np.broadcast_arrays(rows, cols)
-    entry_mask = ((row_pose >= 0) & (col_pose >= 0))[:, :, None, None]
-    entry_mask = np.broadcast_to(entry_mask, rows.shape).reshape(-1)
-    keys = (cols.reshape(-1)[entry_mask].astype(np.int64) * max(num_vars, 1)
-            + rows.reshape(-1)[entry_mask])
-    # Every free pose's own diagonal block, so the pattern has a full diagonal.
-    diag_pose = np.arange(num_vars // d) if d else np.arange(0)
-    diag_rows = (diag_pose[:, None, None] * d + r[None, :, None]).repeat(d, 2)
-    diag_cols = (diag_pose[:, None, None] * d + r[None, None, :]).repeat(d, 1)
-    diag_keys = diag_cols.reshape(-1).astype(np.int64) * max(num_vars, 1) + diag_rows.reshape(-1)
-    unique, inverse = np.unique(np.concatenate([keys, diag_keys]), return_inverse=True)
-    entry_position = inverse[: keys.shape[0]]
-    col_of = unique // max(num_vars, 1)
-    indices = (unique % max(num_vars, 1)).astype(np.int32)
-    indptr = np.zeros(num_vars + 1, np.int64)
-    np.cumsum(np.bincount(col_of, minlength=num_vars), out=indptr[1:])
-    diagonal = np.arange(num_vars, dtype=np.int64)
-    diagonal_position = np.searchsorted(unique, diagonal * max(num_vars, 1) + diagonal)
+    pos = (start[:, None, None] + r[None, None, :] * (per_col[block_col] * d)[:, None, None]
+           + (rank * d)[:, None, None] + r[None, :, None])  # (U, row, col)
+    col_count = np.repeat(per_col * d, d)
+    indptr = np.concatenate([[0], np.cumsum(col_count)]).astype(np.int64)
+    nnz = int(indptr[-1])
+    indices = np.empty(nnz, np.int32)
+    indices[pos.reshape(-1)] = (block_row[:, None, None] * d + r[None, :, None]
+                                + 0 * r[None, None, :]).reshape(-1)
+    sentinel = nnz  # dropped entries (a fixed pose's block) land in one extra bin
+    entry_block = np.full(row_pose.shape[0], -1, np.int64)
+    entry_block[kept] = inverse[: keys.shape[0]]
+    entry_position = np.where(entry_block[:, None, None] >= 0,
+                              pos[np.maximum(entry_block, 0)], sentinel)
+    diag_vars = np.arange(num_vars)
+    diag_block = inverse[keys.shape[0]:]
+    diagonal_position = pos[np.repeat(diag_block, d), np.tile(r, num_free), np.tile(r, num_free)]
     grad_pose = np.stack([si, sj], 1)
-    gradient_mask = np.broadcast_to((grad_pose >= 0)[:, :, None], grad_pose.shape + (d,))
-    gradient_mask = gradient_mask.reshape(-1)
-    gradient_position = (grad_pose[:, :, None] * d + r).reshape(-1)[gradient_mask]
-    return SparsityPattern(num_vars, d, slot, indptr, indices, entry_mask, entry_position,
-                           diagonal_position, gradient_mask, gradient_position)
+    gradient_position = np.where(grad_pose[:, :, None] >= 0, grad_pose[:, :, None] * d + r,
+                                 num_vars).reshape(-1)
+    del diag_vars
+    return SparsityPattern(num_vars, d, slot, indptr, indices, entry_position.reshape(-1),
+                           diagonal_position, gradient_position)
 
 
 def edge_blocks(a: np.ndarray, b: np.ndarray, information: np.ndarray, errors: np.ndarray,
@@ -146,10 +157,10 @@ def fill(pattern: SparsityPattern, h_blocks: np.ndarray, g_blocks: np.ndarray
         ``(h_data, b)``: values in ``pattern``'s CSC order, and the gradient vector.
 
     """
-    h_data = np.bincount(pattern.entry_position, weights=h_blocks.reshape(-1)[pattern.entry_mask],
-                         minlength=pattern.nnz)
-    b = np.bincount(pattern.gradient_position, weights=g_blocks.reshape(-1)[pattern.gradient_mask],
-                    minlength=pattern.num_vars)
+    h_data = np.bincount(pattern.entry_position, weights=h_blocks.reshape(-1),
+                         minlength=pattern.nnz + 1)[: pattern.nnz]
+    b = np.bincount(pattern.gradient_position, weights=g_blocks.reshape(-1),
+                    minlength=pattern.num_vars + 1)[: pattern.num_vars]
     return h_data, b
 
 

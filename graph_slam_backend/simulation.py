@@ -167,3 +167,34 @@ def simulate(config: SimulationConfig | None = None) -> SimulatedGraph:
     graph.add_poses(initial)
     graph.add_edges(i, j, meas, info, kind.astype(np.int8))
     return SimulatedGraph(graph, truth)
+
+
+def add_wrong_closures(graph: PoseGraph, fraction: float, seed: int = 0,
+                       extent: float = 5.0) -> tuple[PoseGraph, np.ndarray]:
+    """Return a copy of a graph with random wrong loop closures added, and their mask.
+
+    ``round(fraction * L)`` closures are added, ``L`` the graph's loop-closure count (at least
+    one), between random pose pairs more than one index apart, with measurements drawn
+    uniformly (translations in ``[-extent, extent]``, any rotation) and the information of the
+    graph's first loop closure (identity when it has none), like a front-end's false matches.
+    """
+    rng = np.random.default_rng(seed)
+    loops = graph.edge_kind == EdgeKind.LOOP_CLOSURE
+    count = max(int(round(fraction * np.count_nonzero(loops))), 1)
+    i = rng.integers(0, graph.num_poses, 4 * count + 8)
+    j = rng.integers(0, graph.num_poses, 4 * count + 8)
+    keep = np.abs(i - j) > 1
+    i, j = i[keep][:count], j[keep][:count]
+    count = i.shape[0]
+    if graph.dim == 2:
+        z = np.column_stack([rng.uniform(-extent, extent, (count, 2)),
+                             rng.uniform(-np.pi, np.pi, count)])
+    else:
+        z = np.concatenate([rng.uniform(-extent, extent, (count, 3)),
+                            se3.normalize_quat(rng.normal(size=(count, 4)))], 1)
+    info = graph.information[loops][0] if loops.any() else np.eye(graph.tangent_size)
+    out = graph.copy()
+    out.add_edges(i, j, z, np.broadcast_to(info, (count,) + info.shape), EdgeKind.LOOP_CLOSURE)
+    wrong = np.zeros(out.num_edges, bool)
+    wrong[graph.num_edges:] = True
+    return out, wrong

@@ -37,6 +37,7 @@ from graph_slam_backend.linear_system import (
     fill,
 )
 from graph_slam_backend.residuals import linearize, retract, weighted_squares
+from graph_slam_backend.robust import RobustKernels
 
 Callback = Callable[[int, float, np.ndarray], bool | None]
 
@@ -73,6 +74,8 @@ class SolverConfig:
     gn_increase_factor : float
         With ``"auto"``: a Gauss-Newton step that raises chi2 above this multiple of the best
         chi2 falls back to LM at once.
+    kernels : RobustKernels
+        Robust kernels per edge kind (default: none, plain least squares).
     callback : callable, optional
         ``callback(iteration, chi2, poses)`` after every iteration; return ``True`` to stop.
 
@@ -89,6 +92,7 @@ class SolverConfig:
     max_damping: float = 1e10
     gn_increase_limit: int = 2
     gn_increase_factor: float = 10.0
+    kernels: RobustKernels = field(default_factory=RobustKernels)
     callback: Callback | None = None
 
     def __post_init__(self) -> None:
@@ -163,27 +167,117 @@ def gauge_fixed(graph: PoseGraph) -> np.ndarray:
     return fixed
 
 
-class _Linearization:
-    """The errors, chi2 and normal equations of the graph at one estimate."""
+class _Objective:
+    """What is minimized: per-edge weights (fixed) and robust kernels (per edge kind)."""
 
-    def __init__(self, graph: PoseGraph, pattern: SparsityPattern, poses: np.ndarray) -> None:
+    def __init__(self, graph: PoseGraph, kernels: RobustKernels,
+                 weights: np.ndarray | None) -> None:
+        self.graph, self.kernels = graph, kernels
+        self.weights = None if weights is None else np.asarray(weights, float)
+
+    def evaluate(self, errors: np.ndarray) -> tuple[float, np.ndarray | None]:
+        """Return the objective and the IRLS weights (``None`` for plain least squares)."""
+        s = weighted_squares(errors, self.graph.information)
+        weights = self.weights
+        if self.kernels.active:
+            s, kernel_weights = self.kernels.cost_and_weight(s, self.graph.edge_kind)
+            weights = kernel_weights if weights is None else weights * kernel_weights
+        elif weights is not None:
+            s = s * weights
+        return float(np.sum(s)), weights
+
+
+class _Linearization:
+    """The errors, objective and normal equations of the graph at one estimate."""
+
+    def __init__(self, objective: _Objective, pattern: SparsityPattern, poses: np.ndarray
+                 ) -> None:
         self.poses = poses
-        self.errors, self._a, self._b = linearize(graph, poses)
-        self.chi2 = float(np.sum(weighted_squares(self.errors, graph.information)))
-        self._graph = graph
+        self.errors, self._a, self._b = linearize(objective.graph, poses)
+        self.chi2, self._weights = objective.evaluate(self.errors)
+        self._graph = objective.graph
         self._pattern = pattern
         self._system: tuple[np.ndarray, np.ndarray] | None = None
 
     def system(self) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(H data, b)`` (computed on first use)."""
         if self._system is None:
-            h, g = edge_blocks(self._a, self._b, self._graph.information, self.errors)
+            h, g = edge_blocks(self._a, self._b, self._graph.information, self.errors,
+                               self._weights)
             self._system = fill(self._pattern, h, g)
         return self._system
 
 
-def optimize(graph: PoseGraph, config: SolverConfig | None = None) -> OptimizationResult:
+class Optimizer:
+    """An optimizer that keeps its sparse structure while the graph structure stays the same.
+
+    As in g2o, the sparsity pattern of ``H`` and the symbolic factorization are computed once
+    per graph structure (edges and fixed poses); later calls on a graph with the same
+    structure, e.g. the stages of graduated non-convexity or repeated runs on a growing
+    graph between keyframes, only refill values.
+
+    Parameters
+    ----------
+    config : SolverConfig, optional
+        Settings used by every call.
+
+    """
+
+    def __init__(self, config: SolverConfig | None = None) -> None:
+        self.config = config or SolverConfig()
+        self._key: tuple | None = None
+        self._fixed: np.ndarray | None = None
+        self._pattern: SparsityPattern | None = None
+        self._solver = make_linear_solver(self.config.linear_solver)
+        self._init_solver = make_linear_solver(self.config.linear_solver)
+
+    def _structure(self, graph: PoseGraph) -> tuple[np.ndarray, SparsityPattern]:
+        fixed = gauge_fixed(graph)
+        ij = np.stack([graph.edge_i, graph.edge_j], 1)
+        key = (graph.dim, graph.num_poses, hash(ij.tobytes()), hash(fixed.tobytes()))
+        if key != self._key:
+            self._pattern = build_pattern(graph.edge_i, graph.edge_j, fixed,
+                                          graph.tangent_size)
+            self._solver.analyze(self._pattern)
+            self._key, self._fixed = key, fixed
+        return self._fixed, self._pattern
+
+    def optimize(self, graph: PoseGraph, edge_weights: np.ndarray | None = None,
+                 config: SolverConfig | None = None) -> OptimizationResult:
+        """Optimize ``graph`` (see :func:`optimize`); ``config`` overrides this one's."""
+        config = config or self.config
+        start = time.perf_counter()
+        fixed, pattern = self._structure(graph)
+        objective = _Objective(graph, config.kernels, edge_weights)
+        current = _Linearization(objective, pattern, graph.poses.copy())
+        chi2_initial = current.chi2
+        used_init = "none"
+        if config.initialization == "chordal" and graph.num_edges and np.isfinite(chi2_initial):
+            try:
+                guess = chordal_initialization(graph, fixed, self._init_solver)
+            except NotPositiveDefiniteError:
+                guess = None
+            if guess is not None and np.all(np.isfinite(guess)):
+                candidate = _Linearization(objective, pattern, guess)
+                if candidate.chi2 < current.chi2:
+                    current, used_init = candidate, "chordal"
+        run = _Iterations(objective, pattern, self._solver, config)
+        status, message = run.iterate(current)
+        best = run.best
+        return OptimizationResult(
+            poses=best.poses, status=status, message=message, iterations=run.iterations,
+            chi2_initial=chi2_initial, chi2_final=best.chi2, chi2_history=run.history,
+            time_s=time.perf_counter() - start, initialization=used_init,
+            algorithm="lm" if run.damped else "gn", linear_solver=self._solver.name)
+
+
+def optimize(graph: PoseGraph, config: SolverConfig | None = None,
+             edge_weights: np.ndarray | None = None) -> OptimizationResult:
     """Minimize ``chi2 = sum e^T Omega e`` over the poses of a graph.
+
+    With robust kernels in ``config.kernels`` the sum is of ``rho(e^T Omega e)``; with
+    ``edge_weights`` every term is multiplied by its edge's fixed weight (graduated
+    non-convexity uses this).
 
     Parameters
     ----------
@@ -191,6 +285,8 @@ def optimize(graph: PoseGraph, config: SolverConfig | None = None) -> Optimizati
         The graph; its poses are the initial estimate. It is not modified.
     config : SolverConfig, optional
         Settings; the defaults suit batch optimization of a g2o file.
+    edge_weights : np.ndarray, optional
+        Non-negative weight per edge, shape ``(M,)``.
 
     Returns
     -------
@@ -198,40 +294,16 @@ def optimize(graph: PoseGraph, config: SolverConfig | None = None) -> Optimizati
         The estimate and how it was reached.
 
     """
-    config = config or SolverConfig()
-    start = time.perf_counter()
-    fixed = gauge_fixed(graph)
-    pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, graph.tangent_size)
-    solver = make_linear_solver(config.linear_solver)
-    current = _Linearization(graph, pattern, graph.poses.copy())
-    chi2_initial = current.chi2
-    used_init = "none"
-    if config.initialization == "chordal" and graph.num_edges and np.isfinite(chi2_initial):
-        try:
-            guess = chordal_initialization(graph, fixed, solver)
-        except NotPositiveDefiniteError:
-            guess = None
-        if guess is not None and np.all(np.isfinite(guess)):
-            candidate = _Linearization(graph, pattern, guess)
-            if candidate.chi2 < current.chi2:
-                current, used_init = candidate, "chordal"
-    solver.analyze(pattern)
-    run = _Iterations(graph, pattern, solver, config)
-    status, message = run.iterate(current)
-    best = run.best
-    return OptimizationResult(
-        poses=best.poses, status=status, message=message, iterations=run.iterations,
-        chi2_initial=chi2_initial, chi2_final=best.chi2, chi2_history=run.history,
-        time_s=time.perf_counter() - start, initialization=used_init,
-        algorithm="lm" if run.damped else "gn", linear_solver=solver.name)
+    return Optimizer(config).optimize(graph, edge_weights)
 
 
 class _Iterations:
     """The iteration loop of :func:`optimize`, with its state."""
 
-    def __init__(self, graph: PoseGraph, pattern: SparsityPattern, solver, config: SolverConfig
-                 ) -> None:
-        self.graph, self.pattern, self.solver, self.config = graph, pattern, solver, config
+    def __init__(self, objective: _Objective, pattern: SparsityPattern, solver,
+                 config: SolverConfig) -> None:
+        self.objective, self.pattern, self.solver, self.config = objective, pattern, solver, config
+        self.graph = objective.graph
         self.damped = config.algorithm == "lm"
         self.damping = 0.0
         self.nu = 2.0
@@ -298,7 +370,7 @@ class _Iterations:
         cfg = self.config
         old = self.current
         increments = expand_step(self.pattern, dx, self.graph.num_poses)
-        candidate = _Linearization(self.graph, self.pattern,
+        candidate = _Linearization(self.objective, self.pattern,
                                    retract(self.graph.dim, old.poses, increments))
         predicted = float(-grad @ dx)
         if self.damping:
