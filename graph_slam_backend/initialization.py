@@ -7,8 +7,8 @@ stages are :class:`LinearProblem` s over the same sparse structure (``d = 2`` in
 ``(cos, sin)`` of each heading; ``d = 3`` in 3D: each row of each rotation matrix), so the
 whole initialization is one symbolic analysis and two (2D) or two (3D, three right sides for
 the rotations) sparse solves. This is the known cure for initial guesses from which plain
-Gauss-Newton diverges (torus, cubicle, sphere with big noise). Edge weights are accepted so
-that :mod:`graph_slam_backend.gnc` can run graduated non-convexity on these convex stages.
+Gauss-Newton diverges (torus, cubicle, sphere with big noise). :meth:`LinearStage.solve`
+accepts per-edge weights, for reweighting schemes over these convex stages.
 """
 
 from __future__ import annotations

@@ -1,7 +1,10 @@
 """Command line: optimize a g2o file.
 
-``optimize INPUT.g2o [-o OUTPUT.g2o] [--algorithm gn|lm|auto] [--max-iterations N] [--json]``,
+``optimize INPUT.g2o [-o OUTPUT.g2o] [--algorithm gn|lm|auto] [--max-iterations N] [--json]``
+``[--loop-kernel NAME[:WIDTH]] [--odometry-kernel NAME[:WIDTH]]``,
 also ``python -m graph_slam_backend.optimize`` and ``ros2 run graph_slam_backend optimize``.
+Edges between consecutive vertex ids are odometry, all others loop closures; with wrong loop
+closures in the file, ``--loop-kernel dcs:10`` is the measured cure (see the README).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import sys
 
 from graph_slam_backend.g2o_io import G2oParseError, G2oReport, read_g2o, write_g2o
 from graph_slam_backend.graph import PoseGraph
+from graph_slam_backend.robust import RobustKernel, RobustKernels
 from graph_slam_backend.solver import OptimizationResult, SolverConfig, optimize
 
 
@@ -31,8 +35,22 @@ def build_parser() -> argparse.ArgumentParser:
                         default="repair",
                         help="what to do with information matrices that are not positive "
                              "definite (default: replace by the nearest positive definite)")
+    parser.add_argument("--loop-kernel", type=_kernel, default=RobustKernel(),
+                        metavar="NAME[:WIDTH]",
+                        help="robust kernel on loop closures: none, huber, cauchy or dcs")
+    parser.add_argument("--odometry-kernel", type=_kernel, default=RobustKernel(),
+                        metavar="NAME[:WIDTH]", help="robust kernel on odometry edges")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     return parser
+
+
+def _kernel(text: str) -> RobustKernel:
+    """Parse ``NAME[:WIDTH]`` into a kernel (argparse type)."""
+    name, _, width = text.partition(":")
+    try:
+        return RobustKernel(name, float(width) if width else 1.0)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport) -> dict:
@@ -70,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
     config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
-                          initialization=args.initialization, linear_solver=args.linear_solver)
+                          initialization=args.initialization, linear_solver=args.linear_solver,
+                          kernels=RobustKernels(args.odometry_kernel, args.loop_kernel))
     result = optimize(graph, config)
     if args.output:
         out = graph.copy()

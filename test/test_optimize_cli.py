@@ -42,3 +42,26 @@ def test_module_entry_point(tmp_path):
     done = subprocess.run([sys.executable, "-m", "graph_slam_backend.optimize", str(src), "--json"],
                           capture_output=True, text=True, check=True)
     assert KEYS <= json.loads(done.stdout).keys()
+
+
+def test_robust_kernel_options(tmp_path, capsys):
+    from graph_slam_backend.simulation import add_wrong_closures
+
+    clean = simulate(SimulationConfig(num_poses=200))
+    graph, _ = add_wrong_closures(clean.graph, 0.2, 1)
+    src = tmp_path / "in.g2o"
+    write_g2o(graph, src)
+    errors = {}
+    for kernel in ("none", "dcs:10"):
+        out = str(tmp_path / "o.g2o")
+        assert main([str(src), "--loop-kernel", kernel, "--json", "-o", out]) == 0
+        assert json.loads(capsys.readouterr().out)["status"] == "converged"
+        poses = read_g2o(tmp_path / "o.g2o").poses
+        errors[kernel] = np.abs(poses[:, :2] - clean.ground_truth[:, :2]).max()
+    assert errors["dcs:10"] < 0.5 < errors["none"]
+    try:
+        main([str(src), "--loop-kernel", "tukey"])
+    except SystemExit as exc:
+        assert exc.code == 2
+    else:
+        raise AssertionError("an unknown kernel must be refused")

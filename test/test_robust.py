@@ -3,9 +3,6 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend import se2
-from graph_slam_backend.gnc import GncConfig, optimize_gnc
-from graph_slam_backend.graph import EdgeKind
 from graph_slam_backend.robust import RobustKernel, RobustKernels
 from graph_slam_backend.simulation import SimulationConfig, add_wrong_closures, simulate
 from graph_slam_backend.solver import SolverConfig, optimize
@@ -57,21 +54,12 @@ def test_kernel_limits_damage_from_one_wrong_closure_with_a_good_start():
 
 @pytest.mark.parametrize("scenario", ["manhattan", "helix"])
 @pytest.mark.parametrize("fraction", [0.1, 0.25])
-def test_gnc_finds_the_wrong_closures(scenario, fraction):
+def test_dcs_on_loop_closures_survives_wrong_closures(scenario, fraction):
     sim = simulate(SimulationConfig(scenario=scenario, num_poses=600, seed=4))
-    graph, wrong = add_wrong_closures(sim.graph, fraction, seed=5)
+    graph, _ = add_wrong_closures(sim.graph, fraction, seed=5)
     clean = ate(optimize(sim.graph).poses, sim.ground_truth)
     corrupted = ate(optimize(graph).poses, sim.ground_truth)
-    result = optimize_gnc(graph)
-    assert np.all(~result.inliers[wrong])  # every wrong closure rejected
-    good_loops = (graph.edge_kind == EdgeKind.LOOP_CLOSURE) & ~wrong
-    assert np.mean(result.inliers[good_loops]) > 0.9  # few good ones lost
-    assert ate(result.poses, sim.ground_truth) < 1.1 * clean < corrupted
-    assert result.final.success
-
-
-def test_gnc_on_a_clean_graph_keeps_nearly_everything():
-    sim = simulate(SimulationConfig(num_poses=300, seed=6))
-    result = optimize_gnc(sim.graph, gnc=GncConfig(inlier_probability=0.999))
-    assert np.mean(result.inliers) > 0.97
-    assert se2.between(result.poses[0], sim.graph.poses[0]) == pytest.approx(np.zeros(3))
+    kernels = RobustKernels(loop_closure=RobustKernel("dcs", 10.0))
+    robust = optimize(graph, SolverConfig(kernels=kernels))
+    assert robust.success
+    assert ate(robust.poses, sim.ground_truth) < 1.1 * clean < corrupted

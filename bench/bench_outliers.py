@@ -1,0 +1,71 @@
+"""Wrong loop closures: ATE of the robust settings against the clean graph's, side by side.
+
+For each dataset with ground truth (m3500, city10000 in ../shared/datasets), random wrong loop
+closures are added (graph_slam_backend.simulation.add_wrong_closures: random pose pairs, random
+measurements, the information of a real closure) at each fraction, and every method optimizes
+from the file's (odometry) initial estimate. ATE is the position RMSE after SE(2) alignment
+against ``*_groundtruth.g2o``. Prints a markdown table; numbers are not asserted anywhere.
+
+Usage: ``.venv/bin/python bench/bench_outliers.py [m3500 city10000] [--fractions 0.1 0.25]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from graph_slam_backend.g2o_io import read_g2o
+from graph_slam_backend.robust import RobustKernel, RobustKernels
+from graph_slam_backend.simulation import add_wrong_closures
+from graph_slam_backend.solver import SolverConfig, optimize
+from graph_slam_backend.trajectory_metrics import absolute_trajectory_error
+
+DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+
+
+def methods() -> dict:
+    """Return the methods compared: name -> function(graph) -> (poses, seconds)."""
+
+    def least_squares(graph):
+        result = optimize(graph)
+        return result.poses, result.time_s
+
+    def kernel(name, width):
+        def run(graph):
+            config = SolverConfig(kernels=RobustKernels(loop_closure=RobustKernel(name, width)))
+            result = optimize(graph, config)
+            return result.poses, result.time_s
+        return run
+
+    return {"least squares": least_squares, "Cauchy (c=1)": kernel("cauchy", 1.0),
+            "DCS (phi=1)": kernel("dcs", 1.0), "DCS (phi=10, default)": kernel("dcs", 10.0)}
+
+
+def main() -> None:
+    """Run the comparison and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("datasets", nargs="*", default=["m3500", "city10000"])
+    parser.add_argument("--fractions", nargs="*", type=float, default=[0.1, 0.25])
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    print("| dataset | wrong closures | method | ATE [m] | ATE / clean | time [s] |")
+    print("|---|---:|---|---:|---:|---:|")
+    for name in args.datasets:
+        graph = read_g2o(DATASETS / f"{name}.g2o")
+        truth = read_g2o(DATASETS / f"{name}_groundtruth.g2o").poses
+        clean = absolute_trajectory_error(optimize(graph).poses, truth).translation.rmse
+        print(f"| {name} | 0 | least squares (clean) | {clean:.3f} | 1.00 | |")
+        for fraction in args.fractions:
+            corrupted, wrong = add_wrong_closures(graph, fraction, args.seed)
+            for label, run in methods().items():
+                start = time.perf_counter()
+                poses, _ = run(corrupted)
+                seconds = time.perf_counter() - start
+                ate = absolute_trajectory_error(poses, truth).translation.rmse
+                print(f"| {name} | {int(wrong.sum())} ({fraction:.0%}) | {label} | {ate:.3f} | "
+                      f"{ate / clean:.2f} | {seconds:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
