@@ -1,0 +1,54 @@
+# graph_slam_backend developer entry points. Needs only Python >= 3.11, make and PyPI.
+#   make demo    run the end-to-end demo
+#   make test    ruff + the whole pytest suite
+#   make lint    ruff only
+#   make bench   comparison benchmark against g2o / GTSAM (installs bench/requirements.txt;
+#                arguments in BENCH_ARGS, e.g. make bench BENCH_ARGS='intel --repeat 3')
+#   make clean   remove build output (keeps .venv; `make distclean` removes it too)
+
+PYTHON ?= python3
+VENV ?= .venv
+VPY := $(VENV)/bin/python
+PIP := $(VPY) -m pip --disable-pip-version-check
+REQUIREMENTS := requirements/ros.txt requirements/runtime.txt requirements/dev.txt
+STAMP := $(VENV)/.graph_slam_backend-installed
+BENCH_ARGS ?=
+
+# rcl needs HOME or ROS_LOG_DIR; keep ROS logs in the repo unless the caller chose a place.
+export ROS_LOG_DIR ?= $(CURDIR)/log/ros
+
+.PHONY: all venv demo test lint bench clean distclean
+
+all: test
+
+$(VPY):
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' || \
+		{ echo "error: $(PYTHON) is older than Python 3.11 (set PYTHON=python3.11 or newer)" >&2; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+
+$(STAMP): $(VPY) $(REQUIREMENTS) setup.py setup.cfg
+	$(PIP) install $(addprefix -r ,$(REQUIREMENTS))
+	$(PIP) install --no-deps --no-build-isolation -e .
+	@touch $@
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(VPY) -m graph_slam_backend.demo
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+test: lint
+	$(VPY) -m pytest test
+
+bench: $(STAMP)
+	$(PIP) install -r bench/requirements.txt
+	$(VPY) bench/bench_datasets.py $(BENCH_ARGS)
+
+clean:
+	rm -rf build install log dist .pytest_cache .ruff_cache .hypothesis *.egg-info
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)

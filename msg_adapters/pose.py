@@ -1,0 +1,283 @@
+"""Poses: ``geometry_msgs/Pose`` <-> ``(7,)`` arrays ``[x, y, z, qx, qy, qz, qw]``.
+
+Reading validates the pose (finite, bounded translation, unit quaternion
+within a tolerance) and re-normalizes near-unit quaternions.  The sign of the
+quaternion is kept (``w >= 0`` is not required: ``q`` and ``-q`` are the same
+rotation).  The validation itself is numpy only and vectorised
+(:func:`validate_pose7`), so batches from bag tools are checked at once.
+
+2D helpers follow the project conventions: ``(x, y, theta)`` with ``theta``
+wrapped to ``[-pi, pi)``, yaw being the rotation about z.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NoReturn
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "DEFAULT_POSE_LIMITS",
+    "InvalidPoseError",
+    "PoseLimits",
+    "array_to_pose",
+    "array_to_transform",
+    "pose2d_to_pose7",
+    "pose7_to_pose2d",
+    "pose_to_array",
+    "quaternion_from_yaw",
+    "transform_to_array",
+    "validate_pose7",
+    "wrap_angle",
+    "yaw_from_quaternion",
+]
+
+FloatArray = NDArray[np.float64]
+# Below this norm a quaternion is treated as zero / denormal garbage.
+_TINY_NORM = float(np.finfo(np.float64).tiny)
+
+
+class InvalidPoseError(ValueError):
+    """A pose that cannot be used.
+
+    Attributes
+    ----------
+    reason : str
+        ``'non_finite'``, ``'zero_quaternion'``, ``'non_unit_quaternion'``,
+        ``'translation_too_large'`` or ``'bad_shape'``.
+    index : int | None
+        Position in a batch (``None`` for a single pose).
+    """
+
+    def __init__(self, reason: str, message: str, index: int | None = None) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.index = index
+
+
+@dataclass(frozen=True)
+class PoseLimits:
+    """Acceptance limits for input poses.
+
+    Attributes
+    ----------
+    quaternion_tolerance
+        Accept ``| |q| - 1 | <= quaternion_tolerance`` (then normalize);
+        reject otherwise.
+    max_translation
+        Largest accepted absolute value of each translation component, m.
+    """
+
+    quaternion_tolerance: float = 1.0e-2
+    max_translation: float = 1.0e6
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.quaternion_tolerance < 1.0):
+            raise ValueError(
+                f"quaternion_tolerance must be in (0, 1), got {self.quaternion_tolerance!r}"
+            )
+        if not (self.max_translation > 0.0):
+            raise ValueError(f"max_translation must be > 0, got {self.max_translation!r}")
+
+
+DEFAULT_POSE_LIMITS = PoseLimits()
+
+
+def _where(field: str, index: int | None) -> str:
+    return field if index is None else f"{field}[{index}]"
+
+
+def validate_pose7(
+    poses7: ArrayLike, limits: PoseLimits = DEFAULT_POSE_LIMITS, field: str = "pose"
+) -> FloatArray:
+    """Validate and normalize poses ``(..., 7)`` = ``[x, y, z, qx, qy, qz, qw]``.
+
+    Parameters
+    ----------
+    poses7
+        A single pose ``(7,)`` or a batch ``(N, 7)`` (any leading shape).
+    limits
+        Tolerances, see :class:`PoseLimits`.
+    field
+        Name used in error messages (batch errors add ``[index]``).
+
+    Returns
+    -------
+    numpy.ndarray
+        Float64 copy with unit quaternions.
+
+    Raises
+    ------
+    InvalidPoseError
+        On the first bad pose (in C order), naming it.
+    """
+    p = np.array(poses7, dtype=np.float64)
+    if p.shape[-1:] != (7,):
+        raise InvalidPoseError("bad_shape", f"{field}: expected shape (..., 7), got {p.shape}")
+    batch = p.reshape(-1, 7)
+    single = p.ndim == 1
+
+    def fail(reason: str, mask: NDArray[np.bool_], describe: Callable[[int], str]) -> NoReturn:
+        k = int(np.flatnonzero(mask)[0])
+        index = None if single else k
+        raise InvalidPoseError(reason, f"{_where(field, index)} {describe(k)}", index)
+
+    finite = np.isfinite(batch)
+    if not finite.all():
+        fail("non_finite", ~finite.all(axis=1), lambda k: f"is not finite: {batch[k].tolist()}")
+    big = np.abs(batch[:, :3]) > limits.max_translation
+    if big.any():
+        fail(
+            "translation_too_large",
+            big.any(axis=1),
+            lambda k: f"translation {batch[k, :3].tolist()} exceeds {limits.max_translation} m",
+        )
+    q = batch[:, 3:]
+    # Scale before squaring so that 1e200 does not overflow and 1e-310 does not underflow.
+    amax = np.max(np.abs(q), axis=1)
+    safe = np.where(amax > 0.0, amax, 1.0)
+    norm = amax * np.sqrt(np.sum((q / safe[:, None]) ** 2, axis=1))
+    zero = norm < _TINY_NORM
+    if zero.any():
+        fail("zero_quaternion", zero, lambda k: f"orientation {q[k].tolist()} is zero or denormal")
+    off = np.abs(norm - 1.0) > limits.quaternion_tolerance
+    if off.any():
+        fail(
+            "non_unit_quaternion",
+            off,
+            lambda k: (
+                f"orientation {q[k].tolist()} has norm {float(norm[k])!r}, not within "
+                f"{limits.quaternion_tolerance} of 1"
+            ),
+        )
+    batch[:, 3:] = q / norm[:, None]
+    return batch.reshape(p.shape)
+
+
+def _xyz(v: Any) -> list[float]:
+    return [float(v.x), float(v.y), float(v.z)]
+
+
+def _xyzw(q: Any) -> list[float]:
+    return [float(q.x), float(q.y), float(q.z), float(q.w)]
+
+
+def pose_to_array(
+    pose: Any, limits: PoseLimits = DEFAULT_POSE_LIMITS, field: str = "pose"
+) -> FloatArray:
+    """Read a ``geometry_msgs/Pose`` (rclpy or rosbags) into a validated ``(7,)``.
+
+    Parameters
+    ----------
+    pose
+        Object with ``position.{x,y,z}`` and ``orientation.{x,y,z,w}``.
+    limits
+        See :class:`PoseLimits`.
+    field
+        Name used in error messages, e.g. ``"msg.pose.pose"``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``[x, y, z, qx, qy, qz, qw]`` with a unit quaternion.
+
+    Raises
+    ------
+    InvalidPoseError
+        See :func:`validate_pose7`.
+    """
+    return validate_pose7(_xyz(pose.position) + _xyzw(pose.orientation), limits, field)
+
+
+def transform_to_array(
+    transform: Any, limits: PoseLimits = DEFAULT_POSE_LIMITS, field: str = "transform"
+) -> FloatArray:
+    """Read a ``geometry_msgs/Transform`` (``translation``, ``rotation``) into ``(7,)``."""
+    return validate_pose7(_xyz(transform.translation) + _xyzw(transform.rotation), limits, field)
+
+
+def _check_pose7(pose7: ArrayLike) -> list[float]:
+    p = np.asarray(pose7, dtype=np.float64)
+    if p.shape != (7,):
+        raise ValueError(f"expected a pose of shape (7,), got {p.shape}")
+    return p.tolist()
+
+
+def array_to_pose(pose7: ArrayLike, types: Any) -> Any:
+    """Build a ``geometry_msgs/Pose`` of the family of ``types``.
+
+    Parameters
+    ----------
+    pose7
+        ``[x, y, z, qx, qy, qz, qw]`` (not re-validated).
+    types
+        A :class:`~msg_adapters.message_types.MessageTypes` namespace.
+    """
+    x, y, z, qx, qy, qz, qw = _check_pose7(pose7)
+    return types.Pose(
+        position=types.Point(x=x, y=y, z=z),
+        orientation=types.Quaternion(x=qx, y=qy, z=qz, w=qw),
+    )
+
+
+def array_to_transform(pose7: ArrayLike, types: Any) -> Any:
+    """Build a ``geometry_msgs/Transform`` of the family of ``types``."""
+    x, y, z, qx, qy, qz, qw = _check_pose7(pose7)
+    return types.Transform(
+        translation=types.Vector3(x=x, y=y, z=z),
+        rotation=types.Quaternion(x=qx, y=qy, z=qz, w=qw),
+    )
+
+
+# --------------------------------------------------------------------------- #
+# 2D helpers
+# --------------------------------------------------------------------------- #
+def wrap_angle(theta: ArrayLike) -> FloatArray:
+    """Wrap angles to ``[-pi, pi)``."""
+    t = np.asarray(theta, dtype=np.float64)
+    return (t + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def yaw_from_quaternion(q: ArrayLike) -> FloatArray:
+    """Yaw (rotation about z, ZYX convention) of quaternions ``(..., 4)`` xyzw.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(...)``, in ``[-pi, pi)``.
+    """
+    a = np.asarray(q, dtype=np.float64)
+    x, y, z, w = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return wrap_angle(yaw)
+
+
+def quaternion_from_yaw(yaw: ArrayLike) -> FloatArray:
+    """Quaternions ``(..., 4)`` xyzw of pure rotations about z by ``yaw``."""
+    half = 0.5 * np.asarray(yaw, dtype=np.float64)
+    out = np.zeros(half.shape + (4,))
+    out[..., 2] = np.sin(half)
+    out[..., 3] = np.cos(half)
+    return out
+
+
+def pose7_to_pose2d(poses7: ArrayLike) -> FloatArray:
+    """``(..., 7)`` -> ``(..., 3)`` ``(x, y, yaw)``; z, roll and pitch are dropped."""
+    p = np.asarray(poses7, dtype=np.float64)
+    out = np.empty(p.shape[:-1] + (3,))
+    out[..., :2] = p[..., :2]
+    out[..., 2] = yaw_from_quaternion(p[..., 3:])
+    return out
+
+
+def pose2d_to_pose7(poses2d: ArrayLike, z: float = 0.0) -> FloatArray:
+    """``(..., 3)`` ``(x, y, theta)`` -> ``(..., 7)`` with the given ``z``."""
+    p = np.asarray(poses2d, dtype=np.float64)
+    out = np.empty(p.shape[:-1] + (7,))
+    out[..., :2] = p[..., :2]
+    out[..., 2] = z
+    out[..., 3:] = quaternion_from_yaw(p[..., 2])
+    return out

@@ -1,0 +1,56 @@
+"""Packaging for graph_slam_backend (ROS 2 ament_python package, also pip-installable).
+
+Executables
+-----------
+``ros2 run graph_slam_backend X`` runs ``<prefix>/lib/graph_slam_backend/X``. The usual
+ament_python recipe makes X a console script and sends all console scripts to that
+directory through ``setup.cfg`` (``[install] install_scripts``). That only holds for
+``setup.py install`` (what colcon runs): pip builds a wheel and always writes console
+scripts to ``<prefix>/bin``, so a console script called ``node`` would shadow Node.js on
+PATH. So we split the two roles:
+
+* The console scripts all carry a ``graph_slam_`` prefix (``graph_slam_optimize``,
+  ``graph_slam_node``, ...). The installer (pip or setuptools) writes each one with the
+  shebang of the interpreter that installed the package. colcon puts them in
+  ``lib/graph_slam_backend/``, pip puts them in ``<prefix>/bin``.
+* The ROS executables (``optimize``, ``node``, ``replay``, ``play``, ``make_bag``) are
+  small POSIX-shell launchers from ``launchers/``, installed as data files into
+  ``lib/graph_slam_backend/`` (files keep their executable bit in the wheel). Each one
+  execs ``graph_slam_<name>`` from its own directory (colcon layout) or from
+  ``../../bin`` (pip layout: the scheme's scripts dir is ``<data dir>/bin`` for venvs,
+  ``--prefix``, ``--user`` and system installs alike).
+
+The result is the same tree for colcon and for a non-editable pip install, and nothing
+generic lands on PATH. ``pip install -e`` installs no data files (development only).
+"""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "graph_slam_backend"
+ROS_EXECUTABLES = ("optimize", "node", "replay", "play", "make_bag")
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Pose-graph optimization back-end for graph SLAM (ROS 2 Jazzy, ament_python)",
+    license="Apache-2.0",
+    python_requires=">=3.11",
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*"]),
+    # rclpy and the message packages are declared in package.xml (rosdep / the ROS install);
+    # requirements/ros.txt pins their PyPI builds for a venv.
+    install_requires=["numpy>=1.26", "scipy>=1.11", "PyYAML"],
+    zip_safe=False,
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"lib/{PACKAGE}", [f"launchers/{name}" for name in ROS_EXECUTABLES]),
+    ],
+    entry_points={
+        "console_scripts": [
+            f"graph_slam_{name} = {PACKAGE}.{name}:main" for name in ROS_EXECUTABLES
+        ],
+    },
+)

@@ -1,0 +1,81 @@
+"""A plain (non-editable) pip install gives the ROS 2 layout that `ros2 run` relies on.
+
+Uses the ``installed_prefix`` fixture (``pip install --no-deps --prefix``), see conftest.py.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PACKAGE = "graph_slam_backend"
+ROS_EXECUTABLES = ("optimize", "node", "replay", "play", "make_bag")
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+pytestmark = pytest.mark.install
+
+
+def test_ament_index_marker_and_manifest(installed_prefix) -> None:
+    share = installed_prefix.prefix / "share"
+    assert (share / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
+    installed_manifest = share / PACKAGE / "package.xml"
+    assert installed_manifest.read_text() == (REPO_ROOT / "package.xml").read_text()
+
+
+def test_config_installed(installed_prefix) -> None:
+    sources = sorted(p.name for p in (REPO_ROOT / "config").glob("*.yaml"))
+    if not sources:
+        pytest.skip("config/ has no *.yaml yet: nothing to install")
+    config = installed_prefix.prefix / "share" / PACKAGE / "config"
+    assert sorted(p.name for p in config.glob("*.yaml")) == sources
+    assert "backend.yaml" in sources
+
+
+@pytest.mark.parametrize("executable", ROS_EXECUTABLES)
+def test_ros_executable_resolves(installed_prefix, executable: str) -> None:
+    path = installed_prefix.ros2_run(executable)  # asserts: regular file, executable
+    assert path.parent == installed_prefix.prefix / "lib" / PACKAGE
+
+
+def test_no_generic_console_script_on_path(installed_prefix) -> None:
+    bin_dir = installed_prefix.bin_dir
+    installed = sorted(p.name for p in bin_dir.iterdir()) if bin_dir.is_dir() else []
+    assert "node" not in installed, "a `node` in bin/ would shadow Node.js"
+    assert all(name.startswith("graph_slam_") for name in installed), installed
+    assert {f"graph_slam_{name}" for name in ROS_EXECUTABLES} <= set(installed)
+
+
+def test_installed_package_is_imported(installed_prefix) -> None:
+    """With the fixture's env, Python imports the installed copy, not the source tree."""
+    probe = (
+        "import graph_slam_backend as p, msg_adapters as m; "
+        "print(list(p.__path__)[0], list(m.__path__)[0])"
+    )
+    found = subprocess.run(
+        [sys.executable, "-c", probe], env=installed_prefix.env, cwd=installed_prefix.prefix,
+        capture_output=True, text=True, timeout=60, check=True,
+    ).stdout.split()
+    assert len(found) == 2
+    for package_dir in found:
+        assert Path(package_dir).is_relative_to(installed_prefix.site_packages), package_dir
+
+
+def test_optimize_json_on_small_graph(installed_prefix, small_g2o_2d: Path) -> None:
+    optimize = installed_prefix.ros2_run("optimize")
+    out = subprocess.run(
+        [str(optimize), str(small_g2o_2d), "--json"],
+        env=installed_prefix.env, capture_output=True, text=True, timeout=120,
+    )
+    assert out.returncode == 0, f"stdout:\n{out.stdout}\nstderr:\n{out.stderr}"
+    report = json.loads(out.stdout)
+    expected = {"vertices", "edges", "iterations", "chi2_initial", "chi2_final", "time_s", "status"}
+    assert expected <= report.keys()
+    assert (report["vertices"], report["edges"]) == (4, 4)
+    assert report["status"] == "converged"
+    assert report["chi2_initial"] > 0.0
+    assert math.isfinite(report["chi2_final"]) and report["chi2_final"] < 1e-6
