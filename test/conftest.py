@@ -160,7 +160,9 @@ def installed_prefix(
     cmd = [
         sys.executable, "-m", "pip", "install", "--quiet", "--disable-pip-version-check",
         "--no-deps", "--no-build-isolation", "--no-index", "--no-warn-script-location",
-        "--prefix", str(prefix), str(source),
+        # --ignore-installed: without it pip uninstalls the developer's editable install
+        # from the venv before installing into the prefix.
+        "--ignore-installed", "--prefix", str(prefix), str(source),
     ]
     result = subprocess.run(cmd, capture_output=True, text=True)
     assert result.returncode == 0, f"pip install failed:\n{result.stdout}\n{result.stderr}"
