@@ -6,7 +6,11 @@ measurements, the information of a real closure) at each fraction, and every met
 from the file's (odometry) initial estimate. ATE is the position RMSE after SE(2) alignment
 against ``*_groundtruth.g2o``. Prints a markdown table; numbers are not asserted anywhere.
 
-Usage: ``.venv/bin/python bench/bench_outliers.py [m3500 city10000] [--fractions 0.1 0.25]``
+Besides the simulated scenarios of the tests, two synthetic ones are run too (``manhattan``,
+``helix``: graph_slam_backend.simulation, 2000 poses, ground truth known).
+
+Usage: ``.venv/bin/python bench/bench_outliers.py [m3500 city10000 manhattan helix]
+[--fractions 0.1 0.25]``
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from pathlib import Path
 
 from graph_slam_backend.g2o_io import read_g2o
 from graph_slam_backend.robust import RobustKernel, RobustKernels
-from graph_slam_backend.simulation import add_wrong_closures
+from graph_slam_backend.robust_pipeline import optimize_robust
+from graph_slam_backend.simulation import SimulationConfig, add_wrong_closures, simulate
 from graph_slam_backend.solver import SolverConfig, optimize
 from graph_slam_backend.trajectory_metrics import absolute_trajectory_error
 
@@ -38,22 +43,35 @@ def methods() -> dict:
             return result.poses, result.time_s
         return run
 
+    def pipeline(graph):
+        result = optimize_robust(graph)
+        return result.poses, result.time_s
+
     return {"least squares": least_squares, "Cauchy (c=1)": kernel("cauchy", 1.0),
-            "DCS (phi=1)": kernel("dcs", 1.0), "DCS (phi=10, default)": kernel("dcs", 10.0)}
+            "DCS (phi=1)": kernel("dcs", 1.0), "DCS (phi=10)": kernel("dcs", 10.0),
+            "optimize --robust": pipeline}
+
+
+def load(name: str):
+    """Return ``(graph, ground truth poses)`` of a dataset or a simulated scenario."""
+    if name in ("manhattan", "helix"):
+        sim = simulate(SimulationConfig(scenario=name, num_poses=2000, seed=1))
+        return sim.graph, sim.ground_truth
+    return read_g2o(DATASETS / f"{name}.g2o"), read_g2o(DATASETS / f"{name}_groundtruth.g2o").poses
 
 
 def main() -> None:
     """Run the comparison and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("datasets", nargs="*", default=["m3500", "city10000"])
+    parser.add_argument("datasets", nargs="*", default=["m3500", "city10000", "manhattan",
+                                                        "helix"])
     parser.add_argument("--fractions", nargs="*", type=float, default=[0.1, 0.25])
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     print("| dataset | wrong closures | method | ATE [m] | ATE / clean | time [s] |")
     print("|---|---:|---|---:|---:|---:|")
     for name in args.datasets:
-        graph = read_g2o(DATASETS / f"{name}.g2o")
-        truth = read_g2o(DATASETS / f"{name}_groundtruth.g2o").poses
+        graph, truth = load(name)
         clean = absolute_trajectory_error(optimize(graph).poses, truth).translation.rmse
         print(f"| {name} | 0 | least squares (clean) | {clean:.3f} | 1.00 | |")
         for fraction in args.fractions:

@@ -1,10 +1,11 @@
 """Command line: optimize a g2o file.
 
 ``optimize INPUT.g2o [-o OUTPUT.g2o] [--algorithm gn|lm|auto] [--max-iterations N] [--json]``
-``[--loop-kernel NAME[:WIDTH]] [--odometry-kernel NAME[:WIDTH]]``,
+``[--robust] [--loop-kernel NAME[:WIDTH]] [--odometry-kernel NAME[:WIDTH]]``,
 also ``python -m graph_slam_backend.optimize`` and ``ros2 run graph_slam_backend optimize``.
-Edges between consecutive vertex ids are odometry, all others loop closures; with wrong loop
-closures in the file, ``--loop-kernel dcs:10`` is the measured cure (see the README).
+Edges between consecutive vertex ids are odometry, all others loop closures. With wrong loop
+closures in the file, ``--robust`` runs :func:`graph_slam_backend.robust_pipeline.optimize_robust`
+(DCS stages, then least squares over the consistent closures); see the README for measurements.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import sys
 from graph_slam_backend.g2o_io import G2oParseError, G2oReport, read_g2o, write_g2o
 from graph_slam_backend.graph import PoseGraph
 from graph_slam_backend.robust import RobustKernel, RobustKernels
+from graph_slam_backend.robust_pipeline import optimize_robust
 from graph_slam_backend.solver import OptimizationResult, SolverConfig, optimize
 
 
@@ -35,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
                         default="repair",
                         help="what to do with information matrices that are not positive "
                              "definite (default: replace by the nearest positive definite)")
+    parser.add_argument("--robust", action="store_true",
+                        help="reject wrong loop closures (DCS stages, then a clean refit)")
     parser.add_argument("--loop-kernel", type=_kernel, default=RobustKernel(),
                         metavar="NAME[:WIDTH]",
                         help="robust kernel on loop closures: none, huber, cauchy or dcs")
@@ -53,9 +57,11 @@ def _kernel(text: str) -> RobustKernel:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport) -> dict:
-    """Return the JSON summary of a run."""
+def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
+            rejected: int | None = None) -> dict:
+    """Return the JSON summary of a run (``rejected``: loop closures dropped by --robust)."""
     return {
+        "rejected_loop_closures": rejected,
         "vertices": graph.num_poses,
         "edges": graph.num_edges,
         "dimension": graph.dim,
@@ -90,13 +96,22 @@ def main(argv: list[str] | None = None) -> int:
     config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
                           initialization=args.initialization, linear_solver=args.linear_solver,
                           kernels=RobustKernels(args.odometry_kernel, args.loop_kernel))
-    result = optimize(graph, config)
+    rejected = None
+    if args.robust:
+        robust = optimize_robust(graph, config)
+        result, rejected = robust.final, robust.rejected
+        result.time_s = robust.time_s
+    else:
+        result = optimize(graph, config)
     if args.output:
         out = graph.copy()
         out.set_poses(result.poses)
+        if rejected is not None:
+            out.remove_edges(rejected)
         write_g2o(out, args.output)
     if args.json:
-        print(json.dumps(summary(graph, result, report)))
+        count = None if rejected is None else int(rejected.size)
+        print(json.dumps(summary(graph, result, report, count)))
     else:
         print(f"{args.input}: {graph.num_poses} vertices, {graph.num_edges} edges, "
               f"{result.status} after {result.iterations} iterations "

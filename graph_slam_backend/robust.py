@@ -83,3 +83,28 @@ class RobustKernels:
         cost_l, weight_l = self.loop_closure.cost_and_weight(s)
         loop = kind == EdgeKind.LOOP_CLOSURE
         return np.where(loop, cost_l, cost_o), np.where(loop, weight_l, weight_o)
+
+
+@dataclass(frozen=True)
+class RobustPipelineConfig:
+    """Settings of :func:`optimize_robust`.
+
+    Attributes
+    ----------
+    dcs_schedule : tuple of float
+        DCS ``phi`` of each warm-started stage on the loop closures, in order.
+    inlier_probability : float
+        After the stages, a loop closure whose chi2 is below this quantile of the chi-square
+        distribution (as many degrees of freedom as a pose) is an inlier.
+
+    """
+
+    dcs_schedule: tuple[float, ...] = (1.0, 10.0)
+    inlier_probability: float = 0.999999
+
+    def __post_init__(self) -> None:
+        """Validate the settings."""
+        if not self.dcs_schedule or min(self.dcs_schedule) <= 0:
+            raise ValueError("dcs_schedule needs at least one positive phi")
+        if not 0.0 < self.inlier_probability < 1.0:
+            raise ValueError("inlier_probability must be in (0, 1)")

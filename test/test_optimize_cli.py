@@ -52,13 +52,15 @@ def test_robust_kernel_options(tmp_path, capsys):
     src = tmp_path / "in.g2o"
     write_g2o(graph, src)
     errors = {}
-    for kernel in ("none", "dcs:10"):
+    for option in (["--loop-kernel", "none"], ["--robust"]):
         out = str(tmp_path / "o.g2o")
-        assert main([str(src), "--loop-kernel", kernel, "--json", "-o", out]) == 0
+        assert main([str(src), *option, "--json", "-o", out]) == 0
         assert json.loads(capsys.readouterr().out)["status"] == "converged"
         poses = read_g2o(tmp_path / "o.g2o").poses
-        errors[kernel] = np.abs(poses[:, :2] - clean.ground_truth[:, :2]).max()
-    assert errors["dcs:10"] < 0.5 < errors["none"]
+        errors[option[-1]] = np.abs(poses[:, :2] - clean.ground_truth[:, :2]).max()
+    assert errors["--robust"] < 0.5 < errors["none"]
+    assert main([str(src), "--loop-kernel", "cauchy:2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["status"] == "converged"
     try:
         main([str(src), "--loop-kernel", "tukey"])
     except SystemExit as exc:

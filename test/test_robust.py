@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend.robust import RobustKernel, RobustKernels
+from graph_slam_backend.graph import EdgeKind
+from graph_slam_backend.robust import RobustKernel, RobustKernels, RobustPipelineConfig
+from graph_slam_backend.robust_pipeline import optimize_robust
 from graph_slam_backend.simulation import SimulationConfig, add_wrong_closures, simulate
 from graph_slam_backend.solver import SolverConfig, optimize
 
@@ -54,12 +56,23 @@ def test_kernel_limits_damage_from_one_wrong_closure_with_a_good_start():
 
 @pytest.mark.parametrize("scenario", ["manhattan", "helix"])
 @pytest.mark.parametrize("fraction", [0.1, 0.25])
-def test_dcs_on_loop_closures_survives_wrong_closures(scenario, fraction):
+def test_robust_pipeline_survives_wrong_closures(scenario, fraction):
     sim = simulate(SimulationConfig(scenario=scenario, num_poses=600, seed=4))
-    graph, _ = add_wrong_closures(sim.graph, fraction, seed=5)
+    graph, wrong = add_wrong_closures(sim.graph, fraction, seed=5)
     clean = ate(optimize(sim.graph).poses, sim.ground_truth)
     corrupted = ate(optimize(graph).poses, sim.ground_truth)
-    kernels = RobustKernels(loop_closure=RobustKernel("dcs", 10.0))
-    robust = optimize(graph, SolverConfig(kernels=kernels))
-    assert robust.success
-    assert ate(robust.poses, sim.ground_truth) < 1.1 * clean < corrupted
+    result = optimize_robust(graph)
+    assert result.final.success
+    assert not result.inliers[wrong].any()  # every wrong closure dropped
+    good = (graph.edge_kind == EdgeKind.LOOP_CLOSURE) & ~wrong
+    assert result.inliers[good].mean() > 0.98
+    assert ate(result.poses, sim.ground_truth) < 1.1 * clean < corrupted
+
+
+def test_robust_pipeline_on_a_clean_graph_equals_least_squares():
+    sim = simulate(SimulationConfig(num_poses=300, seed=6))
+    result = optimize_robust(sim.graph)
+    assert result.inliers.all()
+    assert np.allclose(result.poses, optimize(sim.graph).poses, atol=1e-6)
+    with pytest.raises(ValueError):
+        RobustPipelineConfig(dcs_schedule=())

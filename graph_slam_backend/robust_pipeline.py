@@ -1,0 +1,88 @@
+"""Batch optimization of a graph with wrong loop closures: DCS stages, then a clean refit.
+
+Measured on m3500 and city10000 with 10 % and 25 % random wrong closures and on simulated 2D and
+3D graphs (``bench/bench_outliers.py``, ``test/test_robust.py``): DCS with ``phi = 1`` from the
+odometry (or chordal) estimate finds the right basin on the public datasets but not on graphs
+with tight information, where ``phi = 10`` does and ``phi = 1`` alone does not; ``phi = 1`` then
+``phi = 10`` warm-started works on all of them. DCS also down-weights good closures a little,
+which costs accuracy, so the last step drops the loop closures that are inconsistent at the
+robust estimate (chi2 above a high quantile) and solves plain least squares over the rest.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import chi2 as chi2_distribution
+
+from graph_slam_backend.graph import EdgeKind, PoseGraph
+from graph_slam_backend.residuals import edge_errors, weighted_squares
+from graph_slam_backend.robust import RobustKernel, RobustKernels, RobustPipelineConfig
+from graph_slam_backend.solver import OptimizationResult, Optimizer, SolverConfig
+
+
+@dataclass
+class RobustResult:
+    """Outcome of :func:`optimize_robust`.
+
+    Attributes
+    ----------
+    poses : np.ndarray
+        The estimate: least squares over the inlier edges.
+    inliers : np.ndarray
+        Per edge, whether it was kept (odometry edges always are).
+    final : OptimizationResult
+        The last solve (its chi2 is over the inliers).
+    time_s : float
+        Wall time of all stages.
+
+    """
+
+    poses: np.ndarray
+    inliers: np.ndarray
+    final: OptimizationResult
+    time_s: float
+
+    @property
+    def rejected(self) -> np.ndarray:
+        """Indices of the loop closures that were dropped."""
+        return np.flatnonzero(~self.inliers)
+
+
+def optimize_robust(graph: PoseGraph, config: SolverConfig | None = None,
+                    pipeline: RobustPipelineConfig | None = None) -> RobustResult:
+    """Optimize a graph whose loop closures may be wrong (see the module docstring).
+
+    Parameters
+    ----------
+    graph : PoseGraph
+        The graph; its poses are the initial estimate. It is not modified.
+    config : SolverConfig, optional
+        Solver settings of every stage (its kernels are replaced by the stages' own).
+    pipeline : RobustPipelineConfig, optional
+        The DCS schedule and the inlier test.
+
+    Returns
+    -------
+    RobustResult
+        The estimate, the inlier mask and the last solve.
+
+    """
+    start = time.perf_counter()
+    config = config or SolverConfig()
+    pipeline = pipeline or RobustPipelineConfig()
+    optimizer = Optimizer(config)
+    work = graph.copy()
+    for stage, phi in enumerate(pipeline.dcs_schedule):
+        kernels = RobustKernels(loop_closure=RobustKernel("dcs", phi))
+        stage_config = replace(config, kernels=kernels,
+                               initialization=config.initialization if stage == 0 else "none")
+        work.set_poses(optimizer.optimize(work, config=stage_config).poses)
+    squares = weighted_squares(edge_errors(work), work.information)
+    threshold = chi2_distribution.ppf(pipeline.inlier_probability, graph.tangent_size)
+    inliers = (graph.edge_kind != EdgeKind.LOOP_CLOSURE) | (squares <= threshold)
+    final = optimizer.optimize(work, inliers.astype(float),
+                               replace(config, kernels=RobustKernels(), initialization="none"))
+    return RobustResult(final.poses, inliers, final, time.perf_counter() - start)
