@@ -61,6 +61,10 @@ class SolverConfig:
     initialization : str
         ``"chordal"`` (use the chordal estimate when its chi2 is lower than the given
         estimate's) or ``"none"`` (start from the graph's poses: warm start).
+    consistent_chi2_per_residual : float
+        The chordal initialization is skipped when the given estimate's chi2 per residual
+        component is at most this: such an estimate already fits the measurements, and there
+        is nothing for a global initialization to repair.
     linear_solver : str
         ``"auto"``, ``"scipy"`` or ``"cholmod"`` (see :mod:`graph_slam_backend.linear_solvers`).
     initial_damping : float
@@ -87,6 +91,7 @@ class SolverConfig:
     absolute_tolerance: float = 1e-12
     step_tolerance: float = 1e-12
     initialization: str = "chordal"
+    consistent_chi2_per_residual: float = 10.0
     linear_solver: str = "auto"
     initial_damping: float = 1e-5
     max_damping: float = 1e10
@@ -105,7 +110,7 @@ class SolverConfig:
         if self.max_iterations < 0:
             raise ValueError("max_iterations must be >= 0")
         for name in ("relative_tolerance", "absolute_tolerance", "step_tolerance",
-                     "initial_damping", "max_damping"):
+                     "initial_damping", "max_damping", "consistent_chi2_per_residual"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0")
 
@@ -252,7 +257,10 @@ class Optimizer:
         current = _Linearization(objective, pattern, graph.poses.copy())
         chi2_initial = current.chi2
         used_init = "none"
-        if config.initialization == "chordal" and graph.num_edges and np.isfinite(chi2_initial):
+        consistent = chi2_initial <= config.consistent_chi2_per_residual * max(
+            graph.num_edges * graph.tangent_size, 1)
+        if (config.initialization == "chordal" and graph.num_edges and np.isfinite(chi2_initial)
+                and not consistent):
             try:
                 guess = chordal_initialization(graph, fixed, self._init_solver)
             except NotPositiveDefiniteError:
