@@ -1,0 +1,209 @@
+"""End to end over DDS: ``play`` a bag (with /clock) into the live node, compare with replay.
+
+* ``play`` alone: every message arrives byte-identical, ``/clock`` follows the bag time.
+* ``play --clock`` -> the node (own process, ``use_sim_time:=true``, the bag's matching
+  parameters); after play ended the test calls the node's ``~/optimize`` (std_srvs/Trigger)
+  once, and the node's next ``optimized_path`` equals the offline replay's final path.
+
+Both executables are started exactly as ``ros2 run graph_slam_backend <exe>`` would.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from graph_slam_backend.bag_io import BagReader
+from graph_slam_backend.make_bag import MakeBagConfig, simulate_source, write_bag
+from graph_slam_backend.replay import replay
+
+NODE_MODULE = Path(__file__).resolve().parents[1] / "graph_slam_backend" / "node.py"
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory):
+    graph, truth = simulate_source("manhattan", 40, seed=6)
+    made = write_bag(graph, tmp_path_factory.mktemp("e2e") / "bag",
+                     MakeBagConfig(rate_hz=10.0, closure_delay_s=0.3, seed=6), truth)
+    assert made.closure_messages > 0
+    return made
+
+
+@contextmanager
+def spinning(node) -> Iterator[None]:
+    """Spin ``node`` in a background thread."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        executor.shutdown(timeout_sec=2.0)
+        thread.join(timeout=5.0)
+
+
+@pytest.fixture()
+def rclpy_context():
+    import rclpy
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        context.try_shutdown()
+
+
+def _run(cmd: list[str], env: dict, timeout: float) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_play_publishes_the_bag(small_bag, installed_prefix, rclpy_context):
+    import rclpy
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    node = rclpy.create_node("play_listener", context=rclpy_context)
+    received: dict[str, list] = {"odometry": [], "loop_closure": [], "clock": []}
+    lock = threading.Lock()
+
+    def keep(name):
+        def callback(msg):
+            with lock:
+                received[name].append(msg)
+        return callback
+
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    node.create_subscription(PoseWithCovarianceStamped, "odometry", keep("odometry"), qos,
+                             raw=True)
+    node.create_subscription(PoseWithCovarianceStamped, "loop_closure", keep("loop_closure"),
+                             qos, raw=True)
+    node.create_subscription(Clock, "/clock", keep("clock"), QoSProfile(depth=1000))
+    with spinning(node):
+        done = _run([str(installed_prefix.ros2_run("play")), str(small_bag.path), "--clock",
+                     "100", "--rate", "16", "--topics", "odometry", "loop_closure"],
+                    installed_prefix.env, timeout=120)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            with lock:
+                if len(received["odometry"]) >= small_bag.odometry_messages:
+                    break
+            time.sleep(0.05)
+        time.sleep(0.2)
+    node.destroy_node()
+    assert done.returncode == 0, done.stderr
+    with BagReader(small_bag.path) as bag:
+        expected = {t: [bytes(m.data) for m in bag.messages([t])]
+                    for t in ("odometry", "loop_closure")}
+        last_log = max(m.log_time_ns for m in bag.messages(["odometry", "loop_closure"]))
+    assert [bytes(m) for m in received["odometry"]] == expected["odometry"]
+    assert [bytes(m) for m in received["loop_closure"]] == expected["loop_closure"]
+    clocks = [c.clock.sec * 10**9 + c.clock.nanosec for c in received["clock"]]
+    assert len(clocks) > small_bag.odometry_messages  # per message plus the 100 Hz ticks
+    assert all(a <= b for a, b in zip(clocks, clocks[1:], strict=False))
+    assert clocks[-1] == last_log
+
+
+@pytest.mark.skipif(not NODE_MODULE.is_file(),
+                    reason="graph_slam_backend/node.py (the live node) is not written yet")
+def test_node_over_dds_equals_replay(small_bag, installed_prefix, rclpy_context, tmp_path):
+    import rclpy
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_srvs.srv import Trigger
+
+    params = small_bag.write_parameters(tmp_path / "params.yaml", optimization_period=5.0)
+    expected = replay(small_bag.path, small_bag.backend_config(optimization_period=5.0))
+    exp_stamps, exp_poses = expected.final_path
+
+    env = installed_prefix.env
+    node_proc = subprocess.Popen(
+        [str(installed_prefix.ros2_run("node")), "--ros-args", "-p", "use_sim_time:=true",
+         "--params-file", str(params)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True,
+    )
+    node = rclpy.create_node("e2e_checker", context=rclpy_context)
+    paths: list = []
+    lock = threading.Lock()
+
+    def on_path(msg):
+        with lock:
+            paths.append(msg)
+
+    node.create_subscription(PathMsg, "optimized_path", on_path, QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    try:
+        with spinning(node):
+            service = _find_optimize_service(node, timeout=30.0)
+            assert service, "the node offers no ~/optimize (std_srvs/srv/Trigger) service"
+            done = _run([str(installed_prefix.ros2_run("play")), str(small_bag.path),
+                         "--clock", "--rate", "10", "--topics", "odometry", "loop_closure",
+                         "--wait-for-subscribers", "30"], env, timeout=180)
+            assert done.returncode == 0, done.stderr
+            assert "no subscriber" not in done.stderr, done.stderr
+            client = node.create_client(Trigger, service)
+            assert client.wait_for_service(timeout_sec=10.0)
+            with lock:
+                before = len(paths)
+            response = client.call_async(Trigger.Request())
+            deadline = time.monotonic() + 60.0
+            while not response.done() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert response.done() and response.result().success, response.result()
+            final = None
+            while time.monotonic() < deadline:
+                with lock:
+                    if len(paths) > before:
+                        final = paths[-1]
+                        break
+                time.sleep(0.05)
+            time.sleep(0.5)
+            with lock:
+                final = paths[-1] if len(paths) > before else final
+    finally:
+        node.destroy_node()
+        os.killpg(node_proc.pid, signal.SIGINT)
+        try:
+            output, _ = node_proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(node_proc.pid, signal.SIGKILL)
+            output, _ = node_proc.communicate()
+    assert final is not None, f"no optimized_path after ~/optimize; node output:\n{output}"
+    stamps = np.array([p.header.stamp.sec * 10**9 + p.header.stamp.nanosec
+                       for p in final.poses])
+    poses = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z,
+                       p.pose.orientation.x, p.pose.orientation.y, p.pose.orientation.z,
+                       p.pose.orientation.w] for p in final.poses])
+    assert final.header.frame_id == "map"
+    assert np.array_equal(stamps, exp_stamps)
+    same_sign = np.where((poses[:, 3:] * exp_poses[:, 3:]).sum(1, keepdims=True) < 0, -1.0, 1.0)
+    poses[:, 3:] *= same_sign
+    difference = np.abs(poses - exp_poses).max()
+    print(f"node vs replay: max pose difference {difference:.3g}")
+    assert difference < 1e-6
+
+
+def _find_optimize_service(node, timeout: float) -> str | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for name, types in node.get_service_names_and_types():
+            if name.endswith("/optimize") and "std_srvs/srv/Trigger" in types:
+                return name
+        time.sleep(0.2)
+    return None
