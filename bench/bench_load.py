@@ -51,7 +51,6 @@ import json
 import math
 import os
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -66,7 +65,8 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
-NODE = "/graph_slam_backend"
+from node_harness import BenchClient, isolate_ros, paced, start_node, stop_node  # noqa: E402
+
 T0_NS = 1_000_000_000_000  # stamp of the first message: 1000 s
 #: The back-end's per-optimization log line (graph_slam_backend.backend.Backend).
 OPTIMIZED_LINE = re.compile(
@@ -80,19 +80,6 @@ CLOSURE_COVARIANCE = np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])  # isotropic 
 
 def _log(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
-
-
-def _isolate_ros() -> dict[str, str]:
-    """Own ROS domain, localhost discovery, a log dir if none: set in ``os.environ``."""
-    values = {
-        "ROS_DOMAIN_ID": os.environ.get("GSB_BENCH_DOMAIN_ID", str(102 + os.getpid() % 100)),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
-    }
-    if "ROS_LOG_DIR" not in os.environ and "HOME" not in os.environ:
-        values["ROS_LOG_DIR"] = tempfile.mkdtemp(prefix="bench_load_log_")
-    os.environ.update(values)
-    return values
 
 
 # --------------------------------------------------------------------------- trajectory
@@ -152,19 +139,6 @@ def _between(a: tuple[float, float, float], b: tuple[float, float, float]) -> tu
 
 
 # ------------------------------------------------------------------------------ node
-def start_node(params: list[str], log_path: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "graph_slam_backend.node", "--ros-args"]
-    for p in params:
-        cmd += ["-p", p]
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(
-        p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p
-    )
-    with log_path.open("w") as log:
-        return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, cwd=REPO_ROOT)
-
-
 def read_rss_kib(pid: int) -> int | None:
     """``VmRSS`` of a process in KiB (None once it is gone)."""
     try:
@@ -214,67 +188,20 @@ class Counts:
 
 
 # ----------------------------------------------------------------------------- bench
-class Bench:
+class Bench(BenchClient):
     """The bench's rclpy node: two publishers, the ``~/stats`` client, an executor thread."""
 
     def __init__(self, process: subprocess.Popen) -> None:
-        import rclpy
+        super().__init__(process, "bench_load", threaded=True)
         from geometry_msgs.msg import PoseWithCovarianceStamped
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-        from std_srvs.srv import Trigger
 
         import msg_adapters
 
-        self.rclpy = rclpy
         self.msg_adapters = msg_adapters
         self.types = msg_adapters.RclpyTypes()
-        self.process = process
-        rclpy.init()
-        self.node = rclpy.create_node("bench_load")
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=1000,
-            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-        )
         self.msg_type = PoseWithCovarianceStamped
-        self.odometry = self.node.create_publisher(PoseWithCovarianceStamped, "odometry", qos)
-        self.loop = self.node.create_publisher(PoseWithCovarianceStamped, "loop_closure", qos)
-        self.trigger = Trigger
-        self.stats_client = self.node.create_client(Trigger, f"{NODE}/stats")
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(self.node)
-        self._spinner = threading.Thread(target=self._spin, name="executor", daemon=True)
-        self._spinner.start()
-
-    def _spin(self) -> None:
-        try:
-            self.executor.spin()
-        except Exception:  # shut down
-            pass
-
-    def close(self) -> None:
-        self.executor.shutdown(timeout_sec=5.0)
-        self.node.destroy_node()
-        self.rclpy.try_shutdown()
-
-    def wait_until(self, predicate: Any, timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if self.process.poll() is not None:
-                raise RuntimeError(f"the node exited (code {self.process.returncode})")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"timed out after {timeout} s waiting for {what}")
-            time.sleep(0.02)
-
-    def stats(self, timeout: float = 10.0) -> dict[str, Any]:
-        """``~/stats`` of the node (the executor thread completes the call)."""
-        self.wait_until(self.stats_client.service_is_ready, 30.0, "the ~/stats service")
-        future = self.stats_client.call_async(self.trigger.Request())
-        self.wait_until(future.done, timeout, "the ~/stats response")
-        response = future.result()
-        if response is None or not response.success:
-            raise RuntimeError(f"~/stats failed: {response}")
-        return json.loads(response.message)
+        self.odometry = self.input_publisher("odometry")
+        self.loop = self.input_publisher("loop_closure")
 
     def run(self, traj: Trajectory, duration: float, closure_rate: float,
             counts: Counts) -> tuple[float, float]:
@@ -290,14 +217,8 @@ class Bench:
         publish = self.odometry.publish
         closure_every = max(1, round(traj.rate / closure_rate)) if closure_rate > 0 else 0
         total = round(duration * traj.rate)
-        period = 1.0 / traj.rate
-        perf = time.perf_counter
-        start, start_monotonic = perf(), time.monotonic()
-        for k in range(total):
-            target = start + k * period
-            ahead = target - perf()
-            if ahead > 0.0:
-                time.sleep(max(ahead, 0.001))
+        start, start_monotonic = time.perf_counter(), time.monotonic()
+        for k in paced(total, traj.rate, start):
             ns = T0_NS + k * traj.dt_ns
             stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
             x, y, yaw = traj.pose(k)
@@ -536,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from graph_slam_backend.config import BackendConfig
 
-    env = _isolate_ros()
+    env = isolate_ros("bench_load_log_")
     traj = Trajectory(rate=args.rate, speed=args.speed, lap=args.lap, move_s=args.move,
                       stop_s=args.stop)
     params = [f"keyframe_distance:={args.keyframe_distance}", *args.param]
@@ -558,9 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {}
     try:
         bench = Bench(process)
-        bench.wait_until(lambda: bench.odometry.get_subscription_count() >= 1
-                         and bench.loop.get_subscription_count() >= 1, 30.0,
-                         "the node to subscribe to odometry and loop_closure")
+        bench.wait_subscribed(bench.odometry, bench.loop)
         before = bench.stats()
         rss_start = read_rss_kib(process.pid)
         _log(f"publishing {args.rate:.0f} Hz odometry for {args.duration:.0f} s ...")
@@ -571,17 +490,9 @@ def main(argv: list[str] | None = None) -> int:
         _log("waiting for the node to take the rest ...")
         acked = bench.odometry.wait_for_all_acked(bench.rclpy.duration.Duration(seconds=60))
         bench.loop.wait_for_all_acked(bench.rclpy.duration.Duration(seconds=30))
-        deadline, last_seen, still_since = time.monotonic() + 60.0, -1, time.monotonic()
-        while True:  # until every message is counted, or the count stops moving for 2 s
-            after = bench.stats()
-            received = after.get("odometry_messages", 0) - before.get("odometry_messages", 0)
-            if received >= counts.sent or time.monotonic() > deadline:
-                break
-            if received != last_seen:
-                last_seen, still_since = received, time.monotonic()
-            elif time.monotonic() - still_since > 2.0:
-                break
-            time.sleep(0.1)
+        # until every message is counted, or the count stops moving for 2 s
+        after, received = bench.settle(before, counts.sent, timeout=60.0, still_s=2.0,
+                                       poll_s=0.1)
         sampler.stop.set()
         sampler.join(10.0)
         if not sampler.samples or time.monotonic() - sampler.start_monotonic \
@@ -613,13 +524,7 @@ def main(argv: list[str] | None = None) -> int:
             sampler.stop.set()
         if bench is not None:
             bench.close()
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-            try:
-                process.wait(30.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(5.0)
+        stop_node(process, 30.0)
     samples = sampler.samples if sampler is not None else []
     optimizations = parse_optimizations(log_path.read_text(errors="replace"))
     times = [o["time_ms"] for o in optimizations]

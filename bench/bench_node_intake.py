@@ -36,7 +36,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -44,78 +43,18 @@ import time
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-NODE = "/graph_slam_backend"
+from node_harness import BenchClient, isolate_ros, paced, start_node, stop_node
 
 
-def _isolate_ros() -> dict[str, str]:
-    """Own ROS domain (unless one is set), localhost discovery, a log dir: set in os.environ."""
-    values = {
-        "ROS_DOMAIN_ID": os.environ.get("GSB_BENCH_DOMAIN_ID", str(102 + os.getpid() % 100)),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
-    }
-    if "ROS_LOG_DIR" not in os.environ and "HOME" not in os.environ:
-        values["ROS_LOG_DIR"] = tempfile.mkdtemp(prefix="bench_node_intake_log_")
-    os.environ.update(values)
-    return values
-
-
-class Bench:
-    """The test-side rclpy node: a publisher and ``std_srvs/Trigger`` clients."""
+class Bench(BenchClient):
+    """The bench's rclpy node: an odometry publisher and ``std_srvs/Trigger`` clients."""
 
     def __init__(self, node_process: subprocess.Popen) -> None:
-        import rclpy
+        super().__init__(node_process, "bench_node_intake")
         from geometry_msgs.msg import PoseWithCovarianceStamped
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-        self.rclpy = rclpy
-        self.process = node_process
-        rclpy.init()
-        self.node = rclpy.create_node("bench_node_intake")
-        self.executor = SingleThreadedExecutor()
-        self.executor.add_node(self.node)
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=1000,
-            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-        )
         self.msg_type = PoseWithCovarianceStamped
-        self.publisher = self.node.create_publisher(PoseWithCovarianceStamped, "odometry", qos)
-        self.clients: dict[str, Any] = {}
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown()
-
-    def spin_until(self, predicate: Any, timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if self.process.poll() is not None:
-                raise RuntimeError(f"the node exited (code {self.process.returncode})")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"timed out after {timeout} s waiting for {what}")
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def call(self, service: str, timeout: float = 30.0) -> Any:
-        from std_srvs.srv import Trigger
-
-        client = self.clients.get(service)
-        if client is None:
-            client = self.clients[service] = self.node.create_client(
-                Trigger, f"{NODE}/{service}"
-            )
-        self.spin_until(client.service_is_ready, 30.0, f"service {service}")
-        future = client.call_async(Trigger.Request())
-        self.spin_until(future.done, timeout, f"the response of {service}")
-        response = future.result()
-        if not response.success:
-            raise RuntimeError(f"{service} failed: {response.message}")
-        return response
-
-    def stats(self) -> dict[str, Any]:
-        return json.loads(self.call("stats").message)
+        self.publisher = self.input_publisher("odometry")
 
     def run(self, rate: float, count: int, t0_ns: int, pacing: str = "tick") -> dict[str, Any]:
         """Publish ``count`` messages at ``rate`` Hz and measure what the node took.
@@ -134,42 +73,21 @@ class Bench:
                         strict=True):
             cov[k] = v
         msg.pose.covariance = cov
-        period = 1.0 / rate
         stamp = msg.header.stamp
         position = msg.pose.pose.position
         publish = self.publisher.publish
         perf = time.perf_counter
-        tick = pacing == "tick"
         start_monotonic = time.monotonic()
         start = perf()
-        for k in range(count):
+        for k in paced(count, rate, start, spin=pacing == "spin"):
             ns = t0_ns + k * 1_000_000  # 1 ms apart in stamp time, whatever the rate
             stamp.sec, stamp.nanosec = divmod(ns, 1_000_000_000)
             position.x = 1e-3 * k
-            target = start + k * period
-            if tick:
-                ahead = target - perf()
-                if ahead > 0.0:
-                    time.sleep(max(ahead, 0.001))
-            else:
-                while perf() < target:
-                    pass
             publish(msg)
         sent_s = perf() - start
         acked = self.publisher.wait_for_all_acked(self.rclpy.duration.Duration(seconds=60))
         # settle: wait until the node has run every callback (or stopped receiving)
-        deadline = time.monotonic() + 30.0
-        last_seen, still_since = -1, time.monotonic()
-        while True:
-            after = self.stats()
-            received = after.get("odometry_messages", 0) - before.get("odometry_messages", 0)
-            if received >= count:
-                break
-            if received != last_seen:
-                last_seen, still_since = received, time.monotonic()
-            elif time.monotonic() - still_since > 1.0 or time.monotonic() > deadline:
-                break
-            time.sleep(0.05)
+        after, received = self.settle(before, count, timeout=30.0, still_s=1.0, poll_s=0.05)
         accepted = after["odometry_accepted"] - before["odometry_accepted"]
         busy = after["odometry_callback_seconds"] - before["odometry_callback_seconds"]
         last_cb = after["last_odometry_callback_monotonic"] or math.nan
@@ -186,19 +104,6 @@ class Bench:
             "callback_us": 1e6 * busy / received if received else math.nan,
             "keyframes": after["keyframes"],
         }
-
-
-def start_node(params: list[str], log_path: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "graph_slam_backend.node", "--ros-args"]
-    for p in params:
-        cmd += ["-p", p]
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(
-        p for p in (str(REPO_ROOT), env.get("PYTHONPATH", "")) if p
-    )
-    with log_path.open("w") as log:
-        return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, cwd=REPO_ROOT)
 
 
 def report(rows: list[dict[str, Any]]) -> str:
@@ -230,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the rows to this JSON file")
     args = parser.parse_args(argv)
 
-    env = _isolate_ros()
+    env = isolate_ros("bench_node_intake_log_")
     log_dir = Path(tempfile.mkdtemp(prefix="bench_node_intake_"))
     log_path = log_dir / "node.log"
     print(f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}; node log: {log_path}", file=sys.stderr)
@@ -239,8 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     try:
         bench = Bench(process)
-        bench.spin_until(lambda: bench.publisher.get_subscription_count() >= 1, 30.0,
-                         "the node to subscribe to odometry")
+        bench.wait_subscribed(bench.publisher)
         bench.call("stats")  # services discovered too
         t0_ns = 1_000_000_000_000
         for rate in args.rates:
@@ -251,12 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if bench is not None:
             bench.close()
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-            try:
-                process.wait(20.0)
-            except subprocess.TimeoutExpired:
-                process.kill()
+        stop_node(process, 20.0)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
     print(f"cpu cores: {os.cpu_count()}; load average (1 min) at the end: {load:.1f}; "
           f"messages per rate: {args.count}; pacing: {args.pacing}; node exit code: "

@@ -14,12 +14,10 @@ and its optimum must match a batch :func:`graph_slam_backend.solver.optimize` of
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
-import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,14 +27,11 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
+import ros_harness  # noqa: E402
 from nav_msgs.msg import Path as PathMsg  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from rclpy.signals import SignalHandlerOptions  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
+from ros_harness import LATCHED_QOS, NODE, NodeProcess, ros_client  # noqa: E402
 
 import msg_adapters  # noqa: E402
 from graph_slam_backend import se2  # noqa: E402
@@ -46,57 +41,15 @@ from graph_slam_backend.keyframes import body_to_parent_covariance  # noqa: E402
 from graph_slam_backend.simulation import SimulationConfig, simulate  # noqa: E402
 from graph_slam_backend.solver import SolverConfig, optimize  # noqa: E402
 
-NODE = "/graph_slam_backend"
 T0_NS = 1_000_000_000_000  # first stamp: 1000 s
 DT_NS = 100_000_000  # 0.1 s between odometry messages
 DISCOVERY_S = 15.0
 TOLERANCE = 1e-6
 
-INPUT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
-LATCHED_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
 TYPES = msg_adapters.RclpyTypes()
 
 
 # ------------------------------------------------------------------------------ helpers
-@dataclass
-class NodeProcess:
-    """The node under test, as a child process with its output in a file."""
-
-    process: subprocess.Popen
-    log: Path
-    graph_file: Path
-
-    def output(self) -> str:
-        return self.log.read_text(errors="replace") if self.log.exists() else ""
-
-    def tail(self, lines: int = 40) -> str:
-        return "\n".join(self.output().splitlines()[-lines:])
-
-    def assert_alive(self) -> None:
-        code = self.process.poll()
-        assert code is None, f"node exited with code {code}:\n{self.tail()}"
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> int:
-        """Send ``sig`` and wait for the exit code (kill after ``timeout``)."""
-        if self.process.poll() is None:
-            self.process.send_signal(sig)
-            try:
-                self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(5.0)
-                raise AssertionError(
-                    f"node ignored signal {sig} for {timeout} s:\n{self.tail()}"
-                ) from None
-        return self.process.returncode
-
-
 def start_node(installed_prefix: Any, base: Path, mode: str, *extra: str,
                graph_file: Path | None = None) -> NodeProcess:
     """Start ``ros2 run graph_slam_backend node --ros-args -p ...`` with outputs in ``base``.
@@ -104,7 +57,7 @@ def start_node(installed_prefix: Any, base: Path, mode: str, *extra: str,
     Every odometry message is a keyframe; the timer optimizes every 0.2 s.  ``extra``:
     more ``name:=value`` parameters.
     """
-    graph_file, log = graph_file or base / "graph.g2o", base / "node.log"
+    graph_file = graph_file or base / "graph.g2o"
     params = [
         f"mode:={mode}", "keyframe_distance:=0.0", "keyframe_angle:=0.0",
         "optimization_period:=0.2", "max_iterations:=100", f"graph_file:={graph_file}",
@@ -114,97 +67,24 @@ def start_node(installed_prefix: Any, base: Path, mode: str, *extra: str,
         "closure_future_seconds:=1000.0",
         *extra,
     ]
-    cmd = [str(installed_prefix.ros2_run("node")), "--ros-args"]
-    for p in params:
-        cmd += ["-p", p]
-    handle = log.open("w")
-    process = subprocess.Popen(
-        cmd, env=installed_prefix.env, stdout=handle, stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-    )
-    handle.close()
-    return NodeProcess(process, log, graph_file)
+    node = ros_harness.start_node(installed_prefix, base / "node.log", params)
+    node.graph_file = graph_file
+    return node
 
 
 @dataclass
-class Client:
-    """A test-side rclpy node with an executor and helpers that spin with deadlines."""
+class Client(ros_harness.Client):
+    """The harness client, keeping the latest ``optimized_path`` messages."""
 
-    context: Any
-    node: Any
-    executor: SingleThreadedExecutor
     paths: deque[Any] = field(default_factory=lambda: deque(maxlen=10))  # latest Paths
-
-    def spin_until(self, predicate: Callable[[], bool], timeout: float, what: str,
-                   node: NodeProcess | None = None) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if node is not None:
-                node.assert_alive()
-            if time.monotonic() > deadline:
-                extra = f"\nnode output:\n{node.tail()}" if node is not None else ""
-                raise AssertionError(f"timed out after {timeout} s waiting for {what}{extra}")
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def call(self, service: str, node: NodeProcess, timeout: float = 30.0) -> Any:
-        """Call a ``std_srvs/Trigger`` service of the node and return the response."""
-        client = self.node.create_client(Trigger, f"{NODE}/{service}")
-        try:
-            self.spin_until(client.service_is_ready, DISCOVERY_S, f"service {service}", node)
-            future = client.call_async(Trigger.Request())
-            self.spin_until(future.done, timeout, f"the response of {service}", node)
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
-
-    def stats(self, node: NodeProcess) -> dict[str, Any]:
-        response = self.call("stats", node)
-        assert response.success, response.message
-        return json.loads(response.message)
-
-    def wait_stats(self, node: NodeProcess, predicate: Callable[[dict], bool], what: str,
-                   timeout: float = 20.0) -> dict[str, Any]:
-        """Poll ``~/stats`` until ``predicate(stats)``."""
-        deadline = time.monotonic() + timeout
-        while True:
-            stats = self.stats(node)
-            if predicate(stats):
-                return stats
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out waiting for {what}; stats: {stats}")
-            self.executor.spin_once(timeout_sec=0.1)
-
-    def publishers(self) -> tuple[Any, Any]:
-        odom = self.node.create_publisher(PoseWithCovarianceStamped, "odometry", INPUT_QOS)
-        loop = self.node.create_publisher(PoseWithCovarianceStamped, "loop_closure", INPUT_QOS)
-        return odom, loop
-
-    def wait_matched(self, publisher: Any, node: NodeProcess) -> None:
-        self.spin_until(lambda: publisher.get_subscription_count() >= 1, DISCOVERY_S,
-                        f"the node to subscribe to {publisher.topic_name}", node)
-
-    def flush(self, publisher: Any) -> None:
-        assert publisher.wait_for_all_acked(rclpy.duration.Duration(seconds=10)), (
-            f"{publisher.topic_name}: not all messages acknowledged"
-        )
 
 
 @pytest.fixture(scope="module")
 def client(ros_env: dict[str, str]) -> Iterator[Client]:
-    context = rclpy.context.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("test_node_client", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    c = Client(context, node, executor)
-    node.create_subscription(PathMsg, "optimized_path", lambda msg: c.paths.append(msg),
-                             LATCHED_QOS)
-    try:
+    with ros_client("test_node_client", Client, discovery_s=DISCOVERY_S) as c:
+        c.node.create_subscription(PathMsg, "optimized_path", lambda msg: c.paths.append(msg),
+                                   LATCHED_QOS)
         yield c
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
 
 
 @pytest.fixture(scope="module")
@@ -215,9 +95,7 @@ def node_2d(
     try:
         yield proc
     finally:
-        if proc.process.poll() is None:
-            proc.process.kill()
-            proc.process.wait(5.0)
+        proc.kill()
 
 
 # ------------------------------------------------------------------------ traffic
@@ -375,16 +253,10 @@ def test_optimized_path_matches_batch_2d(client: Client, node_2d: NodeProcess,
 
 def test_late_subscriber_gets_last_path(client: Client, node_2d: NodeProcess,
                                         traffic_2d: Traffic) -> None:
-    received: list[Any] = []
-    sub = client.node.create_subscription(PathMsg, "optimized_path", received.append,
-                                          LATCHED_QOS)
-    try:
-        client.spin_until(lambda: bool(received), DISCOVERY_S, "the latched Path", node_2d)
-        _, poses = path_poses(received[-1], 2)
-        assert poses.shape[0] == traffic_2d.graph.num_poses
-        assert pose_error(poses, traffic_2d.expected, 2) < TOLERANCE
-    finally:
-        client.node.destroy_subscription(sub)
+    path = client.latest_path(node_2d, lambda m: True, "the latched Path")
+    _, poses = path_poses(path, 2)
+    assert poses.shape[0] == traffic_2d.graph.num_poses
+    assert pose_error(poses, traffic_2d.expected, 2) < TOLERANCE
 
 
 def test_save_graph_writes_readable_g2o(client: Client, node_2d: NodeProcess,
@@ -533,6 +405,4 @@ def test_optimized_path_matches_batch_3d(client: Client, installed_prefix: Any,
         code = proc.stop(signal.SIGTERM)
         assert code == 0, f"exit code {code} after SIGTERM:\n{proc.tail()}"
     finally:
-        if proc.process.poll() is None:
-            proc.process.kill()
-            proc.process.wait(5.0)
+        proc.kill()

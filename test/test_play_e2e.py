@@ -10,7 +10,6 @@ Both executables are started exactly as ``ros2 run graph_slam_backend <exe>`` wo
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import threading
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ros_harness import start_node
 
 from graph_slam_backend.bag_io import BagReader
 from graph_slam_backend.make_bag import MakeBagConfig, simulate_source, write_bag
@@ -131,12 +131,8 @@ def test_node_over_dds_equals_replay(small_bag, installed_prefix, rclpy_context,
     exp_stamps, exp_poses = expected.final_path
 
     env = installed_prefix.env
-    node_proc = subprocess.Popen(
-        [str(installed_prefix.ros2_run("node")), "--ros-args", "-p", "use_sim_time:=true",
-         "--params-file", str(params)],
-        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        start_new_session=True,
-    )
+    node_proc = start_node(installed_prefix, tmp_path / "node.log", ["use_sim_time:=true"],
+                           ["--params-file", str(params)])
     node = rclpy.create_node("e2e_checker", context=rclpy_context)
     paths: list = []
     lock = threading.Lock()
@@ -178,13 +174,10 @@ def test_node_over_dds_equals_replay(small_bag, installed_prefix, rclpy_context,
                 final = paths[-1] if len(paths) > before else final
     finally:
         node.destroy_node()
-        os.killpg(node_proc.pid, signal.SIGINT)
-        try:
-            output, _ = node_proc.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(node_proc.pid, signal.SIGKILL)
-            output, _ = node_proc.communicate()
-    assert final is not None, f"no optimized_path after ~/optimize; node output:\n{output}"
+        node_proc.stop(signal.SIGINT, timeout=15.0, strict=False)
+    assert final is not None, (
+        f"no optimized_path after ~/optimize; node output:\n{node_proc.output()}"
+    )
     stamps = np.array([p.header.stamp.sec * 10**9 + p.header.stamp.nanosec
                        for p in final.poses])
     poses = np.array([[p.pose.position.x, p.pose.position.y, p.pose.position.z,

@@ -39,13 +39,11 @@ the total has grown; delivery is confirmed through the node's ``~/stats`` counte
 from __future__ import annotations
 
 import enum
-import json
 import os
 import random
 import re
 import shutil
 import signal
-import subprocess
 import sys
 import threading
 import time
@@ -59,13 +57,8 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
-from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: E402
-from nav_msgs.msg import Path as PathMsg  # noqa: E402
-from rclpy.event_handler import PublisherEventCallbacks  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from rclpy.signals import SignalHandlerOptions  # noqa: E402
-from std_srvs.srv import Trigger  # noqa: E402
+import ros_harness  # noqa: E402
+from ros_harness import NodeProcess, ros_client  # noqa: E402
 
 import msg_adapters  # noqa: E402
 from graph_slam_backend import se2  # noqa: E402
@@ -74,7 +67,6 @@ from graph_slam_backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.g2o_io import read_g2o  # noqa: E402
 from graph_slam_backend.graph import EdgeKind  # noqa: E402
 
-NODE = "/graph_slam_backend"
 GRAPH_NAME = "graph.g2o"
 SIDECAR_NAME = GRAPH_NAME + ".json"
 #: ``tempfile.mkstemp(prefix=name + ".", suffix=".tmp")``: the random part has no dot.
@@ -93,14 +85,6 @@ STARTUP_S = 30.0  # node start-up incl. loading the graph, on a busy 2-core mach
 SAVE_WAIT_S = 20.0  # for the save to kill in
 COVARIANCE = np.diag([1e-4, 1e-4, 1e6, 1e6, 1e6, 1e-4])  # 2D: block (x, y, yaw)
 
-INPUT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
-LATCHED_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
 TYPES = msg_adapters.RclpyTypes()
 
 #: ``-p`` parameters of the node besides ``graph_file``; ``CONFIG`` is the same for
@@ -239,38 +223,9 @@ def copy_seed(seed_graph: Path, folder: Path) -> Path:
 
 
 # ------------------------------------------------------------------------ node process
-@dataclass
-class NodeProcess:
-    """One run of the node, as a child process with its output in a file."""
-
-    process: subprocess.Popen
-    log: Path
-
-    def output(self) -> str:
-        return self.log.read_text(errors="replace") if self.log.exists() else ""
-
-    def tail(self, lines: int = 30) -> str:
-        return "\n".join(self.output().splitlines()[-lines:])
-
-    def assert_alive(self) -> None:
-        code = self.process.poll()
-        assert code is None, f"node exited with code {code}:\n{self.tail()}"
-
-    def kill(self) -> None:
-        if self.process.poll() is None:
-            self.process.kill()
-        self.process.wait(10.0)
-
-
 def start_node(installed_prefix: Any, graph_file: Path, run: int) -> NodeProcess:
-    log = graph_file.parent / f"node-{run}.log"
-    cmd = [str(installed_prefix.ros2_run("node")), "--ros-args"]
-    for p in (*NODE_PARAMETERS, f"graph_file:={graph_file}"):
-        cmd += ["-p", p]
-    with log.open("w") as handle:
-        process = subprocess.Popen(cmd, env=installed_prefix.env, stdout=handle,
-                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    return NodeProcess(process, log)
+    return ros_harness.start_node(installed_prefix, graph_file.parent / f"node-{run}.log",
+                                  (*NODE_PARAMETERS, f"graph_file:={graph_file}"))
 
 
 # ------------------------------------------------------------------------ kill watcher
@@ -405,75 +360,14 @@ def classify(folder: Path, inodes_at_save_start: tuple[int | None, int | None]) 
 
 # ------------------------------------------------------------------------------ client
 @dataclass
-class Client:
-    """The test-side rclpy node: odometry publisher, service calls, latched Path reads."""
+class Client(ros_harness.Client):
+    """The harness client with one odometry publisher that streams the trajectory."""
 
-    node: Any
-    executor: SingleThreadedExecutor
     publisher: Any = None
-    matched_total: int = 0  # total subscriptions ever matched by the publisher
     next_index: int = 0  # trajectory index of the next odometry message
 
-    def spin_until(self, predicate: Callable[[], bool], timeout: float, what: str,
-                   node: NodeProcess | None = None) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            if node is not None:
-                node.assert_alive()
-            if time.monotonic() > deadline:
-                extra = f"\nnode output:\n{node.tail()}" if node is not None else ""
-                raise AssertionError(f"timed out after {timeout} s waiting for {what}{extra}")
-            self.executor.spin_once(timeout_sec=0.02)
-
     def make_publisher(self) -> None:
-        self.matched_total = 0
-
-        def on_matched(status: Any) -> None:
-            self.matched_total = max(self.matched_total, int(status.total_count))
-
-        self.publisher = self.node.create_publisher(
-            PoseWithCovarianceStamped, "odometry", INPUT_QOS,
-            event_callbacks=PublisherEventCallbacks(matched=on_matched),
-        )
-
-    def call(self, service: str, node: NodeProcess, timeout: float = 30.0) -> Any:
-        client = self.node.create_client(Trigger, f"{NODE}/{service}")
-        try:
-            self.spin_until(client.service_is_ready, STARTUP_S, f"service {service}", node)
-            future = client.call_async(Trigger.Request())
-            self.spin_until(future.done, timeout, f"the response of {service}", node)
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
-
-    def stats(self, node: NodeProcess) -> dict[str, Any]:
-        response = self.call("stats", node)
-        assert response.success, response.message
-        return json.loads(response.message)
-
-    def wait_stats(self, node: NodeProcess, predicate: Callable[[dict], bool], what: str,
-                   timeout: float = 30.0) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout
-        while True:
-            stats = self.stats(node)
-            if predicate(stats):
-                return stats
-            if time.monotonic() > deadline:
-                raise AssertionError(f"timed out after {timeout} s waiting for {what}; "
-                                     f"stats: {stats}\nnode output:\n{node.tail()}")
-            self.executor.spin_once(timeout_sec=0.1)
-
-    def latest_path(self, node: NodeProcess, predicate: Callable[[Any], bool], what: str,
-                    timeout: float = STARTUP_S) -> Any:
-        """The first latched ``optimized_path`` satisfying ``predicate`` (a fresh reader)."""
-        received: list[Any] = []
-        sub = self.node.create_subscription(PathMsg, "optimized_path", received.append,
-                                            LATCHED_QOS)
-        try:
-            self.spin_until(lambda: any(predicate(m) for m in received), timeout, what, node)
-            return next(m for m in received if predicate(m))
-        finally:
-            self.node.destroy_subscription(sub)
+        self.publisher = self.input_publisher("odometry")
 
     def publish(self, count: int) -> None:
         for _ in range(count):
@@ -511,17 +405,9 @@ def path_arrays(msg: Any) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def client(ros_env: dict[str, str]) -> Iterator[Client]:
-    context = rclpy.context.Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node("test_restart_client", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    try:
-        yield Client(node, executor)
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+    with ros_client("test_restart_client", Client, discovery_s=STARTUP_S,
+                    spin_step=0.02) as c:
+        yield c
 
 
 # ----------------------------------------------------------------------- the cycle
@@ -541,7 +427,7 @@ def start_and_check_resume(cycle: Cycle, saved: Saved) -> NodeProcess:
     """Start the node on ``graph_file``; it must show exactly ``saved`` and continue it."""
     client = cycle.client
     cycle.run += 1
-    matched_before = client.matched_total
+    matched_before = client.matched_total(client.publisher)
     node = start_node(cycle.installed_prefix, cycle.graph_file, cycle.run)
     try:
         n = saved.num_keyframes
@@ -561,14 +447,13 @@ def start_and_check_resume(cycle: Cycle, saved: Saved) -> NodeProcess:
         # The next odometry continues the trajectory (the robot kept moving while the node
         # was down: the messages since the last save are lost, the odometry frame is the
         # same).  The dead node's reader may still be matched: wait for a new match.
-        client.spin_until(lambda: client.matched_total > matched_before, STARTUP_S,
-                          "the publisher to match the restarted node's subscription", node)
+        client.wait_matched(client.publisher, node, after=matched_before)
         first = client.next_index
         assert stamp_of(first) > saved.last_odometry_stamp
         more = 20
         client.publish(more)
         client.wait_stats(node, lambda s: s["keyframes"] >= n + more,
-                          f"{more} new keyframes after the {n} resumed ones")
+                          f"{more} new keyframes after the {n} resumed ones", timeout=30.0)
         path = client.latest_path(node, lambda m: len(m.poses) >= n + more,
                                   f"an optimized_path with at least {n + more} keyframes")
         stamps, poses = path_arrays(path)
