@@ -11,13 +11,13 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from graph_slam_backend import se3
+from graph_slam_backend.atomic_file import atomic_write_text
 from graph_slam_backend.graph import EdgeKind, GraphError, PoseGraph
 
 LOG = logging.getLogger(__name__)
@@ -285,19 +285,8 @@ def format_g2o(graph: PoseGraph) -> str:
 
 
 def write_g2o(graph: PoseGraph, path: str | os.PathLike) -> None:
-    """Write a graph as g2o, atomically (a temporary file in the same folder, then rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(format_g2o(graph))
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write a graph as g2o, atomically (see :mod:`graph_slam_backend.atomic_file`)."""
+    atomic_write_text(path, format_g2o(graph))
 
 
 __all__ = ["G2oParseError", "G2oReport", "parse_g2o", "read_g2o", "format_g2o", "write_g2o",

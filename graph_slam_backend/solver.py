@@ -39,6 +39,9 @@ from graph_slam_backend.linear_system import (
 from graph_slam_backend.residuals import linearize, retract, weighted_squares
 from graph_slam_backend.robust import RobustKernels
 
+_NEGATIVE_CHI2 = ("chi2 became negative: an information matrix is not positive semi-definite, "
+                  "so the problem has no minimum")
+
 Callback = Callable[[int, float, np.ndarray], bool | None]
 
 
@@ -347,6 +350,8 @@ class _Iterations:
         self.history.append(current.chi2)
         if not np.isfinite(current.chi2):
             return "failed", "the initial estimate has a non-finite chi2"
+        if current.chi2 < 0.0:
+            return "failed", _NEGATIVE_CHI2
         if self.pattern.num_vars == 0 or current.chi2 <= cfg.absolute_tolerance:
             return "converged", "nothing to optimize"
         if self.damped:
@@ -385,6 +390,8 @@ class _Iterations:
             diag = old.system()[0][self.pattern.diagonal_position]
             predicted += self.damping * float(dx @ (self._scaling(diag) * dx))
         actual = old.chi2 - candidate.chi2
+        if candidate.chi2 < 0.0:
+            return "failed", _NEGATIVE_CHI2
         finite = bool(np.isfinite(candidate.chi2))
         accept, tentative = self._judge(candidate, finite)
         if self.damped:

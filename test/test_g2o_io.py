@@ -111,7 +111,7 @@ def test_write_is_atomic_and_keeps_old_file_on_failure(tmp_path, monkeypatch):
     def boom(*_args, **_kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr("graph_slam_backend.g2o_io.os.fsync", boom)
+    monkeypatch.setattr("graph_slam_backend.atomic_file.os.fsync", boom)
     with pytest.raises(OSError):
         write_g2o(graph, path)
     assert path.read_text() == before

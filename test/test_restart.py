@@ -24,10 +24,9 @@ After every kill:
   appended after the resumed ones, the first linked to the resumed last pose.
 
 The first test kills while the g2o temporary file is written and right after a save; the
-second kills between the two renames, then at random moments.  That window is a known gap
-of :meth:`Backend.save` / :meth:`Backend.load` (the new g2o file beside the previous resume
-data is refused, so the node does not start): the second test is a strict ``xfail`` on
-:class:`NodeRefusedToResume` until that is fixed.
+second kills between the two renames, then at random moments: there the new g2o file stands
+beside the previous resume data, and :meth:`Backend.load` resumes from the previous complete
+pair (``graph.g2o.prev`` beside it).
 
 Peers: a SIGKILLed node's subscription stays in the DDS discovery data until its lease
 expires (Fast DDS: 20 s), so "the publisher has a matched subscription" proves nothing after
@@ -561,15 +560,6 @@ class NodeRefusedToResume(AssertionError):
     """The restarted node exited instead of resuming (the expected failure below)."""
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=NodeRefusedToResume,
-    reason="Backend.save renames graph.g2o before graph.g2o.json: a kill between the two "
-    "renames leaves a new g2o file with the previous resume data, which Backend.load "
-    "refuses (g2o_sha256 mismatch), so the node does not start again (exit 2) although "
-    "a complete earlier save existed. Remove this marker once save/load keep a loadable "
-    "pair at every instant.",
-)
 def test_kill_between_g2o_and_sidecar_rename_then_restart_resumes(
     installed_prefix: Any, client: Client, seed_graph: Path, tmp_path: Path
 ) -> None:

@@ -147,3 +147,13 @@ def test_wrapped_angles_across_pi():
     result = optimize(graph, SolverConfig(initialization="none"))
     assert result.success and result.chi2_final < 1e-20
     assert np.allclose(se2.between(result.poses[0], result.poses[1]), [1, 0, 0], atol=1e-9)
+
+
+def test_negative_chi2_from_indefinite_information_is_refused():
+    graph = PoseGraph(2)
+    graph.add_poses(np.array([[0, 0, 0], [1, 0.5, 0]], float))
+    indefinite = np.array([[1.0, 5.0, 0.0], [5.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    graph.add_edges([0], [1], [[1.0, 0.0, 0.0]], indefinite[None], check_definite=False)
+    result = optimize(graph, SolverConfig(initialization="none"))
+    assert result.status == "failed" and "negative" in result.message
+    assert np.array_equal(result.poses, graph.poses)

@@ -1,0 +1,601 @@
+"""Configuration of the graph SLAM back-end.
+
+Every parameter of :class:`~graph_slam_backend.backend.Backend` (and the few the ROS node
+adds around it) is one field of :class:`BackendConfig`.  The field's default, its
+description and its allowed values live in one table (the dataclass field metadata), from
+which
+
+* :func:`parameter_descriptors` lists ``(name, default, description)`` triples, so the ROS
+  node can declare its parameters from the same table;
+* :meth:`BackendConfig.validate` checks every value (it runs on construction), raising
+  :class:`ConfigError` with a message naming the parameter;
+* :func:`load_config` reads a ROS 2 parameters YAML file
+  (``{node_name or '/**': {ros__parameters: {...}}}``).
+
+This module imports ``yaml`` only inside :func:`load_config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import textwrap
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+__all__ = [
+    "BackendConfig",
+    "ConfigError",
+    "ParameterDescriptor",
+    "config_from_parameters",
+    "config_from_yaml_dict",
+    "load_config",
+    "parameter_descriptors",
+    "parameters_yaml",
+]
+
+MODES = ("2d", "3d")
+ODOMETRY_COVARIANCE_MODES = ("delta", "absolute", "fixed")
+UNKNOWN_ODOMETRY_POLICIES = ("default", "reject")
+UNKNOWN_LOOP_POLICIES = ("reject", "default")
+SOLVER_ALGORITHMS = ("auto", "gn", "lm")
+RESUME_ODOMETRY_MODES = ("continue", "restart")
+#: Robust kernels of :mod:`graph_slam_backend.robust` (kept here so this module stays light).
+KERNELS = ("none", "huber", "cauchy", "dcs")
+
+#: ``ros__parameters`` keys that belong to rclpy itself, not to the back-end; ignored.
+ROS_BUILTIN_PARAMETERS = frozenset(
+    {"use_sim_time", "qos_overrides", "start_type_description_service"}
+)
+
+
+class ConfigError(ValueError):
+    """A configuration value (or file) is invalid; the message names the parameter."""
+
+
+class ParameterDescriptor(NamedTuple):
+    """One row of the parameter table: unpacks as ``name, default, description``."""
+
+    name: str
+    default: Any
+    description: str
+
+
+def _param(default: Any, description: str, **extra: Any) -> Any:
+    """Declare a dataclass field carrying its description (and optional checks)."""
+    metadata = {"description": description, **extra}
+    if isinstance(default, list):
+        value = list(default)
+        return field(default_factory=lambda: list(value), metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+@dataclass
+class BackendConfig:
+    """All back-end parameters, validated on construction.
+
+    Use :func:`dataclasses.replace` (or :meth:`replace`) to derive a modified
+    configuration; it is validated again.  Lists are stored as lists of ``float`` so
+    they map onto ROS ``double[]`` parameters.
+    """
+
+    # --- frames (REP 105) -------------------------------------------------------------
+    map_frame: str = _param(
+        "map", "Global frame of the optimized keyframe poses.", kind="frame",
+        section="Frames (REP 105)",
+    )
+    odom_frame: str = _param(
+        "odom", "Frame of the incoming odometry poses (header.frame_id).", kind="frame"
+    )
+    base_frame: str = _param(
+        "base_link",
+        "Robot body frame (odometry child_frame_id, frame of loop closure measurements).",
+        kind="frame",
+    )
+    # --- problem -----------------------------------------------------------------------
+    mode: str = _param(
+        "2d",
+        "'2d': poses (x, y, theta), only the (x, y, yaw) part of inputs is used; "
+        "'3d': full SE(3) poses.",
+        choices=MODES,
+        section="Problem",
+    )
+    # --- keyframes -----------------------------------------------------------------------
+    keyframe_distance: float = _param(
+        0.5,
+        "A new keyframe once the robot has moved at least this far (m) since the last "
+        "keyframe. 0 makes every odometry message a keyframe; .inf disables.",
+        minimum=0.0,
+        allow_inf=True,
+        section="Keyframes",
+    )
+    keyframe_angle: float = _param(
+        0.35,
+        "A new keyframe once the robot has turned at least this much (rad) since the last "
+        "keyframe. 0 makes every odometry message a keyframe; values above pi disable.",
+        minimum=0.0,
+        allow_inf=True,
+    )
+    keyframe_time: float = _param(
+        0.0,
+        "A new keyframe once this much time (s) has passed since the last keyframe; "
+        "0 disables the time criterion.",
+        minimum=0.0,
+    )
+    # --- odometry ----------------------------------------------------------------------
+    odometry_covariance: str = _param(
+        "delta",
+        "Meaning of the odometry covariance: 'delta' = covariance of the motion since the "
+        "previous message, in the body frame (compounded between keyframes); 'absolute' = "
+        "covariance of the accumulated pose in the odom frame (relative covariance "
+        "derived from the two keyframes' covariances); 'fixed' = ignored, "
+        "odometry_stddev is used for every odometry edge.",
+        choices=ODOMETRY_COVARIANCE_MODES,
+        section="Odometry",
+    )
+    odometry_stddev: list[float] = _param(
+        [0.05, 0.05, 0.05, 0.01, 0.01, 0.02],
+        "Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) of one odometry "
+        "edge (keyframe to keyframe, body frame) for odometry_covariance 'fixed' and for "
+        "messages with an all-zero (unknown) covariance.",
+        length=6,
+        positive=True,
+    )
+    unknown_covariance_odometry: str = _param(
+        "default",
+        "Odometry message with an all-zero covariance: 'default' = use odometry_stddev "
+        "for the edge it belongs to (warned once); 'reject' = drop the message.",
+        choices=UNKNOWN_ODOMETRY_POLICIES,
+    )
+    relative_covariance_floor: float = _param(
+        1.0e-6,
+        "odometry_covariance 'absolute': eigenvalue floor (variance) applied to the "
+        "derived relative covariance so it stays positive definite.",
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
+    odometry_history_seconds: float = _param(
+        120.0,
+        "Odometry kept for re-anchoring loop closures (s); a closure whose older stamp "
+        "is older than this is rejected (unless it is exactly a keyframe stamp).",
+        minimum=0.0,
+        exclusive_minimum=True,
+        allow_inf=True,
+    )
+    odometry_history_size: int = _param(
+        20000,
+        "Maximum number of odometry messages kept for re-anchoring loop closures.",
+        minimum=2,
+    )
+    # --- loop closures ---------------------------------------------------------------
+    closure_queue_size: int = _param(
+        100,
+        "Loop closures whose newer stamp is ahead of the latest odometry wait in a queue "
+        "of this size; further ones are rejected ('queue_full'). 0 disables waiting.",
+        minimum=0,
+        section="Loop closures",
+    )
+    unknown_covariance_loop: str = _param(
+        "reject",
+        "Loop closure with an all-zero covariance: 'reject' it, or use "
+        "loop_default_stddev ('default').",
+        choices=UNKNOWN_LOOP_POLICIES,
+    )
+    loop_default_stddev: list[float] = _param(
+        [0.1, 0.1, 0.1, 0.05, 0.05, 0.05],
+        "Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) used for a loop "
+        "closure with an all-zero covariance when unknown_covariance_loop is 'default'.",
+        length=6,
+        positive=True,
+    )
+    closure_future_seconds: float = _param(
+        10.0,
+        "A loop closure whose newer stamp is more than this far (s) ahead of the latest "
+        "odometry is rejected ('future_stamp') instead of queued (queued ones too, when "
+        "the odometry arrives); .inf lets any closure wait in the queue.",
+        minimum=0.0,
+        allow_inf=True,
+    )
+    rejected_closures_kept: int = _param(
+        200,
+        "Number of recent rejected loop closures remembered for visualization.",
+        minimum=0,
+    )
+    # --- robustness --------------------------------------------------------------------
+    loop_closure_kernel: str = _param(
+        "dcs",
+        "Robust kernel on loop closure edges: 'none' (least squares), 'huber', 'cauchy' or "
+        "'dcs' (dynamic covariance scaling; down-weights closures the rest of the graph "
+        "contradicts, so a few wrong closures do not bend the map).",
+        choices=KERNELS,
+        section="Robustness (wrong loop closures)",
+    )
+    loop_closure_kernel_width: float = _param(
+        10.0,
+        "Width of loop_closure_kernel: Huber delta and Cauchy c in Mahalanobis distance "
+        "units (sqrt(e^T Omega e)), DCS phi in chi2 units (e^T Omega e). DCS ignores a "
+        "closure when following it would cost more than about 3 phi in chi2, measured "
+        "against the closure's and the map's uncertainty: phi = 1 also ignores (and the "
+        "gate then removes) correct closures after a long loop unless the covariances are "
+        "conservative; 10 closes such loops with calibrated covariances.",
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
+    odometry_kernel: str = _param(
+        "none",
+        "Robust kernel on odometry edges (as loop_closure_kernel); odometry is normally "
+        "trusted: 'none'.",
+        choices=KERNELS,
+    )
+    odometry_kernel_width: float = _param(
+        1.0,
+        "Width of odometry_kernel (units as loop_closure_kernel_width).",
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
+    loop_closure_max_error: float = _param(
+        10.0,
+        "Consistency gate: after an optimization, a loop closure added since the previous "
+        "accepted optimization whose error normalized by its covariance, the Mahalanobis "
+        "distance sqrt(e^T Omega e), exceeds this is removed from the graph "
+        "('inconsistent') and the optimization is redone without it from the pre-run "
+        "estimate. 0 disables the gate.",
+        minimum=0.0,
+        allow_inf=True,
+    )
+    loop_closure_verify: bool = _param(
+        False,
+        "Consistency gate: before removing a closure, test it again at full weight "
+        "against the rest of the graph (its innovation under its covariance plus the "
+        "graph's uncertainty, same threshold) and keep it if it passes. Helps close long "
+        "loops when covariances are calibrated; admits wrong closures that the map's "
+        "uncertainty cannot yet refute (see graph_slam_backend.consistency).",
+    )
+    # --- input limits ------------------------------------------------------------------
+    max_translation: float = _param(
+        1.0e6,
+        "Largest accepted absolute value (m) of any translation component of an input "
+        "pose (odometry pose, loop closure relative pose); larger ones are rejected "
+        "('invalid_pose', detail 'translation_too_large').",
+        minimum=0.0,
+        exclusive_minimum=True,
+        allow_inf=True,
+        section="Input limits",
+    )
+    # --- covariance -> information limits ------------------------------------------------
+    min_variance: float = _param(
+        1.0e-9,
+        "Smallest variance accepted when inverting a covariance into an information "
+        "matrix: smaller (or zero) variances are raised to it, keeping the correlations.",
+        minimum=0.0,
+        exclusive_minimum=True,
+        section="Covariance -> information limits",
+    )
+    max_variance: float = _param(
+        1.0e6,
+        "Largest variance kept when inverting a covariance: larger ones (e.g. the ROS "
+        "'unused axis' values 1e9) are lowered to it, keeping the correlations.",
+        minimum=0.0,
+        exclusive_minimum=True,
+    )
+    # --- optimization --------------------------------------------------------------------
+    solver_algorithm: str = _param(
+        "auto", "Solver: 'auto', 'gn' (Gauss-Newton) or 'lm' (Levenberg-Marquardt).",
+        choices=SOLVER_ALGORITHMS,
+        section="Optimization",
+    )
+    max_iterations: int = _param(
+        20, "Maximum solver iterations per (warm-started) optimization.", minimum=1
+    )
+    # --- resume ---------------------------------------------------------------------------
+    resume_odometry: str = _param(
+        "continue",
+        "After Backend.load: 'continue' = the odometry continues in the same odom frame "
+        "as the saved run (the next message links to the saved last odometry pose); "
+        "'restart' = the odometry frame restarted, the first message is taken to be at "
+        "the last saved keyframe.",
+        choices=RESUME_ODOMETRY_MODES,
+        section="Resume (Backend.load)",
+    )
+    # --- node ---------------------------------------------------------------------------
+    optimization_period: float = _param(
+        1.0,
+        "Node: seconds between optimizations when the graph has changed.",
+        minimum=0.0,
+        exclusive_minimum=True,
+        section="ROS node",
+    )
+    publish_tf: bool = _param(True, "Node: broadcast the map -> odom transform.")
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Check every field.
+
+        Raises
+        ------
+        ConfigError
+            If a value has the wrong type or is out of range; the message names the field.
+        """
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, _check_field(f, getattr(self, f.name)))
+        frames = (self.map_frame, self.odom_frame, self.base_frame)
+        if len(set(frames)) != 3:
+            raise ConfigError(
+                f"map_frame, odom_frame, base_frame: must be distinct (got {frames})"
+            )
+        if self.min_variance >= self.max_variance:
+            raise ConfigError(
+                f"min_variance: must be below max_variance "
+                f"(got {self.min_variance} >= {self.max_variance})"
+            )
+
+    @property
+    def dim(self) -> int:
+        """2 or 3, from :attr:`mode`."""
+        return 2 if self.mode == "2d" else 3
+
+    def replace(self, **changes: Any) -> BackendConfig:
+        """A validated copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain ``{name: value}`` (lists copied), e.g. for ``ros__parameters``."""
+        return {f.name: _copy_value(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], strict: bool = True) -> BackendConfig:
+        """Build a configuration from ``{name: value}``; missing names keep defaults.
+
+        Parameters
+        ----------
+        values
+            Parameter values (e.g. the ``ros__parameters`` mapping).
+        strict
+            Refuse unknown names (rclpy built-ins such as ``use_sim_time`` are ignored).
+
+        Raises
+        ------
+        ConfigError
+            Unknown parameter (when ``strict``) or invalid value.
+        """
+        return config_from_parameters(values, strict=strict)
+
+
+def _copy_value(value: Any) -> Any:
+    return list(value) if isinstance(value, list) else value
+
+
+def _field_type(f: dataclasses.Field) -> str:
+    """The field's declared type as a string ('str', 'float', 'int', 'bool', 'list[float]')."""
+    return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+
+
+def _check_float(name: str, value: Any, meta: Mapping[str, Any]) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{name}: must be a number (got {value!r})")
+    value = float(value)
+    if math.isnan(value) or (math.isinf(value) and not meta.get("allow_inf", False)):
+        raise ConfigError(f"{name}: must be finite (got {value!r})")
+    _check_minimum(name, value, meta)
+    return value
+
+
+def _check_int(name: str, value: Any, meta: Mapping[str, Any]) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise ConfigError(f"{name}: must be an integer (got {value!r})")
+    _check_minimum(name, value, meta)
+    return int(value)
+
+
+def _check_minimum(name: str, value: float, meta: Mapping[str, Any]) -> None:
+    minimum = meta.get("minimum")
+    if minimum is None:
+        return
+    if meta.get("exclusive_minimum", False):
+        if not value > minimum:
+            raise ConfigError(f"{name}: must be > {minimum} (got {value!r})")
+    elif not value >= minimum:
+        raise ConfigError(f"{name}: must be >= {minimum} (got {value!r})")
+
+
+def _check_float_list(name: str, value: Any, meta: Mapping[str, Any]) -> list[float]:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+        raise ConfigError(f"{name}: must be a list of numbers (got {value!r})")
+    items = list(value)
+    length = meta.get("length")
+    if length is not None and len(items) != length:
+        raise ConfigError(f"{name}: must have {length} values (got {len(items)})")
+    out = []
+    for k, item in enumerate(items):
+        if isinstance(item, bool) or not isinstance(item, (int, float)):
+            raise ConfigError(f"{name}[{k}]: must be a number (got {item!r})")
+        item = float(item)
+        if not math.isfinite(item):
+            raise ConfigError(f"{name}[{k}]: must be finite (got {item!r})")
+        if meta.get("positive", False) and item <= 0.0:
+            raise ConfigError(f"{name}[{k}]: must be > 0 (got {item!r})")
+        out.append(item)
+    return out
+
+
+def _check_field(f: dataclasses.Field, value: Any) -> Any:
+    """Validate (and normalize the type of) one field value."""
+    name, meta, kind = f.name, f.metadata, _field_type(f)
+    if kind == "str":
+        if not isinstance(value, str):
+            raise ConfigError(f"{name}: must be a string (got {value!r})")
+        choices = meta.get("choices")
+        if choices is not None and value not in choices:
+            allowed = ", ".join(repr(c) for c in choices)
+            raise ConfigError(f"{name}: unknown value {value!r} (allowed: {allowed})")
+        if meta.get("kind") == "frame" and (not value or value.startswith("/")):
+            raise ConfigError(f"{name}: must be a non-empty frame id without '/' (got {value!r})")
+        return value
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name}: must be true or false (got {value!r})")
+        return value
+    if kind == "float":
+        return _check_float(name, value, meta)
+    if kind == "int":
+        return _check_int(name, value, meta)
+    if kind == "list[float]":
+        return _check_float_list(name, value, meta)
+    raise ConfigError(f"{name}: unsupported parameter type {kind}")  # pragma: no cover
+
+
+def parameter_descriptors() -> list[ParameterDescriptor]:
+    """The parameter table: ``(name, default, description)`` for every parameter.
+
+    Defaults are fresh copies (lists of float for ``double[]`` parameters).  Allowed
+    values are appended to the description of choice parameters.
+    """
+    out = []
+    for f in dataclasses.fields(BackendConfig):
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        description = f.metadata["description"]
+        choices = f.metadata.get("choices")
+        if choices is not None:
+            description = f"{description} One of: {', '.join(choices)}."
+        out.append(ParameterDescriptor(f.name, default, description))
+    return out
+
+
+def config_from_parameters(values: Mapping[str, Any], strict: bool = True) -> BackendConfig:
+    """Build a :class:`BackendConfig` from ``{name: value}`` (as ``BackendConfig.from_dict``)."""
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"ros__parameters: must be a mapping (got {type(values).__name__})")
+    names = {f.name for f in dataclasses.fields(BackendConfig)}
+    kwargs = {}
+    for key, value in values.items():
+        if key in names:
+            kwargs[key] = value
+        elif strict and key not in ROS_BUILTIN_PARAMETERS:
+            raise ConfigError(f"{key}: unknown parameter")
+    return BackendConfig(**kwargs)
+
+
+def _node_key_matches(key: str, node_name: str) -> bool:
+    key = key.strip("/")
+    node_name = node_name.strip("/")
+    return key == node_name or key.endswith("/" + node_name)
+
+
+def config_from_yaml_dict(
+    data: Any, node_name: str | None = None, strict: bool = True
+) -> BackendConfig:
+    """Build a configuration from a parsed ROS 2 parameters file.
+
+    Parameters
+    ----------
+    data
+        ``{node_key: {'ros__parameters': {...}}}``.  ``'/**'`` applies to every node and
+        is applied first; then the entries whose key names ``node_name`` (``name``,
+        ``/name`` or ``/namespace/name``).  With ``node_name=None`` the wildcard and, if
+        the file has exactly one other node key, that one are used.
+    node_name
+        Name of the node whose parameters to read.
+    strict
+        Refuse unknown parameter names.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ConfigError("parameters file: top level must be a mapping of node names")
+    keys = [k for k in data if isinstance(k, str)]
+    selected = [k for k in keys if k == "/**"]
+    others = [k for k in keys if k != "/**"]
+    if node_name is not None:
+        selected += [k for k in others if _node_key_matches(k, node_name)]
+    elif len(others) == 1:
+        selected += others
+    elif len(others) > 1:
+        raise ConfigError(
+            f"parameters file: several node entries {others}; pass node_name to choose one"
+        )
+    merged: dict[str, Any] = {}
+    for key in selected:
+        entry = data[key]
+        if not isinstance(entry, Mapping) or "ros__parameters" not in entry:
+            raise ConfigError(f"parameters file: entry {key!r} has no 'ros__parameters'")
+        params = entry["ros__parameters"] or {}
+        if not isinstance(params, Mapping):
+            raise ConfigError(f"parameters file: {key!r}.ros__parameters must be a mapping")
+        merged.update(params)
+    return config_from_parameters(merged, strict=strict)
+
+
+def load_config(
+    path: str | Path, node_name: str | None = None, strict: bool = True
+) -> BackendConfig:
+    """Read a ROS 2 parameters YAML file into a validated :class:`BackendConfig`.
+
+    Raises
+    ------
+    ConfigError
+        Unreadable/invalid YAML, no usable entry, unknown parameter or invalid value.
+    """
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as stream:
+            data = yaml.safe_load(stream)
+    except OSError as exc:
+        raise ConfigError(f"parameters file {path}: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"parameters file {path}: invalid YAML: {exc}") from exc
+    return config_from_yaml_dict(data, node_name=node_name, strict=strict)
+
+
+def _yaml_scalar(value: Any) -> str:
+    """A YAML 1.1 literal that both PyYAML and the rcl parser read back as the same type."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, float):
+        if math.isinf(value):
+            return ".inf" if value > 0 else "-.inf"
+        text = repr(value)
+        if "e" in text and "." not in text.split("e")[0]:
+            mantissa, exponent = text.split("e")
+            text = f"{mantissa}.0e{exponent}"
+        return text if ("." in text or "e" in text) else text + ".0"
+    if isinstance(value, list):
+        return "[" + ", ".join(_yaml_scalar(v) for v in value) + "]"
+    return str(value)
+
+
+def parameters_yaml(config: BackendConfig | None = None, node_key: str = "/**") -> str:
+    """A commented ROS 2 parameters file with every parameter (``config/backend.yaml``).
+
+    Parameters
+    ----------
+    config
+        Values to write (default: the defaults).
+    node_key
+        Top-level key: ``'/**'`` (any node) or a node name.
+    """
+    config = config or BackendConfig()
+    lines = [
+        "# Parameters of the graph SLAM back-end (graph_slam_backend.config.BackendConfig).",
+        "# Every parameter is listed with its default. '/**' applies to any node name; put",
+        "# the node's name instead (e.g. 'graph_slam_backend:') to target one node.",
+        "# Offline: graph_slam_backend.config.load_config(path, node_name=None).",
+        f"{node_key}:",
+        "  ros__parameters:",
+    ]
+    sections = {f.name: f.metadata.get("section") for f in dataclasses.fields(BackendConfig)}
+    for name, _, description in parameter_descriptors():
+        if sections[name]:
+            title = f"    # --- {sections[name]} "
+            lines.extend(["", title + "-" * max(3, 92 - len(title))])
+        lines.extend("    # " + text for text in textwrap.wrap(description, 88))
+        lines.append(f"    {name}: {_yaml_scalar(getattr(config, name))}")
+    return "\n".join(lines) + "\n"

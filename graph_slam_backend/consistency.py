@@ -1,0 +1,309 @@
+"""Consistency gate for new loop closures: optimize, check, drop the contradicted ones, redo.
+
+Rule
+----
+After an optimization, every *candidate* closure (one added since the previous accepted
+optimization) is checked at the optimized poses by its Mahalanobis distance
+
+    d = sqrt(e^T Omega e),   e = t2v(Z_kl^-1 X_k^-1 X_l)
+
+(the raw edge error and information, whatever weight a robust kernel gave it in the solve).
+This is the spirit of rtabmap's ``RGBD/OptimizeMaxError``.  A candidate with
+``d > max_error`` is *flagged*.  Flagged closures are removed from the graph and the graph
+is optimized again without them **from the pre-run estimate**, so the result is exactly
+the optimization of the graph without them; the check repeats on the remaining candidates
+(at most ``max_rounds`` rounds).
+
+Why a Mahalanobis distance and not a chi2 quantile: it is the unit of the Huber / Cauchy
+widths of :mod:`graph_slam_backend.robust`, and one number reads about the same in 2D
+(3 degrees of freedom) and 3D (6).  For calibrated covariances ``P(chi2_3 > 25)`` is about
+``2e-5`` and ``P(chi2_6 > 25)`` about ``3e-4``, for the innovation before the optimization;
+the residual after it is smaller still.  Random wrong closures are typically tens to
+thousands of standard deviations off.
+
+With a robust kernel the flag means "the solver did not follow this closure": with DCS
+(``phi``) a closure is ignored when accepting it would cost more than about ``3 phi`` in
+chi2, i.e. when its innovation, measured against its own covariance *plus* the graph's
+relative covariance of its two keyframes, exceeds about ``sqrt(3 phi)``.  Wrong closures
+land there, and so can a correct closure with a large innovation (the first closure after
+a long loop, when the drift is large for the closure's covariance); then it is removed
+too.  ``phi`` sets that trade-off.
+
+Optional second test (``verify=True``)
+--------------------------------------
+Each flagged closure (smallest ``d`` first, at most ``max_tests`` per round) is verified
+before it is rejected: the graph without the flagged closures is optimized from the
+pre-run estimate (the *baseline*), the kernels' weights are frozen there (the
+iteratively-reweighted least squares weights ``rho'(s)``: trusted edges keep weight 1,
+distrusted ones stay distrusted), the closure is added at full weight and the frozen
+quadratic is minimized from the baseline.  Its increase ``D`` is, to first order, the
+squared Mahalanobis distance of the closure's innovation under its covariance plus the
+graph's relative covariance.  The closure is kept if ``sqrt(D) <= max_error``; the robust
+objective is then optimized from the state where the kept closures are satisfied, and if
+the kernel still throws one out (``d > max_error`` at that optimum) it is rejected after
+all and the graph without it is optimized from the pre-run estimate.  This closes long
+loops with calibrated covariances, but it also admits a wrong closure that is plausible
+given the map's uncertainty at that moment, which DCS alone would have kept out.
+
+Everything here is pure (numpy and the solver): no back-end state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from graph_slam_backend.graph import PoseGraph
+from graph_slam_backend.residuals import edge_errors, errors_se2, errors_se3, weighted_squares
+from graph_slam_backend.robust import RobustKernels
+from graph_slam_backend.solver import OptimizationResult, SolverConfig, optimize
+
+__all__ = ["GatedOptimizationResult", "edge_distances", "gated_optimize"]
+
+
+@dataclass
+class GatedOptimizationResult(OptimizationResult):
+    """An :class:`~graph_slam_backend.solver.OptimizationResult` plus what the gate did.
+
+    ``poses``, ``status``, ``message`` and ``chi2_*`` are those of the last solve (on the
+    graph without the rejected closures); ``time_s`` and ``iterations`` add up all solves.
+
+    Attributes
+    ----------
+    checked_edges
+        Candidate closure edge indices (in the input graph's numbering).
+    rejected_edges
+        Those removed, ``(R,)`` int64, input graph numbering, in increasing order.
+    rejected_distances
+        Their distance in the test that rejected them (``d``, or ``sqrt(D)``).
+    verified_edges
+        Candidates flagged by the first test but kept after the second.
+    gate_solves
+        Solves the gate added to the first one (0: every candidate passed at once).
+    """
+
+    checked_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    rejected_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    rejected_distances: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    verified_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    gate_solves: int = 0
+
+
+def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Mahalanobis distance ``sqrt(e^T Omega e)`` of some edges at ``poses``.
+
+    Parameters
+    ----------
+    graph
+        The graph holding the edges.
+    poses
+        ``(N, pose_size)`` estimate (``N = graph.num_poses``).
+    edges
+        Edge indices, ``(K,)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(K,)``; ``inf`` where the error is not finite.
+    """
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1)
+    if not edges.size:
+        return np.zeros(0)
+    poses = np.asarray(poses, dtype=float)
+    xi, xj = poses[graph.edge_i[edges]], poses[graph.edge_j[edges]]
+    fn = errors_se2 if graph.dim == 2 else errors_se3
+    with np.errstate(invalid="ignore", over="ignore"):
+        s = weighted_squares(fn(xi, xj, graph.measurements[edges]), graph.information[edges])
+        d = np.sqrt(np.maximum(s, 0.0))
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def _usable(result: OptimizationResult) -> bool:
+    return result.status != "failed" and bool(np.isfinite(result.poses).all())
+
+
+def _without(graph: PoseGraph, edges: np.ndarray) -> tuple[PoseGraph, np.ndarray]:
+    """A copy of ``graph`` without ``edges`` and the old-to-new edge index map (-1: gone)."""
+    out = graph.copy()
+    keep = np.ones(graph.num_edges, dtype=bool)
+    keep[edges] = False
+    out.remove_edges(edges)
+    return out, np.where(keep, np.cumsum(keep) - 1, -1)
+
+
+def _with_edges(graph: PoseGraph, source: PoseGraph, edges: np.ndarray) -> PoseGraph:
+    """A copy of ``graph`` with ``source``'s ``edges`` appended (same kinds)."""
+    out = graph.copy()
+    out.add_edges(source.edge_i[edges], source.edge_j[edges], source.measurements[edges],
+                  source.information[edges], source.edge_kind[edges], check_definite=False)
+    return out
+
+
+class _Solver:
+    """``optimize`` with the solve count and the time and iterations summed up."""
+
+    def __init__(self, config: SolverConfig) -> None:
+        self.config = config
+        self.plain = dataclasses.replace(config, kernels=RobustKernels())
+        self.solves = 0
+        self.time_s = 0.0
+        self.iterations = 0
+
+    def __call__(
+        self,
+        graph: PoseGraph,
+        poses: np.ndarray | None = None,
+        frozen_weights: np.ndarray | None = None,
+    ) -> OptimizationResult:
+        """Optimize ``graph`` from ``poses`` (default: its own).
+
+        With ``frozen_weights`` the kernels are off and every edge's squared error is
+        multiplied by its fixed weight (a quadratic objective).
+        """
+        if poses is not None:
+            graph.set_poses(poses)
+        if frozen_weights is None:
+            result = optimize(graph, self.config)
+        else:
+            result = optimize(graph, self.plain, edge_weights=frozen_weights)
+        self.solves += 1
+        self.time_s += result.time_s
+        self.iterations += result.iterations
+        return result
+
+    def irls_weights(self, graph: PoseGraph, poses: np.ndarray) -> tuple[np.ndarray, float]:
+        """The kernels' weights ``rho'(s)`` at ``poses`` and the frozen objective there."""
+        s = weighted_squares(edge_errors(graph, poses), graph.information)
+        if self.config.kernels.active:
+            _, w = self.config.kernels.cost_and_weight(s, graph.edge_kind)
+        else:
+            w = np.ones_like(s)
+        return w, float(np.sum(w * s))
+
+
+def gated_optimize(
+    graph: PoseGraph,
+    config: SolverConfig,
+    candidates: np.ndarray,
+    max_error: float,
+    verify: bool = False,
+    max_tests: int = 8,
+    max_rounds: int = 3,
+) -> GatedOptimizationResult:
+    """Optimize ``graph`` and gate the candidate closures (see the module docstring).
+
+    Parameters
+    ----------
+    graph
+        The graph; not modified (copies are made when closures are removed or tested).
+    config
+        Solver settings.
+    candidates
+        Edge indices of the closures to check.
+    max_error
+        Threshold of both tests (a Mahalanobis distance); ``<= 0`` or ``inf`` disables
+        the gate (a plain optimization).
+    verify
+        Run the second test; without it every flagged closure is rejected.
+    max_tests
+        Flagged closures verified per round, smallest distance first; the others flagged
+        in that round are rejected without a verification solve.
+    max_rounds
+        Rounds of flag-and-verify (the last round rejects what it flags, unverified).
+
+    Returns
+    -------
+    GatedOptimizationResult
+        If a solve fails, the failed result is returned at once (the caller keeps its last
+        good estimate), with the closures rejected so far.
+    """
+    candidates = np.unique(np.asarray(candidates, dtype=np.int64).reshape(-1))
+    solve = _Solver(config)
+    start = graph.poses.copy()
+    result = solve(graph)
+    gate = 0.0 < max_error < np.inf and candidates.size > 0
+    rejected: list[np.ndarray] = []
+    distances: list[np.ndarray] = []
+    original = np.arange(graph.num_edges)  # input numbering of the working graph's edges
+    work, remaining = graph, candidates
+    verified = np.zeros(0, np.int64)  # working numbering
+
+    def drop(edges: np.ndarray) -> None:
+        """Remove ``edges`` from ``work`` and renumber the bookkeeping."""
+        nonlocal work, original, remaining, verified
+        work, index_map = _without(work, edges)
+        original = original[index_map >= 0]
+        remaining = index_map[np.setdiff1d(remaining, edges)]
+        verified = index_map[np.setdiff1d(verified, edges)]
+
+    for round_ in range(max_rounds if gate else 0):
+        if not (remaining.size and _usable(result)):
+            break
+        d = edge_distances(work, result.poses, remaining)
+        over = d > max_error
+        if not over.any():
+            break
+        order = np.argsort(d[over], kind="stable")
+        flagged, flagged_d = remaining[over][order], d[over][order]
+        # Baseline: the graph without every flagged closure, from the pre-run estimate.
+        without, _ = _without(work, flagged)
+        base = solve(without, start)
+        if not _usable(base):
+            result = base
+            break
+        last = round_ == max_rounds - 1
+        tests = min(max_tests, flagged.size) if verify and not last else 0
+        if tests:
+            weights, base_cost = solve.irls_weights(without, base.poses)
+        ok = np.zeros(flagged.size, dtype=bool)
+        score = flagged_d.copy()
+        seeds: list[np.ndarray] = []
+        for t in range(tests):
+            trial = solve(_with_edges(without, work, flagged[t:t + 1]), base.poses,
+                          np.append(weights, 1.0))
+            increase = float(trial.chi2_final) - base_cost
+            score[t] = np.sqrt(max(increase, 0.0)) if np.isfinite(increase) else np.inf
+            if _usable(trial) and score[t] <= max_error:
+                ok[t] = True
+                seeds.append(trial.poses)
+        good = flagged[ok]
+        rejected.append(original[flagged[~ok]])
+        distances.append(score[~ok])
+        remaining = np.setdiff1d(remaining, flagged)
+        verified = np.union1d(verified, good)
+        if not good.size:  # every flagged closure goes: the result is the baseline
+            drop(flagged)
+            result = base
+            continue
+        if good.size == 1:
+            seed = seeds[0]
+        else:  # satisfy all kept ones together first
+            seed = solve(_with_edges(without, work, good), base.poses,
+                         np.append(weights, np.ones(good.size))).poses
+        drop(flagged[~ok])
+        result = solve(work, seed)
+    if gate and _usable(result) and verified.size:
+        # The robust kernel may still overrule a verified closure: then it goes too.
+        d = edge_distances(work, result.poses, verified)
+        if (d > max_error).any():
+            late = verified[d > max_error]
+            rejected.append(original[late])
+            distances.append(d[d > max_error])
+            drop(late)
+            result = solve(work, start)
+    out_rejected = np.concatenate(rejected) if rejected else np.zeros(0, np.int64)
+    out_distances = np.concatenate(distances) if distances else np.zeros(0)
+    order = np.argsort(out_rejected)
+    return GatedOptimizationResult(
+        poses=result.poses, status=result.status, message=result.message,
+        iterations=solve.iterations, chi2_initial=result.chi2_initial,
+        chi2_final=result.chi2_final, chi2_history=list(result.chi2_history),
+        time_s=solve.time_s, initialization=result.initialization, algorithm=result.algorithm,
+        linear_solver=result.linear_solver, checked_edges=candidates,
+        rejected_edges=out_rejected[order].astype(np.int64),
+        rejected_distances=out_distances[order],
+        verified_edges=np.sort(original[verified]).astype(np.int64),
+        gate_solves=solve.solves - 1,
+    )
