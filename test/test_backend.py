@@ -1218,7 +1218,8 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
     info = -1e8 * np.eye(d_of(dim))
     snapshot.graph.add_edges([0], [3], snapshot.graph.measurements[:1], info[None],
                              EdgeKind.LOOP_CLOSURE, check_definite=False)
-    apply(snapshot, run_optimization(snapshot, gn), "invalid", "indefinite")
+    # (the solver itself refuses the negative chi2 such a matrix produces)
+    apply(snapshot, run_optimization(snapshot, gn), "failed", "not positive semi-definite")
     # non-finite, malformed or diverged results
     snap, res = snapshot_and_result()
     res.poses[3, 0] = np.nan
