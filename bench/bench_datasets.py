@@ -266,27 +266,10 @@ def format_header(env: dict[str, object]) -> str:
 
 
 def our_config(overrides: dict[str, object], max_iterations: int, rel_tol: float) -> object:
-    """Build a SolverConfig with our stopping rule and the variant's overrides.
-
-    Fields that this version of SolverConfig does not have raise ``KeyError`` for
-    variant fields (the variant is then skipped); the stopping-rule tolerance is set
-    under whichever name SolverConfig uses.
-    """
-    import dataclasses
-
+    """Build a SolverConfig with the shared stopping rule and the variant's overrides."""
     from graph_slam_backend.solver import SolverConfig
 
-    names = {f.name for f in dataclasses.fields(SolverConfig)}
-    kwargs: dict[str, object] = {"max_iterations": max_iterations}
-    for tol_name in ("relative_tolerance", "rel_tol", "relative_chi2_tol", "rtol"):
-        if tol_name in names:
-            kwargs[tol_name] = rel_tol
-            break
-    missing = [key for key in overrides if key not in names]
-    if missing:
-        raise KeyError(f"SolverConfig has no field {', '.join(missing)}")
-    kwargs.update(overrides)
-    return SolverConfig(**kwargs)
+    return SolverConfig(max_iterations=max_iterations, relative_tolerance=rel_tol, **overrides)
 
 
 def run_ours(graph: object, config: object) -> RunOutcome:
@@ -431,7 +414,7 @@ def run_solver(solver: str, info: DatasetInfo, graph: object | None,
                 return _skip_row(info, solver, "our core is not importable")
             try:
                 config = our_config(OUR_VARIANTS[solver], args.max_iterations, args.rel_tol)
-            except (ImportError, KeyError) as exc:
+            except (ImportError, TypeError) as exc:
                 return _skip_row(info, solver, str(exc))
             outcome, times = best_of(lambda: run_ours(graph, config), args.repeat)
         else:
