@@ -93,6 +93,7 @@ from graph_slam_backend.atomic_file import atomic_write_text, keep_previous
 from graph_slam_backend.config import BackendConfig
 from graph_slam_backend.consistency import edge_distances, gated_optimize
 from graph_slam_backend.graph import EdgeKind, PoseGraph
+from graph_slam_backend.growable import GrowableArray
 from graph_slam_backend.information import (
     CovarianceLimits,
     InvalidCovarianceError,
@@ -479,30 +480,6 @@ def _psd_problem_3x3(m: list[list[float]]) -> str | None:
 
 
 # -------------------------------------------------------------------------- the back-end
-class _Rows:
-    """Append-only rows with amortized growth."""
-
-    def __init__(self, tail: tuple[int, ...], dtype: Any) -> None:
-        self._data = np.zeros((64,) + tail, dtype=dtype)
-        self.size = 0
-
-    def append(self, row: Any) -> None:
-        if self.size == self._data.shape[0]:
-            grown = np.zeros((2 * self.size,) + self._data.shape[1:], dtype=self._data.dtype)
-            grown[: self.size] = self._data
-            self._data = grown
-        self._data[self.size] = row
-        self.size += 1
-
-    def view(self) -> np.ndarray:
-        return self._data[: self.size]
-
-    def set(self, rows: np.ndarray) -> None:
-        self.size = 0
-        for row in rows:
-            self.append(row)
-
-
 def _default_counters() -> dict[str, int]:
     names = (
         "odometry_received", "odometry_accepted", "keyframes", "closures_received",
@@ -544,8 +521,8 @@ class Backend:
         self._store = PoseGraph(self.dim)
         self._pending_measurements: list[np.ndarray] = []  # keyframes not yet in _store
         self._pending_information: list[np.ndarray] = []
-        self._kf_stamps = _Rows((), np.int64)
-        self._kf_odom = _Rows((self.pose_size,), float)
+        self._kf_stamps = GrowableArray((), np.int64, 64)
+        self._kf_odom = GrowableArray((self.pose_size,), float, 64)
         max_age = cfg.odometry_history_seconds
         self._history = OdometryHistory(
             self.pose_size,
@@ -568,7 +545,8 @@ class Backend:
         self._applied_version = 0
         self._estimate_version = 0
         self._closure_version = 0
-        self._kf_edge = _Rows((), np.int64)  # odometry edge into each keyframe (-1: none)
+        # odometry edge into each keyframe (-1: none)
+        self._kf_edge = GrowableArray((), np.int64, 64)
         self._marginal_cache: tuple[tuple[int, int], int, np.ndarray] | None = None
         self._restart_pending = False
         self._warned: set[str] = set()
@@ -731,9 +709,9 @@ class Backend:
 
     def _first_keyframe(self, stamp: int, pose: np.ndarray, block: np.ndarray | None) -> int:
         index = self._store.add_pose(pose, fixed=True)
-        self._kf_edge.append(-1)
-        self._kf_stamps.append(stamp)
-        self._kf_odom.append(pose)
+        self._kf_edge.append_one(-1)
+        self._kf_stamps.append_one(stamp)
+        self._kf_odom.append_one(pose)
         self._start_interval(pose, block)
         self._count("keyframes")
         self._version += 1
@@ -817,8 +795,8 @@ class Backend:
         index = self._kf_stamps.size
         self._pending_measurements.append(rel)
         self._pending_information.append(info)
-        self._kf_stamps.append(stamp)
-        self._kf_odom.append(pose)
+        self._kf_stamps.append_one(stamp)
+        self._kf_odom.append_one(pose)
         self._start_interval(pose, block)
         self._count("keyframes")
         self._version += 1
@@ -851,8 +829,7 @@ class Backend:
             np.asarray(self._pending_information),
             EdgeKind.ODOMETRY,
         )
-        for edge in edges.tolist():
-            self._kf_edge.append(edge)
+        self._kf_edge.append(edges)
         self._pending_measurements.clear()
         self._pending_information.clear()
 
@@ -1618,14 +1595,14 @@ class Backend:
                           kinds, check_definite=False)
         graph = rebuilt
         self._store = graph
-        self._kf_stamps.set(stamps)
+        self._kf_stamps.replace(stamps)
         kf_edge = np.full(stamps.shape[0], -1, dtype=np.int64)
         odometry = np.flatnonzero(
             (graph.edge_kind == EdgeKind.ODOMETRY) & (graph.edge_j == graph.edge_i + 1)
         )
         kf_edge[graph.edge_j[odometry]] = odometry
-        self._kf_edge.set(kf_edge)
-        self._kf_odom.set(np.asarray(state["keyframe_odometry"], dtype=float))
+        self._kf_edge.replace(kf_edge)
+        self._kf_odom.replace(np.asarray(state["keyframe_odometry"], dtype=float))
         self._counters.update({k: int(v) for k, v in state["counters"].items()})
         self._closure_stamps = {
             int(e): (int(ti), int(tj)) for e, ti, tj in state.get("closure_stamps", [])

@@ -12,6 +12,7 @@ import numpy as np
 
 from graph_slam_backend import se3
 from graph_slam_backend.conventions import POSE_SIZE, TANGENT_SIZE
+from graph_slam_backend.growable import GrowableArray
 
 
 class EdgeKind(enum.IntEnum):
@@ -23,38 +24,6 @@ class EdgeKind(enum.IntEnum):
 
 class GraphError(ValueError):
     """Raised for an operation the graph cannot take (unknown pose, bad shape, NaN)."""
-
-
-class _Growable:
-    """A 2-D or higher array that grows along its first axis with doubling capacity."""
-
-    def __init__(self, tail: tuple, dtype: type) -> None:
-        self._data = np.zeros((8,) + tail, dtype=dtype)
-        self.size = 0
-
-    def view(self) -> np.ndarray:
-        return self._data[: self.size]
-
-    def append(self, rows: np.ndarray) -> None:
-        n = self.size + rows.shape[0]
-        if n > self._data.shape[0]:
-            grown = np.zeros((max(n, 2 * self._data.shape[0]),) + self._data.shape[1:],
-                             self._data.dtype)
-            grown[: self.size] = self._data[: self.size]
-            self._data = grown
-        self._data[self.size:n] = rows
-        self.size = n
-
-    def keep(self, mask: np.ndarray) -> None:
-        kept = self._data[: self.size][mask]
-        self._data[: kept.shape[0]] = kept
-        self.size = kept.shape[0]
-
-    def copy(self) -> _Growable:
-        out = _Growable.__new__(_Growable)
-        out._data = self._data.copy()
-        out.size = self.size
-        return out
 
 
 class PoseGraph:
@@ -77,13 +46,13 @@ class PoseGraph:
         self.pose_size = POSE_SIZE[dim]
         self.tangent_size = TANGENT_SIZE[dim]
         d = self.tangent_size
-        self._poses = _Growable((self.pose_size,), float)
-        self._fixed = _Growable((), bool)
-        self._ids = _Growable((), np.int64)
-        self._edge_ij = _Growable((2,), np.int64)
-        self._meas = _Growable((self.pose_size,), float)
-        self._info = _Growable((d, d), float)
-        self._kind = _Growable((), np.int8)
+        self._poses = GrowableArray((self.pose_size,), float)
+        self._fixed = GrowableArray((), bool)
+        self._ids = GrowableArray((), np.int64)
+        self._edge_ij = GrowableArray((2,), np.int64)
+        self._meas = GrowableArray((self.pose_size,), float)
+        self._info = GrowableArray((d, d), float)
+        self._kind = GrowableArray((), np.int8)
         self._id_to_index: dict[int, int] = {}
         self.structure_version = 0
 
