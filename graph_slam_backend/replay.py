@@ -409,7 +409,6 @@ def replay(
         LATCHED_QOS,
         BagReader,
         BagWriter,
-        decode_pose_with_covariance,
     )
     from msg_adapters import parse_frame_id_stamp
 
@@ -524,17 +523,10 @@ def replay(
                 if writer is not None and topic not in replaced:
                     writer.write_raw(topic, log_time, data)
                 if topic == odo_name:
-                    if fast:
-                        stamp, frame, child, pose7, cov = decode_pose_with_covariance(
-                            data, msgtype, store)
-                    else:
-                        try:
-                            stamp, frame, child, pose7, cov = _decode_slow(data, msgtype, store)
-                        except ValueError as exc:
-                            backend.count_rejected_odometry(
-                                _reason(exc), f"undecodable message: {exc}",
-                                getattr(exc, "reason", None))
-                            continue
+                    decoded = _decode(data, msgtype, store, fast, backend.count_rejected_odometry)
+                    if decoded is None:
+                        continue
+                    stamp, frame, child, pose7, cov = decoded
                     if is_odometry_msg:
                         outcome = add_odometry(stamp, pose7, cov, frame, child)
                     else:
@@ -544,17 +536,10 @@ def replay(
                         if outcome.keyframe is not None or outcome.closures_added:
                             state["graph"] = True
                 elif topic == loop_name:
-                    if fast:
-                        stamp, frame, _, pose7, cov = decode_pose_with_covariance(
-                            data, msgtype, store)
-                    else:
-                        try:
-                            stamp, frame, _, pose7, cov = _decode_slow(data, msgtype, store)
-                        except ValueError as exc:
-                            backend.count_rejected_closure(
-                                _reason(exc), f"undecodable message: {exc}",
-                                getattr(exc, "reason", None))
-                            continue
+                    decoded = _decode(data, msgtype, store, fast, backend.count_rejected_closure)
+                    if decoded is None:
+                        continue
+                    stamp, frame, _, pose7, cov = decoded
                     try:
                         stamp_i = parse_frame_id_stamp(frame)
                     except ValueError as exc:
@@ -634,6 +619,24 @@ def _reason(exc: Exception) -> str:
     from msg_adapters import InvalidPoseError
 
     return "invalid_pose" if isinstance(exc, InvalidPoseError) else "invalid_message"
+
+
+def _decode(data: bytes | memoryview, msgtype: str, store: Any, fast: bool,
+            count_rejected: Any) -> tuple | None:
+    """Decode one input message; a message the slow path refuses is counted, ``None`` returned.
+
+    ``count_rejected`` is the back-end's ``count_rejected_odometry`` or
+    ``count_rejected_closure``.
+    """
+    if fast:
+        from graph_slam_backend.bag_io import decode_pose_with_covariance
+
+        return decode_pose_with_covariance(data, msgtype, store)
+    try:
+        return _decode_slow(data, msgtype, store)
+    except ValueError as exc:
+        count_rejected(_reason(exc), f"undecodable message: {exc}", getattr(exc, "reason", None))
+        return None
 
 
 def _decode_slow(data: bytes | memoryview, msgtype: str, store: Any) -> tuple:
