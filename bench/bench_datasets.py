@@ -8,7 +8,7 @@ Run from the repository root::
 All solvers run in this one process, one after the other. Times cover the optimization
 only (file loading and result extraction are excluded); the reported time is the best
 of ``--repeat`` runs. Every final estimate is also scored with our own
-``graph_slam_backend.residuals.chi2`` so the chi2 values are comparable across solvers.
+``graph_slam_backend.solver.residuals.chi2`` so the chi2 values are comparable across solvers.
 See bench/README.md for the columns and for how each peer is configured.
 
 OpenBLAS: if ``OPENBLAS_CORETYPE`` or ``OPENBLAS_L2_SIZE`` is set (some machines set them
@@ -223,9 +223,9 @@ def our_linear_solver_info() -> str:
     else:
         cholmod = "cvxopt.cholmod importable"
     try:
-        from graph_slam_backend.linear_solvers import make_linear_solver
+        from graph_slam_backend.solver.linear_solvers import make_linear_solver
     except ImportError as exc:
-        return f"{cholmod}; graph_slam_backend.linear_solvers missing ({exc})"
+        return f"{cholmod}; graph_slam_backend.solver.linear_solvers missing ({exc})"
     return f"{cholmod}; linear_solver='auto' uses {make_linear_solver('auto').name!r}"
 
 
@@ -267,14 +267,14 @@ def format_header(env: dict[str, object]) -> str:
 
 def our_config(overrides: dict[str, object], max_iterations: int, rel_tol: float) -> object:
     """Build a SolverConfig with the shared stopping rule and the variant's overrides."""
-    from graph_slam_backend.solver import SolverConfig
+    from graph_slam_backend.solver.optimizer import SolverConfig
 
     return SolverConfig(max_iterations=max_iterations, relative_tolerance=rel_tol, **overrides)
 
 
 def run_ours(graph: object, config: object) -> RunOutcome:
     """Time one call of our ``optimize`` on ``graph``."""
-    from graph_slam_backend.solver import optimize
+    from graph_slam_backend.solver.optimizer import optimize
 
     start = time.perf_counter()
     res = optimize(graph, config)
@@ -353,7 +353,7 @@ def make_row(info: DatasetInfo, solver: str, outcome: RunOutcome, times: list[fl
     """Turn a run outcome into a table row, scoring its estimate with our chi2."""
     chi2_ours = None
     if graph is not None and outcome.poses is not None:
-        from graph_slam_backend.residuals import chi2
+        from graph_slam_backend.solver.residuals import chi2
 
         poses = outcome.poses
         if outcome.vertex_ids is not None:
@@ -391,9 +391,9 @@ def load_ours(path: Path) -> tuple[object | None, list[str]]:
         the graph is None.
     """
     try:
-        from graph_slam_backend.g2o_io import read_g2o
+        from graph_slam_backend.io.g2o import read_g2o
     except ImportError as exc:
-        return None, [f"graph_slam_backend.g2o_io not importable: {exc}"]
+        return None, [f"graph_slam_backend.io.g2o not importable: {exc}"]
     logger = logging.getLogger("graph_slam_backend")
     collect = _Collect()
     logger.addHandler(collect)
@@ -463,7 +463,7 @@ def bench_dataset(path: Path, args: argparse.Namespace) -> tuple[DatasetInfo, li
         print(f"  note: {info.reader_notes}; our solver skipped, peers not rescored",
               file=sys.stderr)
     else:
-        from graph_slam_backend.residuals import chi2
+        from graph_slam_backend.solver.residuals import chi2
 
         info.chi2_file_initial_ours = float(chi2(graph))
     rows = []

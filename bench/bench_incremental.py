@@ -8,14 +8,14 @@ Not a test; CI never runs it.  From the repository root::
 
 One process, three parts, each fed from the same file:
 
-1. **ours**: :class:`graph_slam_backend.backend.Backend` is fed exactly as a front-end
+1. **ours**: :class:`graph_slam_backend.backend.facade.Backend` is fed exactly as a front-end
    would feed it.  Vertex ``k`` becomes one odometry message at stamp
    ``1 s + k * 0.1 s`` (the back-end rejects stamp 0 as unset) whose pose is the
    composition of the file's odometry edges ``0 -> 1 -> ... -> k``
    (odom frame, starting at the identity), with ``odometry_covariance: delta``: the
    covariance of the motion since the previous message is the inverse of that edge's
    3x3 information, embedded at rows/cols (0, 1, 5) of the ROS 6x6
-   (:func:`graph_slam_backend.information.embed_2d`).  Keyframe thresholds are 0, so
+   (:func:`graph_slam_backend.noise.information.embed_2d`).  Keyframe thresholds are 0, so
    every message is a keyframe.  Every loop closure is sent right after the odometry
    message of its newer vertex, between the two vertex stamps, with the edge
    measurement as relative pose and its covariance along the axes of the older robot
@@ -27,10 +27,10 @@ One process, three parts, each fed from the same file:
    ``gtsam.noiseModel.Gaussian.Information`` of the file's information), a prior on
    pose 0, and an initial value for the new pose (the current estimate of the previous
    pose composed with the odometry measurement).
-3. **batch**: :func:`graph_slam_backend.solver.optimize` of the file (defaults), as the
+3. **batch**: :func:`graph_slam_backend.solver.optimizer.optimize` of the file (defaults), as the
    reference chi2.
 
-All chi2 values are our :func:`graph_slam_backend.residuals.chi2` on the file's graph
+All chi2 values are our :func:`graph_slam_backend.solver.residuals.chi2` on the file's graph
 (2D, so every solver is scored on the same cost).  Times: ``time.perf_counter`` (wall)
 and ``time.process_time`` (CPU of the whole process, all threads).  The feeding and the
 optimizations are timed separately.  Prints a markdown report on stdout; progress goes
@@ -61,20 +61,20 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from graph_slam_backend import se2  # noqa: E402
-from graph_slam_backend.backend import (  # noqa: E402
+from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
+from graph_slam_backend.backend.facade import (  # noqa: E402
     Backend,
     OptimizationSnapshot,
     pose_to_pose7,
     run_optimization,
 )
-from graph_slam_backend.config import BackendConfig  # noqa: E402
-from graph_slam_backend.g2o_io import read_g2o  # noqa: E402
-from graph_slam_backend.graph import PoseGraph  # noqa: E402
-from graph_slam_backend.information import embed_2d  # noqa: E402
-from graph_slam_backend.keyframes import adjoint, body_to_parent_covariance  # noqa: E402
-from graph_slam_backend.residuals import chi2  # noqa: E402
-from graph_slam_backend.solver import SolverConfig, optimize  # noqa: E402
+from graph_slam_backend.backend.keyframes import adjoint, body_to_parent_covariance  # noqa: E402
+from graph_slam_backend.geometry import se2  # noqa: E402
+from graph_slam_backend.graph.pose_graph import PoseGraph  # noqa: E402
+from graph_slam_backend.io.g2o import read_g2o  # noqa: E402
+from graph_slam_backend.noise.information import embed_2d  # noqa: E402
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
+from graph_slam_backend.solver.residuals import chi2  # noqa: E402
 
 DEFAULT_DATASET = REPO.parent / "shared" / "datasets" / "city10000.g2o"
 STAMP_STEP_NS = 100_000_000  # 0.1 s between vertices
@@ -532,7 +532,7 @@ def environment() -> list[str]:
         gtsam_version = importlib.metadata.version("gtsam")
     except importlib.metadata.PackageNotFoundError:
         gtsam_version = "not installed"
-    from graph_slam_backend.linear_solvers import make_linear_solver
+    from graph_slam_backend.solver.linear_solvers import make_linear_solver
 
     load = os.getloadavg()
     return [

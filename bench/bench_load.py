@@ -68,7 +68,7 @@ sys.path.insert(0, str(REPO_ROOT))
 from node_harness import BenchClient, isolate_ros, paced, start_node, stop_node  # noqa: E402
 
 T0_NS = 1_000_000_000_000  # stamp of the first message: 1000 s
-#: The back-end's per-optimization log line (graph_slam_backend.backend.Backend).
+#: The back-end's per-optimization log line (graph_slam_backend.backend.facade.Backend).
 OPTIMIZED_LINE = re.compile(
     r"optimized (\d+) keyframes, (\d+) edges: (\d+) iterations, chi2 \S+ -> \S+, "
     r"([0-9.]+) ms \((\w+)\)"
@@ -334,11 +334,11 @@ def history_settled_after(config: Any, rate: float, messages: int) -> int:
     """Message count after which the odometry history buffer never grows again.
 
     Replays ``messages`` appends at ``rate`` into the back-end's own
-    :class:`~graph_slam_backend.odometry_history.OdometryHistory` (bounded by
+    :class:`~graph_slam_backend.backend.odometry_history.OdometryHistory` (bounded by
     ``odometry_history_size`` and ``odometry_history_seconds``; its buffer doubles a few
     times before it settles) and returns the index of the last reallocation.
     """
-    from graph_slam_backend.odometry_history import OdometryHistory
+    from graph_slam_backend.backend.odometry_history import OdometryHistory
 
     age = config.odometry_history_seconds
     history = OdometryHistory(3, config.odometry_history_size,
@@ -455,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write samples and results here")
     args = parser.parse_args(argv)
 
-    from graph_slam_backend.config import BackendConfig
+    from graph_slam_backend.backend.config import BackendConfig
 
     env = isolate_ros("bench_load_log_")
     traj = Trajectory(rate=args.rate, speed=args.speed, lap=args.lap, move_s=args.move,

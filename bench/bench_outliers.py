@@ -1,13 +1,13 @@
 """Wrong loop closures: ATE of the robust settings against the clean graph's, side by side.
 
 For each dataset with ground truth (m3500, city10000 in ../shared/datasets), random wrong loop
-closures are added (graph_slam_backend.simulation.add_wrong_closures: random pose pairs, random
+closures are added (graph_slam_backend.eval.simulation.add_wrong_closures: random pose pairs, random
 measurements, the information of a real closure) at each fraction, and every method optimizes
 from the file's (odometry) initial estimate. ATE is the position RMSE after SE(2) alignment
 against ``*_groundtruth.g2o``. Prints a markdown table; numbers are not asserted anywhere.
 
 Besides the simulated scenarios of the tests, two synthetic ones are run too (``manhattan``,
-``helix``: graph_slam_backend.simulation, 2000 poses, ground truth known).
+``helix``: graph_slam_backend.eval.simulation, 2000 poses, ground truth known).
 
 Usage: ``.venv/bin/python bench/bench_outliers.py [m3500 city10000 manhattan helix]
 [--fractions 0.1 0.25]``
@@ -19,12 +19,12 @@ import argparse
 import time
 from pathlib import Path
 
-from graph_slam_backend.g2o_io import read_g2o
-from graph_slam_backend.robust import RobustKernel, RobustKernels
-from graph_slam_backend.robust_pipeline import optimize_robust
-from graph_slam_backend.simulation import SimulationConfig, add_wrong_closures, simulate
-from graph_slam_backend.solver import SolverConfig, optimize
-from graph_slam_backend.trajectory_metrics import absolute_trajectory_error
+from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
+from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error
+from graph_slam_backend.io.g2o import read_g2o
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
+from graph_slam_backend.solver.robust_pipeline import optimize_robust
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 

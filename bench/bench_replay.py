@@ -4,13 +4,13 @@
 [--period 1.0] [--full-duration 600] [--outputs node|optimizations] [--skip-full]
 [--keep DIR] [--json FILE]``
 
-Makes a long bag with :mod:`graph_slam_backend.make_bag` (default: 1 hour of 20 Hz
+Makes a long bag with :mod:`graph_slam_backend.bags.make_bag` (default: 1 hour of 20 Hz
 odometry = 72 001 messages, one graph node per second, loop closures), then measures, each
 as one ``time.perf_counter()`` interval:
 
 1. ``read``: iterating the raw messages with rosbags (:class:`BagReader`);
 2. ``decode``: per-message cost of ``typestore.deserialize_cdr`` + the msg_adapters reader
-   against :func:`~graph_slam_backend.bag_io.decode_pose_with_covariance`;
+   against :func:`~graph_slam_backend.bags.bag_io.decode_pose_with_covariance`;
 3. ``ingest``: the replay with only the final optimization and no output bag: reading,
    decoding and :meth:`Backend.add_odometry` / ``add_loop_closure`` for every message
    (the "odometry messages per second" figure; target >= 20 000/s);
@@ -40,9 +40,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from graph_slam_backend.bag_io import BagReader, decode_pose_with_covariance  # noqa: E402
-from graph_slam_backend.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402
-from graph_slam_backend.replay import ReplayOptions, load_parameters, replay  # noqa: E402
+from graph_slam_backend.bags.bag_io import BagReader, decode_pose_with_covariance  # noqa: E402
+from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402
+from graph_slam_backend.bags.replay import ReplayOptions, load_parameters, replay  # noqa: E402
 
 PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 

@@ -5,7 +5,7 @@ runs the peer's optimizer under a stopping rule equivalent to ours (relative chi
 decrease below ``rel_tol``, at most ``max_iterations`` iterations) and returns a
 :class:`PeerResult` with the timing of the optimization alone (loading and result
 extraction are excluded) and the final estimate in our pose convention, so the caller
-can evaluate it with ``graph_slam_backend.residuals.chi2``.
+can evaluate it with ``graph_slam_backend.solver.residuals.chi2``.
 
 This module is benchmark harness code only; it is not imported by the package or the
 test suite.

@@ -1,124 +1,12 @@
-"""Command line: optimize a g2o file.
+"""``python -m graph_slam_backend.optimize``, the documented entry point.
 
-``optimize INPUT.g2o [-o OUTPUT.g2o] [--algorithm gn|lm|auto] [--max-iterations N] [--json]``
-``[--robust] [--loop-kernel NAME[:WIDTH]] [--odometry-kernel NAME[:WIDTH]]``,
-also ``python -m graph_slam_backend.optimize`` and ``ros2 run graph_slam_backend optimize``.
-Edges between consecutive vertex ids are odometry, all others loop closures. With wrong loop
-closures in the file, ``--robust`` runs :func:`graph_slam_backend.robust_pipeline.optimize_robust`
-(DCS stages, then least squares over the consistent closures); see the README for measurements.
+The code is in :mod:`graph_slam_backend.tools.optimize`.
 """
 
-from __future__ import annotations
-
-import argparse
-import json
-import logging
 import sys
 
-from graph_slam_backend.g2o_io import G2oParseError, G2oReport, read_g2o, write_g2o
-from graph_slam_backend.graph import PoseGraph
-from graph_slam_backend.robust import RobustKernel, RobustKernels
-from graph_slam_backend.robust_pipeline import optimize_robust
-from graph_slam_backend.solver import OptimizationResult, SolverConfig, optimize
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """Return the argument parser of the command."""
-    parser = argparse.ArgumentParser(prog="optimize", description=__doc__.splitlines()[0])
-    parser.add_argument("input", help="g2o file to optimize")
-    parser.add_argument("-o", "--output", help="write the optimized graph here (g2o)")
-    parser.add_argument("--algorithm", choices=("auto", "gn", "lm"), default="auto",
-                        help="auto: Gauss-Newton with a Levenberg-Marquardt fallback (default)")
-    parser.add_argument("--max-iterations", type=int, default=100, metavar="N")
-    parser.add_argument("--initialization", choices=("chordal", "none"), default="chordal",
-                        help="chordal (default) or none: start from the file's estimate")
-    parser.add_argument("--linear-solver", choices=("auto", "scipy", "cholmod"), default="auto")
-    parser.add_argument("--indefinite-information", choices=("repair", "keep", "error"),
-                        default="repair",
-                        help="what to do with information matrices that are not positive "
-                             "definite (default: replace by the nearest positive definite)")
-    parser.add_argument("--robust", action="store_true",
-                        help="reject wrong loop closures (DCS stages, then a clean refit)")
-    parser.add_argument("--loop-kernel", type=_kernel, default=RobustKernel(),
-                        metavar="NAME[:WIDTH]",
-                        help="robust kernel on loop closures: none, huber, cauchy or dcs")
-    parser.add_argument("--odometry-kernel", type=_kernel, default=RobustKernel(),
-                        metavar="NAME[:WIDTH]", help="robust kernel on odometry edges")
-    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    return parser
-
-
-def _kernel(text: str) -> RobustKernel:
-    """Parse ``NAME[:WIDTH]`` into a kernel (argparse type)."""
-    name, _, width = text.partition(":")
-    try:
-        return RobustKernel(name, float(width) if width else 1.0)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
-            rejected: int | None = None) -> dict:
-    """Return the JSON summary of a run (``rejected``: loop closures dropped by --robust)."""
-    return {
-        "rejected_loop_closures": rejected,
-        "vertices": graph.num_poses,
-        "edges": graph.num_edges,
-        "dimension": graph.dim,
-        "iterations": result.iterations,
-        "chi2_initial": result.chi2_initial,
-        "chi2_final": result.chi2_final,
-        "chi2_history": result.chi2_history,
-        "time_s": result.time_s,
-        "status": result.status,
-        "message": result.message,
-        "initialization": result.initialization,
-        "algorithm": result.algorithm,
-        "linear_solver": result.linear_solver,
-        "unknown_tags": report.unknown_tags,
-        "indefinite_information": report.indefinite_information,
-    }
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run the command; return the exit status (0 converged, 1 not converged, 2 bad input)."""
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
-    if args.max_iterations < 0:
-        print("optimize: --max-iterations must be >= 0", file=sys.stderr)
-        return 2
-    report = G2oReport()
-    try:
-        graph = read_g2o(args.input, report, indefinite=args.indefinite_information)
-    except (OSError, G2oParseError) as exc:
-        print(f"optimize: {args.input}: {exc}", file=sys.stderr)
-        return 2
-    config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
-                          initialization=args.initialization, linear_solver=args.linear_solver,
-                          kernels=RobustKernels(args.odometry_kernel, args.loop_kernel))
-    rejected = None
-    if args.robust:
-        robust = optimize_robust(graph, config)
-        result, rejected = robust.final, robust.rejected
-        result.time_s = robust.time_s
-    else:
-        result = optimize(graph, config)
-    if args.output:
-        out = graph.copy()
-        out.set_poses(result.poses)
-        if rejected is not None:
-            out.remove_edges(rejected)
-        write_g2o(out, args.output)
-    if args.json:
-        count = None if rejected is None else int(rejected.size)
-        print(json.dumps(summary(graph, result, report, count)))
-    else:
-        print(f"{args.input}: {graph.num_poses} vertices, {graph.num_edges} edges, "
-              f"{result.status} after {result.iterations} iterations "
-              f"({result.algorithm}, {result.linear_solver}), chi2 {result.chi2_initial:.6g} -> "
-              f"{result.chi2_final:.10g} in {result.time_s:.3f} s")
-    return 0 if result.status in ("converged", "max_iterations") else 1
-
+from graph_slam_backend.tools.optimize import *  # noqa: F401,F403  (the public names, for imports)
+from graph_slam_backend.tools.optimize import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -74,7 +74,7 @@ def make_pose_with_covariance_stamped(
     ----------
     cov6
         ROS covariance ``(6, 6)`` or ``(36,)`` (already in ROS
-        parameterization; see :mod:`graph_slam_backend.information`).
+        parameterization; see :mod:`graph_slam_backend.noise.information`).
     """
     pwc = types.PoseWithCovariance(
         pose=array_to_pose(pose7, types), covariance=covariance_to_msg_array(cov6)

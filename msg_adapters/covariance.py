@@ -1,7 +1,7 @@
 """Covariance fields: flat row-major ``float64[36]`` <-> ``(6, 6)`` arrays.
 
 Only the layout is handled here.  Validation, clamping and the conversion to
-information matrices live in :mod:`graph_slam_backend.information`.
+information matrices live in :mod:`graph_slam_backend.noise.information`.
 """
 
 from __future__ import annotations

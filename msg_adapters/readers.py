@@ -30,7 +30,7 @@ def pose_with_covariance_to_arrays(
         ``(7,)``, validated, unit quaternion.
     cov6 : numpy.ndarray
         ``(6, 6)`` ROS covariance as published (not validated; see
-        :func:`graph_slam_backend.information.covariance_to_information`).
+        :func:`graph_slam_backend.noise.information.covariance_to_information`).
 
     Raises
     ------

@@ -10,24 +10,24 @@ import math
 import numpy as np
 import pytest
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.backend import (
+from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.facade import (
     Backend,
     OptimizationResult,
     pose7_to_pose,
     pose_to_pose7,
     run_optimization,
 )
-from graph_slam_backend.config import BackendConfig
-from graph_slam_backend.graph import EdgeKind, PoseGraph
-from graph_slam_backend.information import (
+from graph_slam_backend.backend.keyframes import IntervalCovariance, adjoint, propagate_covariance
+from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange, slerp
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.noise.information import (
     covariance_to_information,
     embed_2d,
     g2o_to_ros_covariance,
 )
-from graph_slam_backend.keyframes import IntervalCovariance, adjoint, propagate_covariance
-from graph_slam_backend.odometry_history import OdometryHistory, StampOutOfRange, slerp
-from graph_slam_backend.solver import SolverConfig, optimize
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 
 T0 = 1_700_000_000_000_000_000  # a realistic epoch stamp in ns
 DT = 50_000_000  # 20 Hz
@@ -413,7 +413,7 @@ def test_unknown_odometry_covariance_default_warned_once_or_rejected(dim, caplog
     std = [0.1, 0.1, 0.1, 0.02, 0.02, 0.02]
     b = Backend(config(dim, keyframe_distance=0.0, odometry_stddev=std))
     poses = curvy_trajectory(6, dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
         for k, p in enumerate(poses):
             assert b.add_odometry(T0 + k * DT, pose_to_pose7(p, dim), np.zeros(36)).accepted
     assert sum("all zero" in r.getMessage() for r in caplog.records) == 1
@@ -462,7 +462,7 @@ def test_rejected_odometry_changes_nothing(dim, caplog):
     ]
     for args, kwargs, reason in cases:
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+        with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
             out = b.add_odometry(*args, **kwargs)
         assert not out.accepted and out.reason == reason, (reason, out)
         assert any(reason in r.getMessage() for r in caplog.records)
@@ -611,7 +611,7 @@ def test_rejected_closures_leave_graph_and_estimate_unchanged(dim, caplog):
     ]
     for args, kwargs, reason in cases:
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+        with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
             out = b.add_loop_closure(*args, **kwargs)
         assert out.status == "rejected" and out.reason == reason, (reason, out)
         assert any(reason in r.getMessage() for r in caplog.records)
@@ -807,7 +807,7 @@ def test_outputs_map_to_odom_corrected_pose_segments(dim):
 
 @pytest.mark.parametrize("dim", DIMS)
 def test_corrected_pose_covariance_at_a_keyframe_is_the_marginal(dim):
-    from graph_slam_backend.covariance import marginal_covariances
+    from graph_slam_backend.solver.marginals import marginal_covariances
 
     odom, _, loops, odo_cov, loop_cov = simulated_run(dim, n=160)
     b = Backend(config(dim, keyframe_distance=0.0))
@@ -999,7 +999,7 @@ def wrong_closure(dim, i=30, j=140):
 @pytest.mark.parametrize("dim", DIMS)
 def test_defaults_keep_a_wrong_closure_from_wrecking_the_map(dim, caplog):
     clean, _ = run_with_closures(dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
         dirty, _ = run_with_closures(dim, extra=[wrong_closure(dim)])
     assert clean.counters["closures_rejected_inconsistent"] == 0
     assert dirty.counters["closures_rejected_inconsistent"] == 1
@@ -1135,7 +1135,7 @@ def test_gate_on_a_result_not_from_run_optimization(dim, caplog):
     before = b.keyframe_poses()
     snapshot = b.prepare_optimization()
     result = optimize(snapshot.graph, snapshot.solver_config)  # no gate
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
         summary = b.apply_optimization(snapshot, result)
     assert not summary.accepted and summary.status == "inconsistent"
     assert summary.closures_rejected == 1 and "contradict" in summary.message
@@ -1240,7 +1240,7 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
     def boom(*args, **kwargs):
         raise FloatingPointError("overflow in the step")
 
-    monkeypatch.setattr("graph_slam_backend.backend.gated_optimize", boom)
+    monkeypatch.setattr("graph_slam_backend.backend.facade.gated_optimize", boom)
     snapshot = b.prepare_optimization()
     result = run_optimization(snapshot)
     assert result.status == "failed"

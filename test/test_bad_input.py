@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import msg_adapters as ma
-from graph_slam_backend import se2, se3
-from graph_slam_backend.backend import Backend, pose_to_pose7
-from graph_slam_backend.config import BackendConfig
-from graph_slam_backend.information import embed_2d
+from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.facade import Backend, pose_to_pose7
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.noise.information import embed_2d
 
 T0 = 1_700_000_000_000_000_000
 DT = 50_000_000  # 20 Hz
@@ -207,7 +207,7 @@ def test_bad_odometry_is_rejected_and_changes_nothing(dim, case, make, reason, d
     before = state(b)
     counters = b.counters
     args, kwargs = make(dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
         out = b.add_odometry(*args, **kwargs)
     assert not out.accepted and out.reason == reason and out.detail == detail, out
     assert any(f"({reason})" in r.getMessage() for r in caplog.records)
@@ -238,7 +238,7 @@ def test_fixed_mode_ignores_a_corrupt_covariance_but_not_a_corrupt_pose(dim):
 def test_all_zero_odometry_covariance_default_or_reject(dim, caplog):
     b = prepared(dim)
     truth = trajectory(N + 40, dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
         for k in range(N, N + 40):
             assert b.add_odometry(stamp(k), pose_to_pose7(truth[k], dim), np.zeros(36)).accepted
     assert sum("all zero" in r.getMessage() for r in caplog.records) == 1  # warned once
@@ -345,7 +345,7 @@ def test_bad_closure_is_rejected_and_changes_nothing(dim, case, make, reason, de
         last = int(b.keyframe_stamps()[-1])
         make = _stamps(last, last + DT)
     args, kwargs = make(dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend"):
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
         out = b.add_loop_closure(*args, **kwargs)
     assert out.status == "rejected" and out.reason == reason and out.detail == detail, out
     assert any(f"({reason})" in r.getMessage() for r in caplog.records)

@@ -1,4 +1,4 @@
-"""Bag I/O (graph_slam_backend.bag_io) and bag making (graph_slam_backend.make_bag).
+"""Bag I/O (graph_slam_backend.bags.bag_io) and bag making (graph_slam_backend.bags.make_bag).
 
 Written bags must read back identically with rosbags, with mcap + mcap_ros2 and with
 rclpy.serialization, and carry the metadata rosbag2 Jazzy needs.
@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from graph_slam_backend import se2
-from graph_slam_backend.bag_io import (
+from graph_slam_backend.bags.bag_io import (
     LATCHED_QOS,
     BagReader,
     BagWriter,
@@ -24,8 +23,9 @@ from graph_slam_backend.bag_io import (
     jazzy_typestore,
     make_qos,
 )
-from graph_slam_backend.graph import EdgeKind
-from graph_slam_backend.make_bag import MakeBagConfig, bag_form, simulate_source, write_bag
+from graph_slam_backend.bags.make_bag import MakeBagConfig, bag_form, simulate_source, write_bag
+from graph_slam_backend.geometry import se2
+from graph_slam_backend.graph.pose_graph import EdgeKind
 from msg_adapters import (
     RosbagsTypes,
     make_odometry,

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from graph_slam_backend.config import (
+from graph_slam_backend.backend.config import (
     BackendConfig,
     ConfigError,
     config_from_yaml_dict,
@@ -36,8 +36,8 @@ def test_defaults_are_valid():
 
 
 def test_kernel_choices_match_the_solver():
-    from graph_slam_backend.config import KERNELS as CONFIG_KERNELS
-    from graph_slam_backend.robust import KERNELS
+    from graph_slam_backend.backend.config import KERNELS as CONFIG_KERNELS
+    from graph_slam_backend.solver.kernels import KERNELS
 
     assert CONFIG_KERNELS == KERNELS
     for name in KERNELS:

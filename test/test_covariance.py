@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend.covariance import marginal_covariances, relative_covariance
-from graph_slam_backend.graph import GraphError
-from graph_slam_backend.linear_system import build_pattern, edge_blocks, fill
-from graph_slam_backend.residuals import linearize
-from graph_slam_backend.simulation import SimulationConfig, simulate
-from graph_slam_backend.solver import optimize
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.graph.pose_graph import GraphError
+from graph_slam_backend.solver.linear_system import build_pattern, edge_blocks, fill
+from graph_slam_backend.solver.marginals import marginal_covariances, relative_covariance
+from graph_slam_backend.solver.optimizer import optimize
+from graph_slam_backend.solver.residuals import linearize
 
 
 def dense_h(graph, fixed):

@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from graph_slam_backend.g2o_io import G2oParseError, parse_g2o
+from graph_slam_backend.io.g2o import G2oParseError, parse_g2o
 
 TAGS = ["VERTEX_SE2", "EDGE_SE2", "VERTEX_SE3:QUAT", "EDGE_SE3:QUAT", "FIX", "#", "UNKNOWN_TAG"]
 NUMBER = st.one_of(

@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend.g2o_io import (
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.io.g2o import (
     G2oParseError,
     G2oReport,
     format_g2o,
@@ -11,9 +13,7 @@ from graph_slam_backend.g2o_io import (
     read_g2o,
     write_g2o,
 )
-from graph_slam_backend.graph import EdgeKind
-from graph_slam_backend.residuals import chi2
-from graph_slam_backend.simulation import SimulationConfig, simulate
+from graph_slam_backend.solver.residuals import chi2
 
 SE2_TEXT = """\
 # a comment
@@ -111,7 +111,7 @@ def test_write_is_atomic_and_keeps_old_file_on_failure(tmp_path, monkeypatch):
     def boom(*_args, **_kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr("graph_slam_backend.atomic_file.os.fsync", boom)
+    monkeypatch.setattr("graph_slam_backend.io.atomic_file.os.fsync", boom)
     with pytest.raises(OSError):
         write_g2o(graph, path)
     assert path.read_text() == before

@@ -1,11 +1,11 @@
-"""Tests of graph_slam_backend.information (covariance <-> information)."""
+"""Tests of graph_slam_backend.noise.information (covariance <-> information)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from graph_slam_backend.information import (
+from graph_slam_backend.noise.information import (
     DEFAULT_UNUSED_VARIANCE,
     INDICES_2D,
     J_DIAG,

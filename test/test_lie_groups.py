@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend import se2, se3
+from graph_slam_backend.geometry import se2, se3
 
 
 def random_se2(rng, n):

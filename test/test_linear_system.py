@@ -2,11 +2,15 @@
 
 import numpy as np
 
-from graph_slam_backend.graph import PoseGraph
-from graph_slam_backend.linear_solvers import ScipyCholesky, cholmod_available, make_linear_solver
-from graph_slam_backend.linear_system import build_pattern, edge_blocks, expand_step, fill
-from graph_slam_backend.residuals import linearize
-from graph_slam_backend.simulation import SimulationConfig, simulate
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.linear_solvers import (
+    ScipyCholesky,
+    cholmod_available,
+    make_linear_solver,
+)
+from graph_slam_backend.solver.linear_system import build_pattern, edge_blocks, expand_step, fill
+from graph_slam_backend.solver.residuals import linearize
 
 
 def assemble(graph, fixed):

@@ -6,10 +6,10 @@ rclpy node of its own.  One 2D node process is shared by the module (the tests b
 each other in file order); the 3D test starts its own.
 
 The traffic is generated from a known simulated graph
-(:func:`graph_slam_backend.simulation.simulate`): the odometry is the composed
+(:func:`graph_slam_backend.eval.simulation.simulate`): the odometry is the composed
 measurements, as a front-end accumulates them, and every message is a keyframe
 (``keyframe_distance = keyframe_angle = 0``), so the node's graph is the simulated graph
-and its optimum must match a batch :func:`graph_slam_backend.solver.optimize` of it.
+and its optimum must match a batch :func:`graph_slam_backend.solver.optimizer.optimize` of it.
 """
 
 from __future__ import annotations
@@ -34,12 +34,12 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from ros_harness import LATCHED_QOS, NODE, NodeProcess, ros_client  # noqa: E402
 
 import msg_adapters  # noqa: E402
-from graph_slam_backend import se2  # noqa: E402
-from graph_slam_backend.g2o_io import read_g2o  # noqa: E402
-from graph_slam_backend.graph import EdgeKind, PoseGraph  # noqa: E402
-from graph_slam_backend.keyframes import body_to_parent_covariance  # noqa: E402
-from graph_slam_backend.simulation import SimulationConfig, simulate  # noqa: E402
-from graph_slam_backend.solver import SolverConfig, optimize  # noqa: E402
+from graph_slam_backend.backend.keyframes import body_to_parent_covariance  # noqa: E402
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate  # noqa: E402
+from graph_slam_backend.geometry import se2  # noqa: E402
+from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph  # noqa: E402
+from graph_slam_backend.io.g2o import read_g2o  # noqa: E402
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
 
 T0_NS = 1_000_000_000_000  # first stamp: 1000 s
 DT_NS = 100_000_000  # 0.1 s between odometry messages
@@ -120,7 +120,7 @@ def _ros_covariance(information: np.ndarray, dim: int) -> np.ndarray:
     2D: the (x, y, yaw) block is the inverse information at rows/cols (0, 1, 5).  3D: the
     g2o EDGE_SE3:QUAT information is over the quaternion vector part, half the rotation
     vector, so Cov_ros = J^-1 inv(info) J^-1 with J = diag(1, 1, 1, 1/2, 1/2, 1/2)
-    (see graph_slam_backend.information).
+    (see graph_slam_backend.noise.information).
     """
     cov = np.linalg.inv(information)
     if dim == 3:

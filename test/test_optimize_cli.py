@@ -6,10 +6,10 @@ import sys
 
 import numpy as np
 
-from graph_slam_backend.g2o_io import read_g2o, write_g2o
-from graph_slam_backend.optimize import main
-from graph_slam_backend.residuals import chi2
-from graph_slam_backend.simulation import SimulationConfig, simulate
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.io.g2o import read_g2o, write_g2o
+from graph_slam_backend.solver.residuals import chi2
+from graph_slam_backend.tools.optimize import main
 
 KEYS = {"vertices", "edges", "iterations", "chi2_initial", "chi2_final", "time_s", "status"}
 
@@ -45,7 +45,7 @@ def test_module_entry_point(tmp_path):
 
 
 def test_robust_kernel_options(tmp_path, capsys):
-    from graph_slam_backend.simulation import add_wrong_closures
+    from graph_slam_backend.eval.simulation import add_wrong_closures
 
     clean = simulate(SimulationConfig(num_poses=200))
     graph, _ = add_wrong_closures(clean.graph, 0.2, 1)

@@ -22,9 +22,9 @@ import numpy as np
 import pytest
 from ros_harness import start_node
 
-from graph_slam_backend.bag_io import BagReader
-from graph_slam_backend.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.replay import replay
+from graph_slam_backend.bags.bag_io import BagReader
+from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
+from graph_slam_backend.bags.replay import replay
 
 NODE_MODULE = Path(__file__).resolve().parents[1] / "graph_slam_backend" / "node.py"
 

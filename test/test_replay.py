@@ -1,4 +1,4 @@
-"""Offline replay (graph_slam_backend.replay) of bags made by graph_slam_backend.make_bag.
+"""Offline replay (graph_slam_backend.bags.replay) of bags made by graph_slam_backend.bags.make_bag.
 
 Round trip: with parameters that make every graph node a keyframe and carry the graph's
 information, replaying a bag rebuilds the graph the bag encodes, and the optimized poses
@@ -16,18 +16,18 @@ import numpy as np
 import pytest
 import yaml
 
-from graph_slam_backend.backend import pose_to_pose7
-from graph_slam_backend.bag_io import BagReader, BagWriter, jazzy_typestore
-from graph_slam_backend.config import parameters_yaml
-from graph_slam_backend.g2o_io import read_g2o
-from graph_slam_backend.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.replay import (
+from graph_slam_backend.backend.config import parameters_yaml
+from graph_slam_backend.backend.facade import pose_to_pose7
+from graph_slam_backend.bags.bag_io import BagReader, BagWriter, jazzy_typestore
+from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
+from graph_slam_backend.bags.replay import (
     ReplayOptions,
     ReplayTopics,
     load_parameters,
     replay,
 )
-from graph_slam_backend.solver import SolverConfig, optimize
+from graph_slam_backend.io.g2o import read_g2o
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from msg_adapters import RosbagsTypes, make_pose_with_covariance_stamped, path_to_arrays
 
 REPO = Path(__file__).resolve().parents[1]
@@ -230,7 +230,7 @@ def test_cli_with_topic_parameters(tmp_path):
 
 
 def test_demo_runs(tmp_path, capsys):
-    from graph_slam_backend.demo import main as demo_main
+    from graph_slam_backend.tools.demo import main as demo_main
 
     assert demo_main(["--duration", "80", "--out", str(tmp_path / "demo")]) == 0
     text = capsys.readouterr().out

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend import residuals, se2, se3
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.solver import residuals
 
 H = 1e-6
 

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from graph_slam_backend.graph import EdgeKind
-from graph_slam_backend.robust import RobustKernel, RobustKernels, RobustPipelineConfig
-from graph_slam_backend.robust_pipeline import optimize_robust
-from graph_slam_backend.simulation import SimulationConfig, add_wrong_closures, simulate
-from graph_slam_backend.solver import SolverConfig, optimize
+from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
+from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels, RobustPipelineConfig
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
+from graph_slam_backend.solver.robust_pipeline import optimize_robust
 
 
 def ate(poses, truth):

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.graph import PoseGraph
-from graph_slam_backend.residuals import chi2, edge_errors
-from graph_slam_backend.simulation import SimulationConfig, simulate
-from graph_slam_backend.solver import SolverConfig, optimize
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
+from graph_slam_backend.solver.residuals import chi2, edge_errors
 
 
 def reference_optimum(graph):

@@ -1,12 +1,11 @@
-"""ATE / RPE after SE(2)/SE(3) alignment (graph_slam_backend.trajectory_metrics)."""
+"""ATE / RPE after SE(2)/SE(3) alignment (graph_slam_backend.eval.trajectory_metrics)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.trajectory_metrics import (
+from graph_slam_backend.eval.trajectory_metrics import (
     absolute_trajectory_error,
     align_trajectory,
     apply_alignment,
@@ -14,6 +13,7 @@ from graph_slam_backend.trajectory_metrics import (
     relative_pose_error,
     umeyama_alignment,
 )
+from graph_slam_backend.geometry import se2, se3
 
 
 def _trajectory(dim: int, n: int = 60, seed: int = 0) -> np.ndarray:

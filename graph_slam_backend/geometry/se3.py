@@ -1,7 +1,7 @@
 """Batch-first SE(3) functions on poses ``(x, y, z, qx, qy, qz, qw)``.
 
 Quaternions are ``(x, y, z, w)`` (ROS and g2o order) and are Hamilton quaternions: the
-rotation matrix of ``p * q`` is ``R(p) @ R(q)``. See :mod:`graph_slam_backend.conventions`.
+rotation matrix of ``p * q`` is ``R(p) @ R(q)``. See :mod:`graph_slam_backend.geometry.conventions`.
 """
 
 import numpy as np

@@ -2,7 +2,7 @@
 
 2D follows g2o's ``EDGE_SE2`` with component-wise increments; 3D follows g2o's
 ``EDGE_SE3:QUAT`` with right-multiplied increments whose rotation part is a quaternion vector
-part (see :mod:`graph_slam_backend.conventions`). ``A`` is ``de/d(dx_i)``, ``B`` is
+part (see :mod:`graph_slam_backend.geometry.conventions`). ``A`` is ``de/d(dx_i)``, ``B`` is
 ``de/d(dx_j)``, both at ``dx = 0``.
 """
 
@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.graph import PoseGraph
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.pose_graph import PoseGraph
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.graph import PoseGraph
-from graph_slam_backend.linear_solvers import SparseCholesky
-from graph_slam_backend.linear_system import build_pattern, edge_blocks, expand_step, fill
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.linear_solvers import SparseCholesky
+from graph_slam_backend.solver.linear_system import build_pattern, edge_blocks, expand_step, fill
 
 
 @dataclass

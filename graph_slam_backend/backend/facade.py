@@ -7,10 +7,10 @@ Data flow
 ---------
 * :meth:`Backend.add_odometry` takes the pose of ``base_frame`` in ``odom_frame`` (as a
   front-end accumulates it) with its ROS 6x6 covariance.  A keyframe (graph pose) is made
-  when the :class:`~graph_slam_backend.keyframes.KeyframePolicy` says so; it starts at the
+  when the :class:`~graph_slam_backend.backend.keyframes.KeyframePolicy` says so; it starts at the
   latest optimized pose composed with the odometry since the previous keyframe and is
   linked to it by an odometry edge whose measurement is ``between(O_prev, O_now)`` and whose
-  information comes from the interval covariance (see :mod:`graph_slam_backend.keyframes`
+  information comes from the interval covariance (see :mod:`graph_slam_backend.backend.keyframes`
   for the three ``odometry_covariance`` modes and their formulas).
 * :meth:`Backend.add_loop_closure` takes ``Z``, the pose of the robot at ``t_j`` (newer)
   in the robot frame at ``t_i`` (older).  It is re-expressed between the keyframes ``k``,
@@ -19,7 +19,7 @@ Data flow
       Z_kl = inv(O_k) O(t_i) * Z * inv(O(t_j)) O_l
 
   where ``O(t)`` is the odometry pose at ``t`` (interpolated between the bracketing
-  messages, see :mod:`graph_slam_backend.odometry_history`; exact at a message stamp, and a
+  messages, see :mod:`graph_slam_backend.backend.odometry_history`; exact at a message stamp, and a
   keyframe's own stamp is always exact even after the history dropped it).  With
   ``B = inv(O(t_j)) O_l`` and ``Z_kl = A Z B``, a right perturbation of ``Z`` becomes
   ``Ad(B^-1)`` times itself on ``Z_kl``, so ``C_kl = Ad(B^-1) C Ad(B^-1)^T``.
@@ -54,7 +54,7 @@ warned once).  Loop closures: the stamp and pose reasons above, ``stamp_order``,
 ``unknown_stamp`` (before the first odometry), ``too_old`` (outside the kept history and
 not a keyframe stamp), ``future_stamp`` (more than ``closure_future_seconds`` ahead of the
 odometry; nearer ones wait in the queue), ``queue_full``, ``self_loop``, the covariance
-reasons of :func:`~graph_slam_backend.information.covariance_to_information`
+reasons of :func:`~graph_slam_backend.noise.information.covariance_to_information`
 (``all_zero`` by default) and ``inconsistent`` (the consistency gate).  Variances above
 ``max_variance`` (ROS "unused axis" values such as 1e10) are lowered to it, keeping the
 correlations, before a covariance is compounded or re-anchored.
@@ -63,7 +63,7 @@ Robustness
 ----------
 * Robust kernels per edge kind (``loop_closure_kernel``, ``odometry_kernel``) go into
   :meth:`Backend.solver_config`.
-* Consistency gate (``loop_closure_max_error``, :mod:`graph_slam_backend.consistency`):
+* Consistency gate (``loop_closure_max_error``, :mod:`graph_slam_backend.solver.consistency`):
   :func:`run_optimization` removes new closures whose Mahalanobis distance after the
   optimization exceeds the threshold and re-optimizes without them from the pre-run
   estimate; :meth:`Backend.apply_optimization` takes them out of the graph
@@ -88,20 +88,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.atomic_file import atomic_write_text, keep_previous
-from graph_slam_backend.config import BackendConfig
-from graph_slam_backend.consistency import edge_distances, gated_optimize
-from graph_slam_backend.graph import EdgeKind, PoseGraph
-from graph_slam_backend.growable import GrowableArray
-from graph_slam_backend.information import (
-    CovarianceLimits,
-    InvalidCovarianceError,
-    covariance_to_information,
-    embed_2d,
-    g2o_to_ros_covariance,
-)
-from graph_slam_backend.keyframes import (
+from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.keyframes import (
     IntervalCovariance,
     KeyframePolicy,
     adjoint,
@@ -111,9 +99,21 @@ from graph_slam_backend.keyframes import (
     propagate_covariance,
     stddev_covariance,
 )
-from graph_slam_backend.odometry_history import OdometryHistory, StampOutOfRange
-from graph_slam_backend.robust import RobustKernel, RobustKernels
-from graph_slam_backend.solver import OptimizationResult, SolverConfig
+from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.growable import GrowableArray
+from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.io.atomic_file import atomic_write_text, keep_previous
+from graph_slam_backend.noise.information import (
+    CovarianceLimits,
+    InvalidCovarianceError,
+    covariance_to_information,
+    embed_2d,
+    g2o_to_ros_covariance,
+)
+from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
+from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
 
 __all__ = [
     "Backend",
@@ -130,7 +130,7 @@ __all__ = [
 
 LOG = logging.getLogger(__name__)
 
-SIDECAR_FORMAT = "graph_slam_backend.backend/1"
+SIDECAR_FORMAT = "graph_slam_backend.backend.facade/1"
 _INDEX_2D_FLAT = np.array([0, 1, 5, 6, 7, 11, 30, 31, 35])
 _QUAT_NORM_TOLERANCE = 1e-2
 _TINY_NORM = float(np.finfo(np.float64).tiny)  # below: zero or denormal quaternion
@@ -251,7 +251,7 @@ class OptimizationSnapshot:
         Changes on :meth:`Backend.reset` / load; stale results are discarded.
     new_closures
         Loop closure edges added since the last accepted optimization: the consistency
-        gate checks them (see :mod:`graph_slam_backend.consistency`).
+        gate checks them (see :mod:`graph_slam_backend.solver.consistency`).
     max_error
         The gate's threshold (``loop_closure_max_error``; 0 = no gate).
     verify
@@ -1364,7 +1364,7 @@ class Backend:
 
     def _marginal_body(self, index: int) -> np.ndarray:
         """Marginal covariance of keyframe ``index`` from the graph, body frame, ROS order."""
-        from graph_slam_backend.covariance import marginal_covariances
+        from graph_slam_backend.solver.marginals import marginal_covariances
 
         try:
             cov = np.asarray(marginal_covariances(self._graph, [index])[0], dtype=float)
@@ -1472,7 +1472,7 @@ class Backend:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the graph as g2o at ``path`` and the resume data at :meth:`sidecar_path`.
 
-        Both files are written atomically (:mod:`graph_slam_backend.atomic_file`), the g2o file
+        Both files are written atomically (:mod:`graph_slam_backend.io.atomic_file`), the g2o file
         first; the sidecar records the g2o file's SHA-256 so :meth:`load` detects a pair that
         does not belong together. Before the g2o file is replaced, the current one is kept
         as :meth:`previous_path` (a hard link): a crash between the two renames leaves the
@@ -1484,7 +1484,7 @@ class Backend:
         pathlib.Path
             The sidecar path.
         """
-        from graph_slam_backend.g2o_io import write_g2o
+        from graph_slam_backend.io.g2o import write_g2o
 
         path = Path(path)
         keep_previous(path, self.previous_path(path))
@@ -1550,7 +1550,7 @@ class Backend:
         ValueError
             Missing/foreign sidecar, mode mismatch, or a g2o file that does not match it.
         """
-        from graph_slam_backend.g2o_io import read_g2o
+        from graph_slam_backend.io.g2o import read_g2o
 
         config = config or BackendConfig()
         path = Path(path)
@@ -1641,7 +1641,7 @@ def run_optimization(
     The snapshot's graph is optimized; if ``snapshot.max_error > 0``, the new closures
     (``snapshot.new_closures``) whose Mahalanobis distance after optimization exceeds it are
     dropped and the optimization is redone without them from the pre-run estimate (see
-    :mod:`graph_slam_backend.consistency`).  The snapshot's graph itself is not modified.
+    :mod:`graph_slam_backend.solver.consistency`).  The snapshot's graph itself is not modified.
     A solver exception becomes a ``'failed'`` result (logged), so a caller's optimization
     thread never dies of it.
 
@@ -1656,7 +1656,7 @@ def run_optimization(
     Returns
     -------
     OptimizationResult
-        A :class:`~graph_slam_backend.consistency.GatedOptimizationResult`
+        A :class:`~graph_slam_backend.solver.consistency.GatedOptimizationResult`
         (``rejected_edges`` etc.), or a plain failed result on an exception.
     """
     config = solver_config or snapshot.solver_config

@@ -26,18 +26,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from graph_slam_backend.graph import PoseGraph
-from graph_slam_backend.initialization import chordal_initialization
-from graph_slam_backend.linear_solvers import NotPositiveDefiniteError, make_linear_solver
-from graph_slam_backend.linear_system import (
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.initialization import chordal_initialization
+from graph_slam_backend.solver.kernels import RobustKernels
+from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError, make_linear_solver
+from graph_slam_backend.solver.linear_system import (
     SparsityPattern,
     build_pattern,
     edge_blocks,
     expand_step,
     fill,
 )
-from graph_slam_backend.residuals import linearize, retract, weighted_squares
-from graph_slam_backend.robust import RobustKernels
+from graph_slam_backend.solver.residuals import linearize, retract, weighted_squares
 
 _NEGATIVE_CHI2 = ("chi2 became negative: an information matrix is not positive semi-definite, "
                   "so the problem has no minimum")
@@ -69,7 +69,8 @@ class SolverConfig:
         component is at most this: such an estimate already fits the measurements, and there
         is nothing for a global initialization to repair.
     linear_solver : str
-        ``"auto"``, ``"scipy"`` or ``"cholmod"`` (see :mod:`graph_slam_backend.linear_solvers`).
+        ``"auto"``, ``"scipy"`` or ``"cholmod"``
+        (see :mod:`graph_slam_backend.solver.linear_solvers`).
     initial_damping : float
         LM's first damping factor ``lambda``; the damped system is
         ``H + lambda diag(H)`` (Marquardt's scale-free form).

@@ -17,10 +17,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2 as chi2_distribution
 
-from graph_slam_backend.graph import EdgeKind, PoseGraph
-from graph_slam_backend.residuals import edge_errors, weighted_squares
-from graph_slam_backend.robust import RobustKernel, RobustKernels, RobustPipelineConfig
-from graph_slam_backend.solver import OptimizationResult, Optimizer, SolverConfig
+from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels, RobustPipelineConfig
+from graph_slam_backend.solver.optimizer import OptimizationResult, Optimizer, SolverConfig
+from graph_slam_backend.solver.residuals import edge_errors, weighted_squares
 
 
 @dataclass

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.graph import EdgeKind, PoseGraph
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 
 
 @dataclass

@@ -4,20 +4,20 @@
 estimate, normally the optimum). The marginal covariance of pose ``k`` is the ``(k, k)`` block
 of ``H^-1`` with the gauge fixed; it is obtained from one sparse factorization and ``d``
 solves per pose (a block of columns of ``H^-1``), never by inverting ``H``. Covariances are in
-the tangent parameterization of :mod:`graph_slam_backend.conventions`; for 3D the rotation part
-is over the quaternion vector part (see :mod:`graph_slam_backend.information` to convert to a
-ROS covariance).
+the tangent parameterization of :mod:`graph_slam_backend.geometry.conventions`; for 3D the
+rotation part is over the quaternion vector part (see
+:mod:`graph_slam_backend.noise.information` to convert to a ROS covariance).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.graph import GraphError, PoseGraph
-from graph_slam_backend.linear_solvers import make_linear_solver
-from graph_slam_backend.linear_system import build_pattern, edge_blocks, fill
-from graph_slam_backend.residuals import linearize
-from graph_slam_backend.solver import gauge_fixed
+from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
+from graph_slam_backend.solver.linear_solvers import make_linear_solver
+from graph_slam_backend.solver.linear_system import build_pattern, edge_blocks, fill
+from graph_slam_backend.solver.optimizer import gauge_fixed
+from graph_slam_backend.solver.residuals import linearize
 
 _BATCH_POSES = 256
 """Poses whose columns of ``H^-1`` are solved for at once (bounds the dense right side)."""
@@ -63,7 +63,7 @@ def marginal_covariances(graph: PoseGraph, indices, linear_solver: str = "auto")
     indices : array_like of int
         Internal pose indices.
     linear_solver : str
-        See :func:`graph_slam_backend.linear_solvers.make_linear_solver`.
+        See :func:`graph_slam_backend.solver.linear_solvers.make_linear_solver`.
 
     Returns
     -------

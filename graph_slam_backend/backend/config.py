@@ -1,6 +1,6 @@
 """Configuration of the graph SLAM back-end.
 
-Every parameter of :class:`~graph_slam_backend.backend.Backend` (and the few the ROS node
+Every parameter of :class:`~graph_slam_backend.backend.facade.Backend` (and the few the ROS node
 adds around it) is one field of :class:`BackendConfig`.  The field's default, its
 description and its allowed values live in one table (the dataclass field metadata), from
 which
@@ -42,7 +42,7 @@ UNKNOWN_ODOMETRY_POLICIES = ("default", "reject")
 UNKNOWN_LOOP_POLICIES = ("reject", "default")
 SOLVER_ALGORITHMS = ("auto", "gn", "lm")
 RESUME_ODOMETRY_MODES = ("continue", "restart")
-#: Robust kernels of :mod:`graph_slam_backend.robust` (kept here so this module stays light).
+#: Robust kernels of :mod:`graph_slam_backend.solver.kernels` (kept here: this module stays light).
 KERNELS = ("none", "huber", "cauchy", "dcs")
 
 #: ``ros__parameters`` keys that belong to rclpy itself, not to the back-end; ignored.
@@ -251,7 +251,7 @@ class BackendConfig:
         "against the rest of the graph (its innovation under its covariance plus the "
         "graph's uncertainty, same threshold) and keep it if it passes. Helps close long "
         "loops when covariances are calibrated; admits wrong closures that the map's "
-        "uncertainty cannot yet refute (see graph_slam_backend.consistency).",
+        "uncertainty cannot yet refute (see graph_slam_backend.solver.consistency).",
     )
     # --- input limits ------------------------------------------------------------------
     max_translation: float = _param(
@@ -584,10 +584,10 @@ def parameters_yaml(config: BackendConfig | None = None, node_key: str = "/**") 
     """
     config = config or BackendConfig()
     lines = [
-        "# Parameters of the graph SLAM back-end (graph_slam_backend.config.BackendConfig).",
+        "# Parameters of the graph SLAM back-end (graph_slam_backend.backend.config).",
         "# Every parameter is listed with its default. '/**' applies to any node name; put",
         "# the node's name instead (e.g. 'graph_slam_backend:') to target one node.",
-        "# Offline: graph_slam_backend.config.load_config(path, node_name=None).",
+        "# Offline: graph_slam_backend.backend.config.load_config(path, node_name=None).",
         f"{node_key}:",
         "  ros__parameters:",
     ]

@@ -21,7 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from graph_slam_backend.linear_system import SparsityPattern
+from graph_slam_backend.solver.linear_system import SparsityPattern
 
 
 class NotPositiveDefiniteError(ArithmeticError):

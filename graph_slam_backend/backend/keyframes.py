@@ -8,7 +8,7 @@ A *body-frame* covariance ``C`` of a pose ``T`` describes a right perturbation,
 ``T_true = T * Exp(eps)``, ``eps ~ N(0, C)``.  This is the frame in which pose-graph edge
 errors ``t2v(Z^-1 X_i^-1 X_j)`` live, so a body-frame covariance of a relative motion is
 directly the covariance of the edge measurement (before the ROS -> g2o change of
-parameterization done by :mod:`graph_slam_backend.information`).
+parameterization done by :mod:`graph_slam_backend.noise.information`).
 
 The adjoint ``Ad(T)`` moves a perturbation across a pose, ``T Exp(eps) = Exp(Ad(T) eps) T``:
 
@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
+from graph_slam_backend.geometry import se2, se3
 
 __all__ = [
     "IntervalCovariance",
@@ -174,7 +174,7 @@ class KeyframePolicy:
 
     @classmethod
     def from_config(cls, config: object) -> KeyframePolicy:
-        """From a :class:`~graph_slam_backend.config.BackendConfig`."""
+        """From a :class:`~graph_slam_backend.backend.config.BackendConfig`."""
         return cls(
             float(config.keyframe_distance),
             float(config.keyframe_angle),

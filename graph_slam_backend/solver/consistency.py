@@ -15,7 +15,7 @@ the optimization of the graph without them; the check repeats on the remaining c
 (at most ``max_rounds`` rounds).
 
 Why a Mahalanobis distance and not a chi2 quantile: it is the unit of the Huber / Cauchy
-widths of :mod:`graph_slam_backend.robust`, and one number reads about the same in 2D
+widths of :mod:`graph_slam_backend.solver.kernels`, and one number reads about the same in 2D
 (3 degrees of freedom) and 3D (6).  For calibrated covariances ``P(chi2_3 > 25)`` is about
 ``2e-5`` and ``P(chi2_6 > 25)`` about ``3e-4``, for the innovation before the optimization;
 the residual after it is smaller still.  Random wrong closures are typically tens to
@@ -55,17 +55,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from graph_slam_backend.graph import PoseGraph
-from graph_slam_backend.residuals import edge_errors, errors_se2, errors_se3, weighted_squares
-from graph_slam_backend.robust import RobustKernels
-from graph_slam_backend.solver import OptimizationResult, SolverConfig, optimize
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.kernels import RobustKernels
+from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
+from graph_slam_backend.solver.residuals import (
+    edge_errors,
+    errors_se2,
+    errors_se3,
+    weighted_squares,
+)
 
 __all__ = ["GatedOptimizationResult", "edge_distances", "gated_optimize"]
 
 
 @dataclass
 class GatedOptimizationResult(OptimizationResult):
-    """An :class:`~graph_slam_backend.solver.OptimizationResult` plus what the gate did.
+    """An :class:`~graph_slam_backend.solver.optimizer.OptimizationResult` plus what the gate did.
 
     ``poses``, ``status``, ``message`` and ``chi2_*`` are those of the last solve (on the
     graph without the rejected closures); ``time_s`` and ``iterations`` add up all solves.

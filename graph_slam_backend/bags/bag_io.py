@@ -384,7 +384,7 @@ class BagWriter:
         if not self._open:
             self._writer.open()
             self._open = True
-            self._custom.setdefault("writer", "graph_slam_backend.bag_io")
+            self._custom.setdefault("writer", "graph_slam_backend.bags.bag_io")
             for key, value in self._custom.items():
                 self._writer.set_custom_data(str(key), str(value))
         return self

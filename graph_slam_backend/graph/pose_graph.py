@@ -10,9 +10,9 @@ import enum
 
 import numpy as np
 
-from graph_slam_backend import se3
-from graph_slam_backend.conventions import POSE_SIZE, TANGENT_SIZE
-from graph_slam_backend.growable import GrowableArray
+from graph_slam_backend.geometry import se3
+from graph_slam_backend.geometry.conventions import POSE_SIZE, TANGENT_SIZE
+from graph_slam_backend.graph.growable import GrowableArray
 
 
 class EdgeKind(enum.IntEnum):

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_slam_backend.graph import EdgeKind
+from graph_slam_backend.graph.pose_graph import EdgeKind
 
 KERNELS = ("none", "huber", "cauchy", "dcs")
 

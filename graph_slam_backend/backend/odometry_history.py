@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
+from graph_slam_backend.geometry import se2, se3
 
 __all__ = ["OdometryHistory", "StampOutOfRange", "interpolate_poses", "slerp"]
 

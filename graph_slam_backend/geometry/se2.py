@@ -1,6 +1,6 @@
 """Batch-first SE(2) functions on poses ``(x, y, theta)``.
 
-See :mod:`graph_slam_backend.conventions` for the conventions.
+See :mod:`graph_slam_backend.geometry.conventions` for the conventions.
 """
 
 import numpy as np

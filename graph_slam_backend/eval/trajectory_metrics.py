@@ -33,8 +33,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from graph_slam_backend import se2, se3
-from graph_slam_backend.odometry_history import interpolate_poses
+from graph_slam_backend.backend.odometry_history import interpolate_poses
+from graph_slam_backend.geometry import se2, se3
 
 __all__ = [
     "Alignment",
@@ -340,7 +340,7 @@ def interpolate_reference(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reference poses at ``query_stamps``, interpolated between the bracketing samples.
 
-    Interpolation as :mod:`graph_slam_backend.odometry_history` (linear translation,
+    Interpolation as :mod:`graph_slam_backend.backend.odometry_history` (linear translation,
     shortest-way yaw / slerp; exact at sample stamps).
 
     Parameters

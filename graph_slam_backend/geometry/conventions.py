@@ -26,7 +26,7 @@ ROS covariances
 * The quaternion vector part is half the rotation vector to first order, so a ROS 3D
   covariance converts to g2o's parameterization as ``J C J^T`` with
   ``J = diag(1, 1, 1, 1/2, 1/2, 1/2)``; that conversion lives in
-  :mod:`graph_slam_backend.information` and nowhere else.
+  :mod:`graph_slam_backend.noise.information` and nowhere else.
 
 Units, frames, stamps
 ---------------------

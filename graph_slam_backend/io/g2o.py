@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_slam_backend import se3
-from graph_slam_backend.atomic_file import atomic_write_text
-from graph_slam_backend.graph import EdgeKind, GraphError, PoseGraph
+from graph_slam_backend.geometry import se3
+from graph_slam_backend.graph.pose_graph import EdgeKind, GraphError, PoseGraph
+from graph_slam_backend.io.atomic_file import atomic_write_text
 
 LOG = logging.getLogger(__name__)
 
@@ -285,7 +285,7 @@ def format_g2o(graph: PoseGraph) -> str:
 
 
 def write_g2o(graph: PoseGraph, path: str | os.PathLike) -> None:
-    """Write a graph as g2o, atomically (see :mod:`graph_slam_backend.atomic_file`)."""
+    """Write a graph as g2o, atomically (see :mod:`graph_slam_backend.io.atomic_file`)."""
     atomic_write_text(path, format_g2o(graph))
 
 

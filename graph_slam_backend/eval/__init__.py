@@ -1,0 +1,2 @@
+"""Evaluation: trajectory metrics (ATE / RPE), simulated pose graphs, plots.
+"""

@@ -1,0 +1,2 @@
+"""Files: g2o read/write and atomic, crash-safe writes (numpy only).
+"""

@@ -1,0 +1,2 @@
+"""The rclpy tier: the node (glue only), its worker thread, the log bridge and ``main``.
+"""

@@ -1,0 +1,2 @@
+"""Command-line tools that need no ROS: ``optimize`` (g2o files) and ``demo``.
+"""
