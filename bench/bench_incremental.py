@@ -65,14 +65,13 @@ from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.backend.facade import (  # noqa: E402
     Backend,
     OptimizationSnapshot,
-    pose_to_pose7,
     run_optimization,
 )
-from graph_slam_backend.backend.keyframes import adjoint, body_to_parent_covariance  # noqa: E402
-from graph_slam_backend.geometry import se2  # noqa: E402
+from graph_slam_backend.geometry import group, pose_to_pose7, se2  # noqa: E402
 from graph_slam_backend.graph.pose_graph import PoseGraph  # noqa: E402
 from graph_slam_backend.io.g2o import read_g2o  # noqa: E402
 from graph_slam_backend.noise.information import embed_2d  # noqa: E402
+from graph_slam_backend.noise.propagation import body_to_parent_covariance  # noqa: E402
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
 from graph_slam_backend.solver.residuals import chi2  # noqa: E402
 
@@ -225,7 +224,7 @@ def build_messages(stream: Stream) -> Messages:
             z = stream.loop_meas[e]
             c_body = np.linalg.inv(stream.loop_info[e])
             if i > j:
-                ad = adjoint(z, 2)
+                ad = group(2).adjoint(z)
                 c_body = ad @ c_body @ ad.T
                 z = se2.inverse(z)
                 i, j = j, i

@@ -14,19 +14,18 @@ from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import (
     Backend,
     OptimizationResult,
-    pose7_to_pose,
-    pose_to_pose7,
     run_optimization,
 )
-from graph_slam_backend.backend.keyframes import IntervalCovariance, adjoint, propagate_covariance
-from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange, slerp
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.backend.keyframes import IntervalCovariance
+from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
+from graph_slam_backend.geometry import group, pose7_to_pose, pose_to_pose7, se2, se3
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.noise.information import (
     covariance_to_information,
     embed_2d,
     g2o_to_ros_covariance,
 )
+from graph_slam_backend.noise.propagation import propagate_covariance
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 
 T0 = 1_700_000_000_000_000_000  # a realistic epoch stamp in ns
@@ -209,7 +208,7 @@ def test_history_slerp_and_exact_stamps_3d():
     np.testing.assert_allclose(got[:, :3], finer[:, :3], atol=1e-12)
     dots = np.abs(np.sum(got[:, 3:] * finer[:, 3:], -1))
     np.testing.assert_allclose(dots, 1.0, atol=1e-12)
-    q = slerp(se3.identity()[3:], -se3.from_rotation_vector([0, 0, 1.0]), 0.5)
+    q = se3.slerp(se3.identity()[3:], -se3.from_rotation_vector([0, 0, 1.0]), 0.5)
     np.testing.assert_allclose(np.abs(q @ se3.from_rotation_vector([0, 0, 0.5])), 1.0, atol=1e-12)
 
 
@@ -353,7 +352,7 @@ def test_delta_covariance_compounding_matches_recursion_and_monte_carlo(dim):
     # the textbook recursion Cov_{k+1} = Ad(d^-1) Cov_k Ad(d^-1)^T + C_d
     rec = np.zeros((d, d))
     for k in range(n):
-        a = adjoint(inverse(steps[k], dim), dim)
+        a = group(dim).adjoint(inverse(steps[k], dim))
         rec = a @ rec @ a.T + covs[k]
     np.testing.assert_allclose(got, rec, rtol=1e-8, atol=1e-14)
     # Monte Carlo
@@ -378,7 +377,7 @@ def test_absolute_covariance_derivation(dim):
     o_j = compose(o_i, step, dim)
     cov_i_body = random_spd(rng, d, 1e-3)
     cov_d = random_spd(rng, d, 1e-4)
-    a = adjoint(inverse(step, dim), dim)
+    a = group(dim).adjoint(inverse(step, dim))
     cov_j_body = a @ cov_i_body @ a.T + cov_d
     b = Backend(config(dim, odometry_covariance="absolute", keyframe_distance=0.0))
     b.add_odometry(T0, pose_to_pose7(o_i, dim), to_cov6(body_to_parent(cov_i_body, o_i, dim), dim))
@@ -939,7 +938,7 @@ def test_interval_covariance_fold_batches_are_exact():
         rels.append(pose)
         covs.append(c)
     got, defaulted = ic.covariance(pose)
-    expected = sum(propagate_covariance(c, adjoint(se2.between(pose, r), 2))
+    expected = sum(propagate_covariance(c, group(2).adjoint(se2.between(pose, r)))
                    for r, c in zip(rels, covs, strict=True))
     assert not defaulted
     np.testing.assert_allclose(got, expected, rtol=1e-10)

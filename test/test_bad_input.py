@@ -18,8 +18,8 @@ import pytest
 
 import msg_adapters as ma
 from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.backend.facade import Backend, pose_to_pose7
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.geometry import pose_to_pose7, se2, se3
 from graph_slam_backend.noise.information import embed_2d
 
 T0 = 1_700_000_000_000_000_000

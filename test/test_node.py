@@ -34,11 +34,11 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from ros_harness import LATCHED_QOS, NODE, NodeProcess, ros_client  # noqa: E402
 
 import msg_adapters  # noqa: E402
-from graph_slam_backend.backend.keyframes import body_to_parent_covariance  # noqa: E402
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate  # noqa: E402
 from graph_slam_backend.geometry import se2  # noqa: E402
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph  # noqa: E402
 from graph_slam_backend.io.g2o import read_g2o  # noqa: E402
+from graph_slam_backend.noise.propagation import body_to_parent_covariance  # noqa: E402
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
 
 T0_NS = 1_000_000_000_000  # first stamp: 1000 s

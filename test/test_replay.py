@@ -17,7 +17,6 @@ import pytest
 import yaml
 
 from graph_slam_backend.backend.config import parameters_yaml
-from graph_slam_backend.backend.facade import pose_to_pose7
 from graph_slam_backend.bags.bag_io import BagReader, BagWriter, jazzy_typestore
 from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
 from graph_slam_backend.bags.replay import (
@@ -26,6 +25,7 @@ from graph_slam_backend.bags.replay import (
     load_parameters,
     replay,
 )
+from graph_slam_backend.geometry import pose_to_pose7
 from graph_slam_backend.io.g2o import read_g2o
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from msg_adapters import RosbagsTypes, make_pose_with_covariance_stamped, path_to_arrays

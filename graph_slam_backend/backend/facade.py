@@ -92,15 +92,10 @@ from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.keyframes import (
     IntervalCovariance,
     KeyframePolicy,
-    adjoint,
-    body_to_parent_covariance,
     motion_magnitude,
-    parent_to_body_covariance,
-    propagate_covariance,
-    stddev_covariance,
 )
 from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.geometry import group, pose7_to_pose, pose_to_pose7, se2, se3
 from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.io.atomic_file import atomic_write_text, keep_previous
@@ -110,6 +105,12 @@ from graph_slam_backend.noise.information import (
     covariance_to_information,
     embed_2d,
     g2o_to_ros_covariance,
+)
+from graph_slam_backend.noise.propagation import (
+    body_to_parent_covariance,
+    parent_to_body_covariance,
+    propagate_covariance,
+    stddev_covariance,
 )
 from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
@@ -324,32 +325,6 @@ class _PendingClosure:
 
 
 # ------------------------------------------------------------------------ pose conversion
-def pose7_to_pose(pose7: np.ndarray, dim: int) -> np.ndarray:
-    """ROS pose ``(x, y, z, qx, qy, qz, qw)`` to the internal pose (2D: ``(x, y, yaw)``).
-
-    The quaternion is normalized; in 2D, z, roll and pitch are dropped.
-    """
-    pose7 = np.asarray(pose7, dtype=float)
-    q = pose7[..., 3:] / np.linalg.norm(pose7[..., 3:], axis=-1, keepdims=True)
-    if dim == 3:
-        return np.concatenate([pose7[..., :3], q], axis=-1)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([pose7[..., 0], pose7[..., 1], se2.wrap_angle(yaw)], axis=-1)
-
-
-def pose_to_pose7(pose: np.ndarray, dim: int) -> np.ndarray:
-    """Internal pose to ROS ``(x, y, z, qx, qy, qz, qw)`` (2D: ``z = 0``, yaw only)."""
-    pose = np.asarray(pose, dtype=float)
-    if dim == 3:
-        return pose.copy()
-    out = np.zeros(pose.shape[:-1] + (7,))
-    out[..., :2] = pose[..., :2]
-    out[..., 5] = np.sin(0.5 * pose[..., 2])
-    out[..., 6] = np.cos(0.5 * pose[..., 2])
-    return out
-
-
 def _check_pose7(
     pose7: Any, max_translation: float = math.inf
 ) -> tuple[list[float] | None, str, str]:
@@ -1047,7 +1022,7 @@ class Backend:
         a = self._between(kf_odom[k], o_i)
         b_inv = self._between(kf_odom[l_], o_j)
         z_kl = self._compose(self._compose(a, c.measurement), self._inverse(b_inv))
-        cov_kl = propagate_covariance(c.cov_body, adjoint(b_inv, self.dim))
+        cov_kl = propagate_covariance(c.cov_body, group(self.dim).adjoint(b_inv))
         try:
             info = self._edge_information(cov_kl, "loop closure covariance")
         except InvalidCovarianceError as exc:
@@ -1398,7 +1373,7 @@ class Backend:
         for m in range(start + 1, last + 1):
             edge = int(self._kf_edge.view()[m])
             z = self._graph.measurements[edge]
-            cov = propagate_covariance(cov, adjoint(self._inverse(z), self.dim))
+            cov = propagate_covariance(cov, group(self.dim).adjoint(self._inverse(z)))
             cov = cov + self._edge_covariance_ros(edge)
         self._marginal_cache = (key, last, cov)
         return cov
@@ -1421,7 +1396,7 @@ class Backend:
         x_kf = self._graph.poses[-1]
         x_now = self._compose(x_kf, self._rel)
         body = self._last_keyframe_covariance()
-        cov = propagate_covariance(body, adjoint(self._inverse(self._rel), self.dim))
+        cov = propagate_covariance(body, group(self.dim).adjoint(self._inverse(self._rel)))
         if self.config.odometry_covariance != "fixed":
             motion, defaulted = self._interval.covariance(self._rel)
             if not defaulted:

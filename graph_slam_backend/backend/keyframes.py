@@ -49,104 +49,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.geometry import group
+from graph_slam_backend.noise.propagation import (
+    floor_covariance,
+    parent_to_body_covariance,
+    propagate_covariance,
+)
 
-__all__ = [
-    "IntervalCovariance",
-    "KeyframePolicy",
-    "adjoint",
-    "body_to_parent_covariance",
-    "floor_covariance",
-    "motion_magnitude",
-    "parent_to_body_covariance",
-    "propagate_covariance",
-    "stddev_covariance",
-]
+__all__ = ["IntervalCovariance", "KeyframePolicy", "motion_magnitude"]
 
 _FOLD_BATCH = 256
-
-
-def adjoint(pose: np.ndarray, dim: int) -> np.ndarray:
-    """Adjoint matrices of poses in ROS tangent order (translation first).
-
-    Parameters
-    ----------
-    pose
-        ``(..., 3)`` in 2D or ``(..., 7)`` in 3D.
-    dim
-        2 or 3.
-
-    Returns
-    -------
-    numpy.ndarray
-        ``(..., 3, 3)`` or ``(..., 6, 6)`` with ``T Exp(eps) = Exp(Ad(T) eps) T``.
-    """
-    pose = np.asarray(pose, dtype=float)
-    if dim == 2:
-        c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
-        out = np.zeros(pose.shape[:-1] + (3, 3))
-        out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c, -s, pose[..., 1]
-        out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s, c, -pose[..., 0]
-        out[..., 2, 2] = 1.0
-        return out
-    rot = se3.quat_to_matrix(pose[..., 3:])
-    t = pose[..., :3]
-    skew = np.zeros(pose.shape[:-1] + (3, 3))
-    skew[..., 0, 1], skew[..., 0, 2] = -t[..., 2], t[..., 1]
-    skew[..., 1, 0], skew[..., 1, 2] = t[..., 2], -t[..., 0]
-    skew[..., 2, 0], skew[..., 2, 1] = -t[..., 1], t[..., 0]
-    out = np.zeros(pose.shape[:-1] + (6, 6))
-    out[..., :3, :3] = rot
-    out[..., :3, 3:] = skew @ rot
-    out[..., 3:, 3:] = rot
-    return out
-
-
-def propagate_covariance(cov: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """``A C A^T`` for batches of matrices (broadcasting)."""
-    return transform @ cov @ np.swapaxes(transform, -1, -2)
-
-
-def _frame_rotation(pose: np.ndarray, dim: int) -> np.ndarray:
-    """``diag(R, R)`` (3D) or ``diag(R, 1)`` (2D) of poses: rotates tangent vectors."""
-    pose = np.asarray(pose, dtype=float)
-    if dim == 2:
-        out = np.zeros(pose.shape[:-1] + (3, 3))
-        out[..., :2, :2] = se2.rotation_matrix(pose[..., 2])
-        out[..., 2, 2] = 1.0
-        return out
-    rot = se3.quat_to_matrix(pose[..., 3:])
-    out = np.zeros(pose.shape[:-1] + (6, 6))
-    out[..., :3, :3] = rot
-    out[..., 3:, 3:] = rot
-    return out
-
-
-def parent_to_body_covariance(cov: np.ndarray, pose: np.ndarray, dim: int) -> np.ndarray:
-    """Re-express a pose covariance given along the parent frame's axes in the body frame."""
-    rot = _frame_rotation(pose, dim)
-    return propagate_covariance(cov, np.swapaxes(rot, -1, -2))
-
-
-def body_to_parent_covariance(cov: np.ndarray, pose: np.ndarray, dim: int) -> np.ndarray:
-    """Inverse of :func:`parent_to_body_covariance`."""
-    return propagate_covariance(cov, _frame_rotation(pose, dim))
-
-
-def floor_covariance(cov: np.ndarray, floor: float) -> np.ndarray:
-    """Symmetrize and raise every eigenvalue of ``cov`` to at least ``floor``."""
-    sym = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    values, vectors = np.linalg.eigh(sym)
-    values = np.maximum(values, floor)
-    return (vectors * values[..., None, :]) @ np.swapaxes(vectors, -1, -2)
-
-
-def stddev_covariance(stddev6: list[float] | np.ndarray, dim: int) -> np.ndarray:
-    """Diagonal covariance from ROS-ordered standard deviations (2D keeps x, y, rot_z)."""
-    std = np.asarray(stddev6, dtype=float)
-    if dim == 2:
-        std = std[[0, 1, 5]]
-    return np.diag(std**2)
 
 
 def motion_magnitude(relative: np.ndarray, dim: int) -> tuple[float, float]:
@@ -211,11 +123,10 @@ class IntervalCovariance:
             raise ValueError(f"odometry covariance mode must be delta|absolute|fixed, got {mode!r}")
         self.dim = dim
         self.mode = mode
-        self.d = 3 if dim == 2 else 6
+        self.d = group(dim).TANGENT_SIZE
         self.default_cov = np.array(default_cov, dtype=float)
         self.floor = float(floor)
-        p = 3 if dim == 2 else 7
-        self._rel = np.zeros((_FOLD_BATCH, p))
+        self._rel = np.zeros((_FOLD_BATCH, group(dim).POSE_SIZE))
         self._cov = np.zeros((_FOLD_BATCH, self.d, self.d))
         self.reset(None)
 
@@ -287,9 +198,14 @@ class IntervalCovariance:
     def _fold(self) -> None:
         n = self._count
         if n:
-            a = adjoint(self._rel[:n], self.dim)
+            a = group(self.dim).adjoint(self._rel[:n])
             self._sum += propagate_covariance(self._cov[:n], a).sum(axis=0)
             self._count = 0
+
+    def _back_adjoint(self, relative: np.ndarray) -> np.ndarray:
+        """``Ad(D^-1)``: moves a perturbation from the keyframe to the end of ``relative``."""
+        lie = group(self.dim)
+        return lie.adjoint(lie.inverse(relative))
 
     def covariance(self, relative: np.ndarray) -> tuple[np.ndarray, bool]:
         """Covariance of the motion ``relative`` since the keyframe.
@@ -307,13 +223,13 @@ class IntervalCovariance:
             if self.unknown:
                 return self.default_cov.copy(), True
             self._fold()
-            back = adjoint(_inverse(relative, self.dim), self.dim)
+            back = self._back_adjoint(relative)
             return propagate_covariance(self._sum, back), False
         if self.start_cov is None or (self.messages and self.latest_cov is None):
             return self.default_cov.copy(), True
         if not self.messages:
             return np.zeros((self.d, self.d)), False
-        back = adjoint(_inverse(relative, self.dim), self.dim)
+        back = self._back_adjoint(relative)
         derived = self.latest_cov - propagate_covariance(self.start_cov, back)
         return floor_covariance(derived, self.floor), False
 
@@ -337,6 +253,3 @@ class IntervalCovariance:
         if state["latest_cov"] is not None:
             self.latest_cov = np.array(state["latest_cov"], dtype=float)
 
-
-def _inverse(pose: np.ndarray, dim: int) -> np.ndarray:
-    return se2.inverse(pose) if dim == 2 else se3.inverse(pose)

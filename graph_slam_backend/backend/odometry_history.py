@@ -17,9 +17,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.geometry import group
 
-__all__ = ["OdometryHistory", "StampOutOfRange", "interpolate_poses", "slerp"]
+__all__ = ["OdometryHistory", "StampOutOfRange"]
 
 
 class StampOutOfRange(LookupError):
@@ -35,57 +35,6 @@ class StampOutOfRange(LookupError):
     def __init__(self, reason: str, message: str) -> None:
         super().__init__(message)
         self.reason = reason
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions ``(..., 4)`` along the shorter arc.
-
-    Parameters
-    ----------
-    q0, q1
-        Unit quaternions ``(x, y, z, w)``, broadcast against each other.
-    s
-        Fractions in ``[0, 1]``, shape broadcastable to the batch shape.
-    """
-    q0 = np.asarray(q0, dtype=float)
-    q1 = np.asarray(q1, dtype=float)
-    s = np.asarray(s, dtype=float)[..., None]
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0.0, -q1, q1)
-    dot = np.abs(dot)
-    angle = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_angle = np.sin(angle)
-    small = sin_angle < 1e-9
-    safe = np.where(small, 1.0, sin_angle)
-    w0 = np.where(small, 1.0 - s, np.sin((1.0 - s) * angle) / safe)
-    w1 = np.where(small, s, np.sin(s * angle) / safe)
-    return se3.normalize_quat(w0 * q0 + w1 * q1)
-
-
-def interpolate_poses(a: np.ndarray, b: np.ndarray, s: np.ndarray, dim: int) -> np.ndarray:
-    """Interpolate poses (see the module docstring); ``s = 0`` gives ``a`` exactly.
-
-    Parameters
-    ----------
-    a, b
-        Poses ``(..., 3)`` (2D) or ``(..., 7)`` (3D).
-    s
-        Fractions, shape = the batch shape.
-    dim
-        2 or 3.
-    """
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    s = np.asarray(s, dtype=float)
-    out = np.array(a, dtype=float, copy=True)
-    exact = s == 0.0
-    if dim == 2:
-        out[..., :2] = a[..., :2] + s[..., None] * (b[..., :2] - a[..., :2])
-        out[..., 2] = se2.wrap_angle(a[..., 2] + s * se2.wrap_angle(b[..., 2] - a[..., 2]))
-    else:
-        out[..., :3] = a[..., :3] + s[..., None] * (b[..., :3] - a[..., :3])
-        out[..., 3:] = slerp(a[..., 3:], b[..., 3:], s)
-    return np.where(exact[..., None], a, out)
 
 
 class OdometryHistory:
@@ -235,4 +184,4 @@ class OdometryHistory:
         a = np.where(exact, at, lo)
         span = (stamps[b] - stamps[a]).astype(float)
         s = np.where(exact, 0.0, (t - stamps[a]).astype(float) / np.where(exact, 1.0, span))
-        return interpolate_poses(poses[a], poses[b], s, self.dim)
+        return group(self.dim).interpolate(poses[a], poses[b], s)

@@ -62,19 +62,14 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_slam_backend.backend.keyframes import (
-    adjoint,
-    body_to_parent_covariance,
-    propagate_covariance,
-)
-from graph_slam_backend.backend.odometry_history import interpolate_poses
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.geometry import group, se2, se3
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.noise.information import (
     embed_2d,
     g2o_to_ros_covariance,
     ros_to_g2o_covariance,
 )
+from graph_slam_backend.noise.propagation import body_to_parent_covariance, propagate_covariance
 
 __all__ = [
     "MakeBagConfig",
@@ -305,7 +300,7 @@ def bag_form(graph: PoseGraph) -> PoseGraph:
     flip = i > j
     if flip.any():
         z = meas[flip]
-        ad = adjoint(z, dim)
+        ad = group(dim).adjoint(z)
         cov[flip] = propagate_covariance(cov[flip], ad)
         meas[flip] = lie.inverse(z)
         i[flip], j[flip] = j[flip], i[flip].copy()
@@ -410,7 +405,7 @@ def _odometry_timeline(
     stamps = start_ns + k * period_ns + (j * period_ns) // m
     s = j / m
     nxt = np.minimum(k + 1, n - 1)
-    poses = interpolate_poses(node_poses[k], node_poses[nxt], s, dim)
+    poses = group(dim).interpolate(node_poses[k], node_poses[nxt], s)
     return stamps.astype(np.int64), poses, k, j
 
 
@@ -420,13 +415,13 @@ def _delta_covariances(
 ) -> np.ndarray:
     """Per-message motion covariances whose compounding gives the edge covariances."""
     lie = _lie(dim)
-    s_edge = propagate_covariance(odo_cov, adjoint(odo_meas, dim)) / m  # (N-1, d, d)
+    s_edge = propagate_covariance(odo_cov, group(dim).adjoint(odo_meas)) / m  # (N-1, d, d)
     out = np.empty((rel.shape[0],) + odo_cov.shape[1:])
     # message (k, j >= 1) closes the step j of interval k; (k, 0) is node k = step m of k-1.
     interval = np.where(j == 0, k - 1, k)
     first = interval < 0
     interval[first] = 0
-    back = adjoint(lie.inverse(rel), dim)
+    back = group(dim).adjoint(lie.inverse(rel))
     out[:] = propagate_covariance(s_edge[interval], back)
     if first.any():
         out[first] = s_edge[0]
@@ -443,16 +438,16 @@ def _absolute_covariances(
     d = odo_cov.shape[-1]
     node_cov = np.empty((n, d, d))
     node_cov[0] = 0.01 * odo_cov[0] if odo_cov.shape[0] else np.eye(d) * 1e-6
-    back_edge = adjoint(lie.inverse(odo_meas), dim)
+    back_edge = group(dim).adjoint(lie.inverse(odo_meas))
     for q in range(n - 1):
         node_cov[q + 1] = propagate_covariance(node_cov[q], back_edge[q]) + odo_cov[q]
-    s_edge = propagate_covariance(odo_cov, adjoint(odo_meas, dim))
+    s_edge = propagate_covariance(odo_cov, group(dim).adjoint(odo_meas))
     interval = np.where(j == 0, k - 1, k)
     steps = np.where(j == 0, m, j)
     first = interval < 0
     interval[first] = 0
     grow = node_cov[np.where(first, 0, interval)] + (steps / m)[:, None, None] * s_edge[interval]
-    body = propagate_covariance(grow, adjoint(lie.inverse(rel), dim))
+    body = propagate_covariance(grow, group(dim).adjoint(lie.inverse(rel)))
     body = np.where(first[:, None, None], node_cov[0], body)
     # at node stamps use the recursion's value itself (exact)
     at_node = (j == 0) & ~first
@@ -508,8 +503,8 @@ def write_bag(
     -------
     MakeBagResult
     """
-    from graph_slam_backend.backend.facade import pose_to_pose7
     from graph_slam_backend.bags.bag_io import LATCHED_QOS, BagWriter, make_qos
+    from graph_slam_backend.geometry import pose_to_pose7
     from msg_adapters import (
         RosbagsTypes,
         format_frame_id_stamp,
@@ -557,7 +552,7 @@ def write_bag(
     b_inv = lie.between(o_b, o_j)  # inv(O_b) O(t_j)
     z = lie.compose(lie.compose(lie.between(o_i, o_a), bg.measurements[loop_edges]), b_inv)
     c_kl = covs[loop_edges]
-    c_body = propagate_covariance(c_kl, adjoint(lie.inverse(b_inv), dim))
+    c_body = propagate_covariance(c_kl, group(dim).adjoint(lie.inverse(b_inv)))
     c_parent = body_to_parent_covariance(c_body, z, dim)
     c_parent = 0.5 * (c_parent + np.swapaxes(c_parent, -1, -2))
     loop_cov6 = embed_2d(c_parent) if dim == 2 else c_parent

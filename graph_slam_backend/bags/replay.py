@@ -56,12 +56,8 @@ from typing import Any
 import numpy as np
 
 from graph_slam_backend.backend.config import BackendConfig, ConfigError, config_from_yaml_dict
-from graph_slam_backend.backend.facade import (
-    Backend,
-    OptimizationSummary,
-    pose7_to_pose,
-    pose_to_pose7,
-)
+from graph_slam_backend.backend.facade import Backend, OptimizationSummary
+from graph_slam_backend.geometry import pose7_to_pose, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
 
 __all__ = [

@@ -33,8 +33,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from graph_slam_backend.backend.odometry_history import interpolate_poses
-from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.geometry import group, se2, se3
 
 __all__ = [
     "Alignment",
@@ -377,4 +376,4 @@ def interpolate_reference(
     span = np.where(exact, 1, t[hi] - t[lo]).astype(float)
     s = np.where(exact, 0.0, (qq - t[lo]).astype(float) / span)
     dim = 2 if ref.shape[1] == 3 else 3
-    return mask, interpolate_poses(ref[lo], ref[hi], s, dim)
+    return mask, group(dim).interpolate(ref[lo], ref[hi], s)

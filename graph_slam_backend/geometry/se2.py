@@ -95,3 +95,80 @@ def retract(a: np.ndarray, delta: np.ndarray) -> np.ndarray:
 def identity(shape: tuple = ()) -> np.ndarray:
     """Return identity poses of the given batch shape."""
     return np.zeros(tuple(shape) + (3,))
+
+
+DIM = 2
+"""Dimension of the space the poses live in."""
+POSE_SIZE = 3
+"""Numbers that store one pose, ``(x, y, theta)``."""
+TANGENT_SIZE = 3
+"""Degrees of freedom of one pose, ``(dx, dy, dtheta)``."""
+
+
+def adjoint(a: np.ndarray) -> np.ndarray:
+    """Adjoint matrices ``Ad(T)``, ``(..., 3, 3)``, with ``T Exp(eps) = Exp(Ad(T) eps) T``.
+
+    ``Ad = [[R, (y, -x)^T], [0, 0, 1]]`` over tangent vectors ``(dx, dy, dtheta)``.
+    """
+    a = np.asarray(a, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    out = np.zeros(a.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c, -s, a[..., 1]
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s, c, -a[..., 0]
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def tangent_rotation(a: np.ndarray) -> np.ndarray:
+    """``diag(R, 1)`` of poses, ``(..., 3, 3)``: body -> parent axes for tangent vectors."""
+    a = np.asarray(a, dtype=float)
+    out = np.zeros(a.shape[:-1] + (3, 3))
+    out[..., :2, :2] = rotation_matrix(a[..., 2])
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def interpolate(a: np.ndarray, b: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Interpolate poses: translation linearly, heading the shorter way round.
+
+    ``s = 0`` returns ``a`` exactly (as tf2 does between two transforms).
+
+    Parameters
+    ----------
+    a, b : np.ndarray
+        Poses ``(..., 3)``.
+    s : np.ndarray
+        Fractions in ``[0, 1]``, shape = the batch shape.
+
+    Returns
+    -------
+    np.ndarray
+        Interpolated poses ``(..., 3)``.
+
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    s = np.asarray(s, dtype=float)
+    out = np.array(a, dtype=float, copy=True)
+    out[..., :2] = a[..., :2] + s[..., None] * (b[..., :2] - a[..., :2])
+    out[..., 2] = wrap_angle(a[..., 2] + s * wrap_angle(b[..., 2] - a[..., 2]))
+    return np.where((s == 0.0)[..., None], a, out)
+
+
+def from_pose7(pose7: np.ndarray) -> np.ndarray:
+    """ROS pose ``(x, y, z, qx, qy, qz, qw)`` to ``(x, y, yaw)``: z, roll and pitch dropped."""
+    pose7 = np.asarray(pose7, dtype=float)
+    q = pose7[..., 3:] / np.linalg.norm(pose7[..., 3:], axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([pose7[..., 0], pose7[..., 1], wrap_angle(yaw)], axis=-1)
+
+
+def to_pose7(a: np.ndarray) -> np.ndarray:
+    """``(x, y, yaw)`` to a ROS pose ``(x, y, 0, 0, 0, sin(yaw/2), cos(yaw/2))``."""
+    a = np.asarray(a, dtype=float)
+    out = np.zeros(a.shape[:-1] + (7,))
+    out[..., :2] = a[..., :2]
+    out[..., 5] = np.sin(0.5 * a[..., 2])
+    out[..., 6] = np.cos(0.5 * a[..., 2])
+    return out

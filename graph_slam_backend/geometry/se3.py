@@ -200,3 +200,113 @@ def from_matrix(m: np.ndarray) -> np.ndarray:
     """Return poses ``(..., 7)`` of homogeneous 4x4 matrices."""
     m = np.asarray(m, float)
     return np.concatenate([m[..., :3, 3], matrix_to_quat(m[..., :3, :3])], -1)
+
+
+DIM = 3
+"""Dimension of the space the poses live in."""
+POSE_SIZE = 7
+"""Numbers that store one pose, ``(x, y, z, qx, qy, qz, qw)``."""
+TANGENT_SIZE = 6
+"""Degrees of freedom of one pose, translation first."""
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices ``[v]x``, ``(..., 3, 3)``."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def adjoint(a: np.ndarray) -> np.ndarray:
+    """Adjoint matrices ``Ad(T)``, ``(..., 6, 6)``, with ``T Exp(eps) = Exp(Ad(T) eps) T``.
+
+    ``Ad = [[R, [t]x R], [0, R]]`` over tangent vectors ``(translation, rotation vector)``.
+    """
+    a = np.asarray(a, dtype=float)
+    rot = quat_to_matrix(a[..., 3:])
+    out = np.zeros(a.shape[:-1] + (6, 6))
+    out[..., :3, :3] = rot
+    out[..., :3, 3:] = _skew(a[..., :3]) @ rot
+    out[..., 3:, 3:] = rot
+    return out
+
+
+def tangent_rotation(a: np.ndarray) -> np.ndarray:
+    """``diag(R, R)`` of poses, ``(..., 6, 6)``: body -> parent axes for tangent vectors."""
+    rot = quat_to_matrix(np.asarray(a, dtype=float)[..., 3:])
+    out = np.zeros(rot.shape[:-2] + (6, 6))
+    out[..., :3, :3] = rot
+    out[..., 3:, 3:] = rot
+    return out
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation of unit quaternions ``(..., 4)`` along the shorter arc.
+
+    Parameters
+    ----------
+    q0, q1 : np.ndarray
+        Unit quaternions ``(x, y, z, w)``, broadcast against each other.
+    s : np.ndarray
+        Fractions in ``[0, 1]``, shape broadcastable to the batch shape.
+
+    Returns
+    -------
+    np.ndarray
+        Unit quaternions ``(..., 4)``.
+
+    """
+    q0 = np.asarray(q0, dtype=float)
+    q1 = np.asarray(q1, dtype=float)
+    s = np.asarray(s, dtype=float)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    angle = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_angle = np.sin(angle)
+    small = sin_angle < 1e-9
+    safe = np.where(small, 1.0, sin_angle)
+    w0 = np.where(small, 1.0 - s, np.sin((1.0 - s) * angle) / safe)
+    w1 = np.where(small, s, np.sin(s * angle) / safe)
+    return normalize_quat(w0 * q0 + w1 * q1)
+
+
+def interpolate(a: np.ndarray, b: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Interpolate poses: translation linearly, rotation by :func:`slerp`.
+
+    ``s = 0`` returns ``a`` exactly (as tf2 does between two transforms).
+
+    Parameters
+    ----------
+    a, b : np.ndarray
+        Poses ``(..., 7)``.
+    s : np.ndarray
+        Fractions in ``[0, 1]``, shape = the batch shape.
+
+    Returns
+    -------
+    np.ndarray
+        Interpolated poses ``(..., 7)``.
+
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    s = np.asarray(s, dtype=float)
+    out = np.array(a, dtype=float, copy=True)
+    out[..., :3] = a[..., :3] + s[..., None] * (b[..., :3] - a[..., :3])
+    out[..., 3:] = slerp(a[..., 3:], b[..., 3:], s)
+    return np.where((s == 0.0)[..., None], a, out)
+
+
+def from_pose7(pose7: np.ndarray) -> np.ndarray:
+    """ROS pose ``(x, y, z, qx, qy, qz, qw)`` to the internal pose (quaternion normalized)."""
+    pose7 = np.asarray(pose7, dtype=float)
+    q = pose7[..., 3:] / np.linalg.norm(pose7[..., 3:], axis=-1, keepdims=True)
+    return np.concatenate([pose7[..., :3], q], axis=-1)
+
+
+def to_pose7(a: np.ndarray) -> np.ndarray:
+    """Internal pose to a ROS pose (the same numbers, copied)."""
+    return np.array(a, dtype=float, copy=True)

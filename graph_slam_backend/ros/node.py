@@ -101,9 +101,9 @@ from graph_slam_backend.backend.config import BackendConfig, ConfigError, parame
 from graph_slam_backend.backend.facade import (
     Backend,
     OptimizationSummary,
-    pose_to_pose7,
     run_optimization,
 )
+from graph_slam_backend.geometry import pose_to_pose7
 from msg_adapters import (
     InvalidPoseError,
     PoseLimits,
