@@ -2,6 +2,7 @@
 #   make demo    run the end-to-end demo
 #   make test    ruff + the whole pytest suite
 #   make lint    ruff only
+#   make config  regenerate config/backend.yaml from the parameter table
 #   make bench   comparison benchmark against g2o / GTSAM (installs bench/requirements.txt;
 #                arguments in BENCH_ARGS, e.g. make bench BENCH_ARGS='intel --repeat 3')
 #   make clean   remove build output (keeps .venv; `make distclean` removes it too)
@@ -17,7 +18,7 @@ BENCH_ARGS ?=
 # rcl needs HOME or ROS_LOG_DIR; keep ROS logs in the repo unless the caller chose a place.
 export ROS_LOG_DIR ?= $(CURDIR)/log/ros
 
-.PHONY: all venv demo test lint bench clean distclean
+.PHONY: all venv demo test lint config bench clean distclean
 
 all: test
 
@@ -38,6 +39,10 @@ demo: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+
+config: $(STAMP)
+	$(VPY) -c 'from graph_slam_backend.backend.config import parameters_yaml; \
+		open("config/backend.yaml", "w").write(parameters_yaml())'
 
 test: lint
 	$(VPY) -m pytest test

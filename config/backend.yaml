@@ -1,7 +1,7 @@
-# Parameters of the graph SLAM back-end (graph_slam_backend.config.BackendConfig).
+# Parameters of the graph SLAM back-end (graph_slam_backend.backend.config).
 # Every parameter is listed with its default. '/**' applies to any node name; put
 # the node's name instead (e.g. 'graph_slam_backend:') to target one node.
-# Offline: graph_slam_backend.config.load_config(path, node_name=None).
+# Offline: graph_slam_backend.backend.config.load_config(path, node_name=None).
 /**:
   ros__parameters:
 
@@ -95,7 +95,7 @@
     # rest of the graph (its innovation under its covariance plus the graph's uncertainty,
     # same threshold) and keep it if it passes. Helps close long loops when covariances are
     # calibrated; admits wrong closures that the map's uncertainty cannot yet refute (see
-    # graph_slam_backend.consistency).
+    # graph_slam_backend.solver.consistency).
     loop_closure_verify: false
 
     # --- Input limits ---------------------------------------------------------------------
@@ -130,3 +130,10 @@
     optimization_period: 1.0
     # Node: broadcast the map -> odom transform.
     publish_tf: true
+    # Node: g2o file written by ~/save_graph (resume data next to it, <file>.json). If set and
+    # present at start-up, the node resumes from it. Empty: saving is disabled. Replay ignores
+    # it.
+    graph_file: ""
+    # Node: seconds between automatic saves to graph_file (also saved at shutdown); 0 disables
+    # autosave. Replay ignores it.
+    autosave_period: 0.0

@@ -153,6 +153,11 @@ def test_config_yaml_file_gives_defaults_and_lists_every_parameter():
             assert lines[k - 1].lstrip().startswith("#"), f"{line.strip()} has no comment"
 
 
+def test_shipped_yaml_is_generated_from_the_table():
+    """config/backend.yaml is exactly parameters_yaml(): regenerate it with `make config`."""
+    assert CONFIG_YAML.read_text() == parameters_yaml(), "run `make config` to regenerate"
+
+
 def test_generated_yaml_round_trips():
     config = BackendConfig(
         mode="3d", keyframe_distance=math.inf, relative_covariance_floor=1e-7, base_frame="body"

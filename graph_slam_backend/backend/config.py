@@ -308,6 +308,18 @@ class BackendConfig:
         section="ROS node",
     )
     publish_tf: bool = _param(True, "Node: broadcast the map -> odom transform.")
+    graph_file: str = _param(
+        "",
+        "Node: g2o file written by ~/save_graph (resume data next to it, <file>.json). If "
+        "set and present at start-up, the node resumes from it. Empty: saving is disabled. "
+        "Replay ignores it.",
+    )
+    autosave_period: float = _param(
+        0.0,
+        "Node: seconds between automatic saves to graph_file (also saved at shutdown); "
+        "0 disables autosave. Replay ignores it.",
+        minimum=0.0,
+    )
     def __post_init__(self) -> None:
         self.validate()
 

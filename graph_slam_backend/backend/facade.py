@@ -115,6 +115,13 @@ from graph_slam_backend.noise.propagation import (
 from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
+from graph_slam_backend.validation.covariance import (
+    clamp_large_variances,
+    covariance_block,
+    covariance_problem,
+    covariance_problem_3x3,
+)
+from graph_slam_backend.validation.pose import check_pose7, stamp_reason
 
 __all__ = [
     "Backend",
@@ -132,14 +139,9 @@ __all__ = [
 LOG = logging.getLogger(__name__)
 
 SIDECAR_FORMAT = "graph_slam_backend.backend.facade/1"
-_INDEX_2D_FLAT = np.array([0, 1, 5, 6, 7, 11, 30, 31, 35])
-_QUAT_NORM_TOLERANCE = 1e-2
-_TINY_NORM = float(np.finfo(np.float64).tiny)  # below: zero or denormal quaternion
 _MAX_QUAT_NORM_ERROR = 1e-3  # optimized 3D poses must have (nearly) unit quaternions
 _DIVERGENCE_RTOL = 1e-6  # an optimization whose chi2 rose by more than this is refused
 _ACCEPTED_STATUSES = ("converged", "max_iterations", "stopped")
-_SYMMETRY_RTOL = 1e-6
-_PSD_RTOL = 1e-9
 
 
 # --------------------------------------------------------------------------------- results
@@ -325,135 +327,6 @@ class _PendingClosure:
 
 
 # ------------------------------------------------------------------------ pose conversion
-def _check_pose7(
-    pose7: Any, max_translation: float = math.inf
-) -> tuple[list[float] | None, str, str]:
-    """Validate a ROS pose: ``(7 floats, '', '')`` or ``(None, detail, message)``.
-
-    ``detail`` is ``'not_numeric'``, ``'bad_shape'``, ``'non_finite'``,
-    ``'translation_too_large'``, ``'zero_quaternion'`` (zero or denormal norm) or
-    ``'non_unit_quaternion'`` (norm off 1 by more than 1e-2; near-unit ones are
-    normalized later).
-    """
-    try:
-        if isinstance(pose7, np.ndarray) and pose7.dtype == np.float64:
-            values = pose7.reshape(-1).tolist()
-        else:
-            values = [float(v) for v in np.asarray(pose7, dtype=float).reshape(-1)]
-    except (TypeError, ValueError):
-        return None, "not_numeric", "not a numeric 7-vector"
-    if len(values) != 7:
-        return None, "bad_shape", f"expected 7 values (x, y, z, qx, qy, qz, qw), got {len(values)}"
-    if not all(math.isfinite(v) for v in values):
-        return None, "non_finite", f"pose has non-finite values {values}"
-    x, y, z, qx, qy, qz, qw = values
-    if abs(x) > max_translation or abs(y) > max_translation or abs(z) > max_translation:
-        return None, "translation_too_large", (
-            f"translation {values[:3]} exceeds max_translation {max_translation} m"
-        )
-    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-    if norm < _TINY_NORM:
-        return None, "zero_quaternion", f"orientation quaternion {values[3:]} is zero or denormal"
-    if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
-        return None, "non_unit_quaternion", f"orientation quaternion has norm {norm:.6g}, not 1"
-    return values, "", ""
-
-
-def _stamp_reason(stamp: int) -> str:
-    """Rejection reason of an unset stamp (``<= 0``)."""
-    return "zero_stamp" if stamp == 0 else "negative_stamp"
-
-
-def _cov_block(cov6: Any, dim: int) -> np.ndarray | None:
-    """The used block of a ROS covariance: ``(3, 3)`` (x, y, yaw) in 2D, ``(6, 6)`` in 3D.
-
-    ``None`` for a wrong shape; in 2D a NaN block if any of the 36 entries is not finite.
-    """
-    try:
-        a = np.asarray(cov6, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        return None
-    if a.shape != (36,):
-        return None
-    if dim == 3:
-        return a.reshape(6, 6)
-    block = a[_INDEX_2D_FLAT].reshape(3, 3)
-    if not math.isfinite(a.sum()):  # also on an unused axis: the message is corrupt
-        block = np.full((3, 3), np.nan)
-    return block
-
-
-def _clamp_large_variances(cov: np.ndarray, max_variance: float) -> np.ndarray:
-    """Lower variances above ``max_variance`` to it, keeping the correlations.
-
-    Done before a covariance is carried across poses (re-anchoring, compounding): a huge
-    "unused axis" variance (1e10 on a rotation) would otherwise leak into the other axes
-    through the adjoint and leave a numerically singular matrix.  The same clamp is applied
-    again when the covariance becomes an information matrix.
-    """
-    var = cov.diagonal()
-    if not (var > max_variance).any():
-        return cov
-    scale = np.where(var > max_variance, np.sqrt(max_variance / np.maximum(var, 1e-300)), 1.0)
-    return cov * scale[:, None] * scale[None, :]
-
-
-def _psd_problem(block: np.ndarray) -> str | None:
-    """Reason a covariance block is unusable as a (possibly singular) covariance, or None."""
-    if block.shape == (3, 3):
-        return _psd_problem_3x3(block.tolist())
-    if not np.isfinite(block).all():
-        return "non_finite"
-    if not block.any():
-        return "all_zero"
-    diag = block.diagonal()
-    if (diag < 0.0).any():
-        return "negative_variance"
-    scale = float(diag.max())
-    if float(np.abs(block - block.T).max()) > _SYMMETRY_RTOL * scale + 1e-300:
-        return "not_symmetric"
-    if float(np.linalg.eigvalsh(block)[0]) < -_PSD_RTOL * scale:
-        return "not_positive_semidefinite"
-    return None
-
-
-def _psd_problem_3x3(m: list[list[float]]) -> str | None:
-    """:func:`_psd_problem` for a 3x3 block in plain floats (the per-message 2D path).
-
-    Positive semi-definiteness is checked on the correlation matrix: every principal minor
-    must be non-negative (within a tolerance); an axis with zero variance must have zero
-    cross terms.
-    """
-    flat = m[0] + m[1] + m[2]
-    if not all(math.isfinite(v) for v in flat):
-        return "non_finite"
-    if not any(flat):
-        return "all_zero"
-    d0, d1, d2 = m[0][0], m[1][1], m[2][2]
-    if d0 < 0.0 or d1 < 0.0 or d2 < 0.0:
-        return "negative_variance"
-    tol = _SYMMETRY_RTOL * max(d0, d1, d2) + 1e-300
-    if abs(m[0][1] - m[1][0]) > tol or abs(m[0][2] - m[2][0]) > tol or abs(m[1][2] - m[2][1]) > tol:
-        return "not_symmetric"
-    s0, s1, s2 = math.sqrt(d0), math.sqrt(d1), math.sqrt(d2)
-    r = []
-    for a, b, sa, sb in ((m[0][1], m[1][0], s0, s1), (m[0][2], m[2][0], s0, s2),
-                         (m[1][2], m[2][1], s1, s2)):
-        c = 0.5 * (a + b)
-        if sa == 0.0 or sb == 0.0:
-            if c != 0.0:
-                return "not_positive_semidefinite"
-            r.append(0.0)
-        else:
-            r.append(c / (sa * sb))
-    r01, r02, r12 = r
-    minors = (1.0 - r01 * r01, 1.0 - r02 * r02, 1.0 - r12 * r12,
-              1.0 + 2.0 * r01 * r02 * r12 - r01 * r01 - r02 * r02 - r12 * r12)
-    if min(minors) < -_PSD_RTOL:
-        return "not_positive_semidefinite"
-    return None
-
-
 # -------------------------------------------------------------------------- the back-end
 def _default_counters() -> dict[str, int]:
     names = (
@@ -614,12 +487,12 @@ class Backend:
                 f"child_frame_id {child_frame_id!r} is not base_frame {cfg.base_frame!r}",
             )
         if stamp <= 0:
-            return self._reject_odometry(_stamp_reason(stamp), f"stamp {stamp} ns is not set")
+            return self._reject_odometry(stamp_reason(stamp), f"stamp {stamp} ns is not set")
         last = self._last_stamp
         if last is not None and stamp <= last:
             reason = "duplicate_stamp" if stamp == last else "out_of_order"
             return self._reject_odometry(reason, f"stamp {stamp} ns is not after {last} ns")
-        raw, detail, problem = _check_pose7(pose7, cfg.max_translation)
+        raw, detail, problem = check_pose7(pose7, cfg.max_translation)
         if raw is None:
             return self._reject_odometry("invalid_pose", f"pose ({detail}): {problem}", detail)
         pose = self._internal_pose(raw)
@@ -652,20 +525,20 @@ class Backend:
 
     def _odometry_covariance(self, cov6: Any) -> tuple[np.ndarray | None, OdometryOutcome | None]:
         """Validated covariance block of a message (None = unknown) or a rejection."""
-        block = None if cov6 is None else _cov_block(cov6, self.dim)
+        block = None if cov6 is None else covariance_block(cov6, self.dim)
         if cov6 is not None and block is None:
             return None, self._reject_odometry("bad_shape", "covariance: expected 36 values")
         if block is None:
             problem = "all_zero"
         elif self.dim == 2:  # the per-message path, in plain floats
             m = block.tolist()
-            problem = _psd_problem_3x3(m)
+            problem = covariance_problem_3x3(m)
             if problem is None and max(m[0][0], m[1][1], m[2][2]) > self._limits.max_variance:
-                block = _clamp_large_variances(block, self._limits.max_variance)
+                block = clamp_large_variances(block, self._limits.max_variance)
         else:
-            problem = _psd_problem(block)
+            problem = covariance_problem(block)
             if problem is None and float(block.diagonal().max()) > self._limits.max_variance:
-                block = _clamp_large_variances(block, self._limits.max_variance)
+                block = clamp_large_variances(block, self._limits.max_variance)
         if problem is None:
             return block, None
         if problem != "all_zero":
@@ -894,7 +767,7 @@ class Backend:
             )
         if ti <= 0 or tj <= 0:
             return self._reject_closure(
-                _stamp_reason(min(ti, tj)), f"stamps ({ti}, {tj} ns) are not set"
+                stamp_reason(min(ti, tj)), f"stamps ({ti}, {tj} ns) are not set"
             )
         if ti >= tj:
             return self._reject_closure(
@@ -904,7 +777,7 @@ class Backend:
             return self._reject_closure(
                 "duplicate", f"a closure between {ti} and {tj} ns was already received", ti, tj
             )
-        raw, detail, problem = _check_pose7(rel_pose7, self.config.max_translation)
+        raw, detail, problem = check_pose7(rel_pose7, self.config.max_translation)
         if raw is None:
             return self._reject_closure(
                 "invalid_pose", f"relative pose ({detail}): {problem}", ti, tj, detail
@@ -915,7 +788,7 @@ class Backend:
             covariance_to_information(
                 cov_input, self.config.mode, self._limits, "loop closure covariance"
             )
-            defaulted, block = False, _cov_block(cov_input, self.dim)
+            defaulted, block = False, covariance_block(cov_input, self.dim)
         except InvalidCovarianceError as exc:
             if exc.reason != "all_zero" or self.config.unknown_covariance_loop == "reject":
                 return self._reject_closure(exc.reason, str(exc), ti, tj)
@@ -928,7 +801,7 @@ class Backend:
         if block is None:
             cov_body = self._default_loop_cov.copy()
         else:
-            block = _clamp_large_variances(block, self._limits.max_variance)
+            block = clamp_large_variances(block, self._limits.max_variance)
             cov_body = parent_to_body_covariance(block, z, self.dim)
         pending = _PendingClosure(ti, tj, z, cov_body, defaulted)
         early = self._early_stamp_problem(ti)
