@@ -229,77 +229,25 @@ def gated_optimize(
     start = graph.poses.copy()
     result = solve(graph)
     gate = 0.0 < max_error < np.inf and candidates.size > 0
-    rejected: list[np.ndarray] = []
-    distances: list[np.ndarray] = []
-    original = np.arange(graph.num_edges)  # input numbering of the working graph's edges
-    work, remaining = graph, candidates
-    verified = np.zeros(0, np.int64)  # working numbering
-
-    def drop(edges: np.ndarray) -> None:
-        """Remove ``edges`` from ``work`` and renumber the bookkeeping."""
-        nonlocal work, original, remaining, verified
-        work, index_map = _without(work, edges)
-        original = original[index_map >= 0]
-        remaining = index_map[np.setdiff1d(remaining, edges)]
-        verified = index_map[np.setdiff1d(verified, edges)]
-
+    work = _WorkingGraph(graph, np.arange(graph.num_edges), candidates, np.zeros(0, np.int64))
     for round_ in range(max_rounds if gate else 0):
-        if not (remaining.size and _usable(result)):
+        if not (work.remaining.size and _usable(result)):
             break
-        d = edge_distances(work, result.poses, remaining)
-        over = d > max_error
-        if not over.any():
+        verify_now = verify and round_ < max_rounds - 1
+        result, done = _gate_round(solve, work, result, start, max_error,
+                                   max_tests if verify_now else 0)
+        if done:
             break
-        order = np.argsort(d[over], kind="stable")
-        flagged, flagged_d = remaining[over][order], d[over][order]
-        # Baseline: the graph without every flagged closure, from the pre-run estimate.
-        without, _ = _without(work, flagged)
-        base = solve(without, start)
-        if not _usable(base):
-            result = base
-            break
-        last = round_ == max_rounds - 1
-        tests = min(max_tests, flagged.size) if verify and not last else 0
-        if tests:
-            weights, base_cost = solve.irls_weights(without, base.poses)
-        ok = np.zeros(flagged.size, dtype=bool)
-        score = flagged_d.copy()
-        seeds: list[np.ndarray] = []
-        for t in range(tests):
-            trial = solve(_with_edges(without, work, flagged[t:t + 1]), base.poses,
-                          np.append(weights, 1.0))
-            increase = float(trial.chi2_final) - base_cost
-            score[t] = np.sqrt(max(increase, 0.0)) if np.isfinite(increase) else np.inf
-            if _usable(trial) and score[t] <= max_error:
-                ok[t] = True
-                seeds.append(trial.poses)
-        good = flagged[ok]
-        rejected.append(original[flagged[~ok]])
-        distances.append(score[~ok])
-        remaining = np.setdiff1d(remaining, flagged)
-        verified = np.union1d(verified, good)
-        if not good.size:  # every flagged closure goes: the result is the baseline
-            drop(flagged)
-            result = base
-            continue
-        if good.size == 1:
-            seed = seeds[0]
-        else:  # satisfy all kept ones together first
-            seed = solve(_with_edges(without, work, good), base.poses,
-                         np.append(weights, np.ones(good.size))).poses
-        drop(flagged[~ok])
-        result = solve(work, seed)
-    if gate and _usable(result) and verified.size:
+    if gate and _usable(result) and work.verified.size:
         # The robust kernel may still overrule a verified closure: then it goes too.
-        d = edge_distances(work, result.poses, verified)
+        d = edge_distances(work.graph, result.poses, work.verified)
         if (d > max_error).any():
-            late = verified[d > max_error]
-            rejected.append(original[late])
-            distances.append(d[d > max_error])
-            drop(late)
-            result = solve(work, start)
-    out_rejected = np.concatenate(rejected) if rejected else np.zeros(0, np.int64)
-    out_distances = np.concatenate(distances) if distances else np.zeros(0)
+            late = work.verified[d > max_error]
+            work.reject(late, d[d > max_error])
+            work.drop(late)
+            result = solve(work.graph, start)
+    out_rejected = np.concatenate(work.rejected) if work.rejected else np.zeros(0, np.int64)
+    out_distances = np.concatenate(work.distances) if work.distances else np.zeros(0)
     order = np.argsort(out_rejected)
     return GatedOptimizationResult(
         poses=result.poses, status=result.status, message=result.message,
@@ -309,6 +257,90 @@ def gated_optimize(
         linear_solver=result.linear_solver, checked_edges=candidates,
         rejected_edges=out_rejected[order].astype(np.int64),
         rejected_distances=out_distances[order],
-        verified_edges=np.sort(original[verified]).astype(np.int64),
+        verified_edges=np.sort(work.original[work.verified]).astype(np.int64),
         gate_solves=solve.solves - 1,
     )
+
+
+@dataclass
+class _WorkingGraph:
+    """The graph without the closures rejected so far, and its edge bookkeeping.
+
+    ``original`` maps the working graph's edges to the input numbering; ``remaining`` (not
+    yet flagged candidates) and ``verified`` are in the working numbering; ``rejected`` and
+    ``distances`` collect what was rejected, in the input numbering.
+    """
+
+    graph: PoseGraph
+    original: np.ndarray
+    remaining: np.ndarray
+    verified: np.ndarray
+    rejected: list[np.ndarray] = field(default_factory=list)
+    distances: list[np.ndarray] = field(default_factory=list)
+
+    def reject(self, edges: np.ndarray, distances: np.ndarray) -> None:
+        """Record working-numbered ``edges`` as rejected with their test statistics."""
+        self.rejected.append(self.original[edges])
+        self.distances.append(distances)
+
+    def drop(self, edges: np.ndarray) -> None:
+        """Remove working-numbered ``edges`` from the graph and renumber the bookkeeping."""
+        self.graph, index_map = _without(self.graph, edges)
+        self.original = self.original[index_map >= 0]
+        self.remaining = index_map[np.setdiff1d(self.remaining, edges)]
+        self.verified = index_map[np.setdiff1d(self.verified, edges)]
+
+
+def _gate_round(
+    solve: _Solver,
+    work: _WorkingGraph,
+    result: OptimizationResult,
+    start: np.ndarray,
+    max_error: float,
+    tests: int,
+) -> tuple[OptimizationResult, bool]:
+    """One round of flag-and-verify; returns the new result and whether the gate is done.
+
+    Flags the remaining candidates over ``max_error`` at ``result``, solves the graph
+    without all of them from ``start`` (the baseline), verifies up to ``tests`` of them
+    (smallest distance first) against the baseline and rejects the rest.
+    """
+    d = edge_distances(work.graph, result.poses, work.remaining)
+    over = d > max_error
+    if not over.any():
+        return result, True
+    order = np.argsort(d[over], kind="stable")
+    flagged, flagged_d = work.remaining[over][order], d[over][order]
+    without, _ = _without(work.graph, flagged)
+    base = solve(without, start)
+    if not _usable(base):
+        return base, True
+    tests = min(tests, flagged.size)
+    weights = np.zeros(0)
+    ok = np.zeros(flagged.size, dtype=bool)
+    score = flagged_d.copy()
+    seeds: list[np.ndarray] = []
+    if tests:
+        weights, base_cost = solve.irls_weights(without, base.poses)
+    for t in range(tests):
+        trial = solve(_with_edges(without, work.graph, flagged[t:t + 1]), base.poses,
+                      np.append(weights, 1.0))
+        increase = float(trial.chi2_final) - base_cost
+        score[t] = np.sqrt(max(increase, 0.0)) if np.isfinite(increase) else np.inf
+        if _usable(trial) and score[t] <= max_error:
+            ok[t] = True
+            seeds.append(trial.poses)
+    good = flagged[ok]
+    work.reject(flagged[~ok], score[~ok])
+    work.remaining = np.setdiff1d(work.remaining, flagged)
+    work.verified = np.union1d(work.verified, good)
+    if not good.size:  # every flagged closure goes: the result is the baseline
+        work.drop(flagged)
+        return base, False
+    if good.size == 1:
+        seed = seeds[0]
+    else:  # satisfy all kept ones together first
+        seed = solve(_with_edges(without, work.graph, good), base.poses,
+                     np.append(weights, np.ones(good.size))).poses
+    work.drop(flagged[~ok])
+    return solve(work.graph, seed), False
