@@ -4,7 +4,8 @@ Reading validates the pose (finite, bounded translation, unit quaternion
 within a tolerance) and re-normalizes near-unit quaternions.  The sign of the
 quaternion is kept (``w >= 0`` is not required: ``q`` and ``-q`` are the same
 rotation).  The validation itself is numpy only and vectorised
-(:func:`validate_pose7`), so batches from bag tools are checked at once.
+(:func:`validate_pose7`, the batch form of the back-end's validator in
+:mod:`graph_slam_backend.validation.pose`), so batches from bag tools are checked at once.
 
 2D helpers follow the project conventions: ``(x, y, theta)`` with ``theta``
 wrapped to ``[-pi, pi)``, yaw being the rotation about z.
@@ -12,12 +13,14 @@ wrapped to ``[-pi, pi)``, yaw being the rotation about z.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from graph_slam_backend.validation.errors import InvalidPoseError
+from graph_slam_backend.validation.pose import QUATERNION_NORM_TOLERANCE, check_pose7_batch
 
 __all__ = [
     "DEFAULT_POSE_LIMITS",
@@ -36,26 +39,6 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-# Below this norm a quaternion is treated as zero / denormal garbage.
-_TINY_NORM = float(np.finfo(np.float64).tiny)
-
-
-class InvalidPoseError(ValueError):
-    """A pose that cannot be used.
-
-    Attributes
-    ----------
-    reason : str
-        ``'non_finite'``, ``'zero_quaternion'``, ``'non_unit_quaternion'``,
-        ``'translation_too_large'`` or ``'bad_shape'``.
-    index : int | None
-        Position in a batch (``None`` for a single pose).
-    """
-
-    def __init__(self, reason: str, message: str, index: int | None = None) -> None:
-        super().__init__(message)
-        self.reason = reason
-        self.index = index
 
 
 @dataclass(frozen=True)
@@ -71,10 +54,11 @@ class PoseLimits:
         Largest accepted absolute value of each translation component, m.
     """
 
-    quaternion_tolerance: float = 1.0e-2
+    quaternion_tolerance: float = QUATERNION_NORM_TOLERANCE
     max_translation: float = 1.0e6
 
     def __post_init__(self) -> None:
+        """Check the limits."""
         if not (0.0 < self.quaternion_tolerance < 1.0):
             raise ValueError(
                 f"quaternion_tolerance must be in (0, 1), got {self.quaternion_tolerance!r}"
@@ -86,14 +70,13 @@ class PoseLimits:
 DEFAULT_POSE_LIMITS = PoseLimits()
 
 
-def _where(field: str, index: int | None) -> str:
-    return field if index is None else f"{field}[{index}]"
-
-
 def validate_pose7(
     poses7: ArrayLike, limits: PoseLimits = DEFAULT_POSE_LIMITS, field: str = "pose"
 ) -> FloatArray:
     """Validate and normalize poses ``(..., 7)`` = ``[x, y, z, qx, qy, qz, qw]``.
+
+    The checks are those of :func:`graph_slam_backend.validation.pose.check_pose7_batch`
+    (the vectorised form of the back-end's per-message validator), with the same reasons.
 
     Parameters
     ----------
@@ -112,49 +95,19 @@ def validate_pose7(
     Raises
     ------
     InvalidPoseError
-        On the first bad pose (in C order), naming it.
+        On the first bad pose (in C order), naming it; ``reason`` is a
+        :class:`~graph_slam_backend.validation.reasons.Reason`.
     """
-    p = np.array(poses7, dtype=np.float64)
-    if p.shape[-1:] != (7,):
-        raise InvalidPoseError("bad_shape", f"{field}: expected shape (..., 7), got {p.shape}")
-    batch = p.reshape(-1, 7)
-    single = p.ndim == 1
-
-    def fail(reason: str, mask: NDArray[np.bool_], describe: Callable[[int], str]) -> NoReturn:
-        k = int(np.flatnonzero(mask)[0])
-        index = None if single else k
-        raise InvalidPoseError(reason, f"{_where(field, index)} {describe(k)}", index)
-
-    finite = np.isfinite(batch)
-    if not finite.all():
-        fail("non_finite", ~finite.all(axis=1), lambda k: f"is not finite: {batch[k].tolist()}")
-    big = np.abs(batch[:, :3]) > limits.max_translation
-    if big.any():
-        fail(
-            "translation_too_large",
-            big.any(axis=1),
-            lambda k: f"translation {batch[k, :3].tolist()} exceeds {limits.max_translation} m",
-        )
-    q = batch[:, 3:]
-    # Scale before squaring so that 1e200 does not overflow and 1e-310 does not underflow.
-    amax = np.max(np.abs(q), axis=1)
-    safe = np.where(amax > 0.0, amax, 1.0)
-    norm = amax * np.sqrt(np.sum((q / safe[:, None]) ** 2, axis=1))
-    zero = norm < _TINY_NORM
-    if zero.any():
-        fail("zero_quaternion", zero, lambda k: f"orientation {q[k].tolist()} is zero or denormal")
-    off = np.abs(norm - 1.0) > limits.quaternion_tolerance
-    if off.any():
-        fail(
-            "non_unit_quaternion",
-            off,
-            lambda k: (
-                f"orientation {q[k].tolist()} has norm {float(norm[k])!r}, not within "
-                f"{limits.quaternion_tolerance} of 1"
-            ),
-        )
-    batch[:, 3:] = q / norm[:, None]
-    return batch.reshape(p.shape)
+    poses, k, reason, message = check_pose7_batch(
+        poses7, limits.max_translation, limits.quaternion_tolerance
+    )
+    if poses is not None:
+        return poses
+    if k is None:
+        raise InvalidPoseError(reason, f"{field}: {message}")
+    index = None if np.ndim(poses7) == 1 else k
+    where = field if index is None else f"{field}[{index}]"
+    raise InvalidPoseError(reason, f"{where} {message}", index)
 
 
 def _xyz(v: Any) -> list[float]:

@@ -13,7 +13,9 @@ import pytest
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import (
     Backend,
+    ClosureStatus,
     OptimizationResult,
+    OptimizationStatus,
     run_optimization,
 )
 from graph_slam_backend.backend.keyframes import IntervalCovariance
@@ -602,7 +604,7 @@ def test_rejected_closures_leave_graph_and_estimate_unchanged(dim, caplog):
         ((T0 + 290 * DT, T0 + 250 * DT, z, good), {}, "stamp_order"),
         ((T0 + 250 * DT, T0 + 250 * DT, z, good), {}, "stamp_order"),
         ((T0 + 250 * DT, T0 + 290 * DT, z, nan_cov), {}, "non_finite"),
-        ((T0 + 250 * DT, T0 + 290 * DT, z, not_pd), {}, "not_positive_definite"),
+        ((T0 + 250 * DT, T0 + 290 * DT, z, not_pd), {}, "not_positive_semidefinite"),
         ((T0 + 250 * DT, T0 + 290 * DT, z, np.zeros((6, 6))), {}, "all_zero"),
         ((T0 + 250 * DT, T0 + 290 * DT, bad_q, good), {}, "invalid_pose"),
         ((int(kf[-1]), int(kf[-1]) + DT, z, good), {}, "self_loop"),
@@ -1044,12 +1046,12 @@ def test_gate_removes_a_contradicting_closure_and_keeps_the_estimate_without_it(
     expected = optimize(without, b.solver_config()).poses
     np.testing.assert_allclose(b.keyframe_poses(), expected, atol=1e-9)
     # the bookkeeping that refers to edges follows the renumbering
-    kf_edges = b._kf_edge.view()[1:]
+    kf_edges = b._keyframes.edge_into.view()[1:]
     assert (b.graph.edge_kind[kf_edges] == EdgeKind.ODOMETRY).all()
     np.testing.assert_array_equal(b.graph.edge_j[kf_edges], np.arange(1, b.num_keyframes))
     for edge, (ti, _) in b.loop_closure_stamps().items():
         assert b.graph.edge_kind[edge] == EdgeKind.LOOP_CLOSURE
-        assert b.graph.edge_i[edge] == b._nearest_keyframe(ti)
+        assert b.graph.edge_i[edge] == b._keyframes.nearest(ti)
     assert b.corrected_pose() is not None
 
 
@@ -1198,7 +1200,7 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
         assert b.counters[f"optimization_fault_{status}"] >= 1
 
     def snapshot_and_result(**changes):
-        b._version += 1  # as if the graph had changed
+        b._keyframes.version += 1  # as if the graph had changed
         snapshot = b.prepare_optimization()
         base = dict(poses=snapshot.graph.poses.copy(), status="converged", message="ok",
                     iterations=2, chi2_initial=10.0, chi2_final=5.0)
@@ -1207,7 +1209,7 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
 
     # a disconnected component (an odometry edge taken out): singular system for GN
     snapshot = b.prepare_optimization()
-    snapshot.graph.remove_edges([int(b._kf_edge.view()[5])])
+    snapshot.graph.remove_edges([int(b._keyframes.edge_into.view()[5])])
     gn = SolverConfig(algorithm="gn", max_iterations=5, initialization="none")  # no kernel
     result = run_optimization(snapshot, gn)
     assert result.status == "failed"
@@ -1239,7 +1241,7 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
     def boom(*args, **kwargs):
         raise FloatingPointError("overflow in the step")
 
-    monkeypatch.setattr("graph_slam_backend.backend.facade.gated_optimize", boom)
+    monkeypatch.setattr("graph_slam_backend.backend.optimization.gated_optimize", boom)
     snapshot = b.prepare_optimization()
     result = run_optimization(snapshot)
     assert result.status == "failed"
@@ -1265,3 +1267,26 @@ def test_strict_dcs_drops_correct_closures_after_a_long_loop():
         if m % 20 == 19:
             b.optimize_now()
     assert b.counters["closures_rejected_inconsistent"] >= len(loops) // 4
+
+
+@pytest.mark.parametrize("dim", DIMS)
+def test_statuses_are_string_enums_and_the_graph_property_is_complete(dim):
+    """Statuses compare equal to their strings; ``graph`` holds every keyframe made."""
+    b = Backend(config(dim))
+    truth = curvy_trajectory(200, dim)
+    cov = to_cov6(np.eye(3 if dim == 2 else 6) * 1e-4, dim)
+    for m in range(200):
+        assert b.add_odometry(T0 + m * DT, pose_to_pose7(truth[m], dim), cov).accepted
+    assert b.graph.num_poses == b.num_keyframes == b.keyframe_poses().shape[0]
+    assert b.graph is b.graph
+    z = pose_to_pose7(group(dim).between(truth[10], truth[190]), dim)
+    out = b.add_loop_closure(T0 + 10 * DT, T0 + 190 * DT, z, cov)
+    assert out.status is ClosureStatus.ACCEPTED and out.status == "accepted"
+    queued = b.add_loop_closure(T0 + 20 * DT, T0 + 201 * DT, z, cov)
+    assert queued.status is ClosureStatus.QUEUED and queued.status == "queued"
+    summary = b.optimize_now()
+    assert summary.status == OptimizationStatus.CONVERGED == "converged"
+    assert f"{summary.status}" == "converged"
+    stale = b.prepare_optimization()
+    b.reset()
+    assert b.apply_optimization(stale, run_optimization(stale)).status == "stale"

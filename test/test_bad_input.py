@@ -317,7 +317,7 @@ CLOSURE_CASES = [
     ("all_zero_covariance", _closure(cov_value=np.zeros(36)), "all_zero", None),
     ("missing_covariance", _closure(cov_value=None), "all_zero", None),
     ("asymmetric_covariance", _closure(cov=_asymmetric), "not_symmetric", None),
-    ("covariance_not_pd", _closure(cov=_not_psd), "not_positive_definite", None),
+    ("covariance_not_pd", _closure(cov=_not_psd), "not_positive_semidefinite", None),
     ("covariance_wrong_shape", _closure(cov_value=np.zeros(30)), "bad_shape", None),
     ("negative_variance", _closure(cov=_set((0, 0), -1.0)), "negative_variance", None),
     ("stamps_reversed", _stamps(stamp(140), stamp(30)), "stamp_order", None),
@@ -414,6 +414,34 @@ def test_closure_large_variances_on_unused_axes_are_accepted(dim):
     assert out.accepted
     assert np.isfinite(b.graph.information[out.edge]).all()
     assert b.optimize_now().closures_rejected == 0
+
+
+COVARIANCE_CASES = [
+    ("nan", _set((0, 0), np.nan)),
+    ("inf_unused_axis", _set((3, 3), np.inf)),
+    ("asymmetric", _asymmetric),
+    ("not_psd", _not_psd),
+    ("negative_variance", _set((1, 1), -1e-4)),
+]
+
+
+@pytest.mark.parametrize("dim", DIMS)
+@pytest.mark.parametrize(("case", "change"), COVARIANCE_CASES,
+                         ids=[c[0] for c in COVARIANCE_CASES])
+def test_closure_and_odometry_covariances_get_the_same_verdict(dim, case, change):
+    """Both input paths run the one covariance validator: same input, same reason."""
+    b = prepared(dim)
+    t, p, c = next_odometry(dim)
+    c = c.copy()
+    change(c, dim)
+    odometry = b.add_odometry(t, p, c)
+    closure = b.add_loop_closure(stamp(30), stamp(140), closure_z(dim, 30, 140), c)
+    assert not odometry.accepted and closure.status == "rejected"
+    assert closure.reason == odometry.reason
+    for shape in (np.zeros(35), np.zeros((5, 7))):
+        assert b.add_odometry(t, p, shape).reason == "bad_shape"
+        assert b.add_loop_closure(stamp(30), stamp(140), closure_z(dim, 30, 140),
+                                  shape).reason == "bad_shape"
 
 
 # ----------------------------------------------------------------------------- messages

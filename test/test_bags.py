@@ -249,6 +249,32 @@ def test_writer_refuses_existing_folder(sample_bag):
         BagWriter(sample_bag["path"]).open()
 
 
+def test_writer_aborts_when_the_with_block_raises(tmp_path):
+    path = tmp_path / "aborted"
+    with pytest.raises(KeyError), BagWriter(path) as writer:
+        writer.add_topic("odometry", PWC)
+        writer.write_raw("nope", 1, b"")
+    assert not (path / "metadata.yaml").exists()
+    writer.close()  # closing an aborted writer does nothing
+
+
+def test_reader_registers_the_bag_own_types_in_a_private_store(tmp_path):
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    msgtype = "custom_msgs/msg/Tag"
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg("string name\nint32 value", msgtype))
+    path = tmp_path / "custom"
+    with BagWriter(path, typestore=store) as writer:
+        writer.add_topic("tags", msgtype)
+        writer.write("tags", 5, store.types[msgtype]("a", 7))
+    shared = jazzy_typestore()
+    with BagReader(path) as bag:
+        assert bag.typestore is not shared and msgtype not in shared.types
+        assert [(t, m.name, m.value) for t, _, m in bag.decoded()] == [("tags", "a", 7)]
+        assert bag.open() is bag  # opening twice is harmless
+
+
 # ------------------------------------------------------------------------------ codecs
 @pytest.mark.parametrize("frame", ["", "o", "odom", "map_frame", "1712.250000000"])
 def test_fast_decode_matches_rosbags(frame):

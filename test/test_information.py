@@ -148,20 +148,21 @@ def test_small_asymmetry_is_symmetrized():
 def test_indefinite_is_rejected(mode):
     cov = np.eye(6) * 0.1
     cov[0, 1] = cov[1, 0] = 0.2  # |correlation| = 2
-    assert reason_of(cov, mode) == "not_positive_definite"
+    assert reason_of(cov, mode) == "not_positive_semidefinite"
 
 
-def test_singular_is_rejected():
+@pytest.mark.parametrize("mode", ["2d", "3d"])
+def test_singular_is_rejected(mode):
     cov = np.eye(6) * 0.1
-    cov[0, 1] = cov[1, 0] = 0.1  # correlation exactly 1
-    assert reason_of(cov, "2d") == "not_positive_definite"
+    cov[0, 1] = cov[1, 0] = 0.1  # correlation exactly 1: semi-definite, but not invertible
+    assert reason_of(cov, mode) == "singular"
 
 
 def test_cross_term_on_zero_variance_axis_is_rejected():
     cov = np.eye(6) * 0.1
     cov[2, 2] = 0.0
     cov[2, 0] = cov[0, 2] = 0.01
-    assert reason_of(cov, "3d") == "not_positive_definite"
+    assert reason_of(cov, "3d") == "not_positive_semidefinite"
 
 
 def test_negative_variance_is_rejected():
@@ -237,7 +238,7 @@ def test_information_to_ros_covariance_rejects_singular():
     info = np.diag([1.0, 1.0, 0.0])
     with pytest.raises(InvalidCovarianceError) as err:
         information_to_ros_covariance(info, "2d")
-    assert err.value.reason == "not_positive_definite"
+    assert err.value.reason == "singular"
     with pytest.raises(InvalidCovarianceError) as err:
         information_to_ros_covariance(np.full((6, 6), np.nan), "3d")
     assert err.value.reason == "non_finite"

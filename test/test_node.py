@@ -310,12 +310,14 @@ def test_malformed_messages_do_not_crash(client: Client, node_2d: NodeProcess,
     client.flush(loop_pub)
     stats = client.wait_stats(
         node_2d,
-        lambda s: s.get("loop_closure_invalid_bad_frame_id", 0) == 1
+        lambda s: s.get("closures_rejected_bad_frame_id_stamp", 0) == 1
         and s.get("odometry_messages", 0) == n + 3,
         "the malformed messages to be counted",
     )
-    assert stats.get("odometry_invalid_zero_quaternion") == 1, stats
-    assert stats.get("odometry_invalid_non_finite") == 1, stats
+    # one set of counter names with replay's summary.json: rejected messages are counted by
+    # the back-end (odometry_received / closures_received account for every message)
+    assert stats.get("odometry_rejected_invalid_pose") == 2, stats  # zero quaternion, NaN
+    assert stats["odometry_received"] == stats["odometry_messages"] == n + 3, stats
     assert stats.get("odometry_rejected_bad_frame") == 1, stats
     assert stats["keyframes"] == n and stats["odometry_accepted"] == n, stats
     node_2d.assert_alive()

@@ -61,24 +61,23 @@ def se3_cases(rng, case, m=40):
     return xi, xj, se3.compose(se3.between(xi, xj), se3_pose(rng, m, 1e-3, 1e-3))
 
 
-@pytest.mark.parametrize("case", ["random", "identity", "near_pi"])
-def test_se2_jacobians(case):
-    xi, xj, z = se2_cases(np.random.default_rng(10), case)
-    e, a, b = residuals.linearize_se2(xi, xj, z)
-    a_num, b_num = numerical_jacobians(residuals.errors_se2, se2.retract, xi, xj, z, 3)
-    assert np.allclose(e, residuals.errors_se2(xi, xj, z))
-    assert np.abs(a - a_num).max() < 1e-7
-    assert np.abs(b - b_num).max() < 1e-7
+#: dim -> (cases, linearize, errors, retract, tangent size, tolerance)
+JACOBIAN_CASES = {
+    2: (se2_cases, residuals.linearize_se2, residuals.errors_se2, se2.retract, 3, 1e-7),
+    3: (se3_cases, residuals.linearize_se3, residuals.errors_se3, se3.retract, 6, 1e-6),
+}
 
 
+@pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("case", ["random", "identity", "near_pi"])
-def test_se3_jacobians(case):
-    xi, xj, z = se3_cases(np.random.default_rng(11), case)
-    e, a, b = residuals.linearize_se3(xi, xj, z)
-    a_num, b_num = numerical_jacobians(residuals.errors_se3, se3.retract, xi, xj, z, 6)
-    assert np.allclose(e, residuals.errors_se3(xi, xj, z))
-    assert np.abs(a - a_num).max() < 1e-6
-    assert np.abs(b - b_num).max() < 1e-6
+def test_jacobians_match_numerical_ones(dim, case):
+    cases, linearize, errors, retract, d, tolerance = JACOBIAN_CASES[dim]
+    xi, xj, z = cases(np.random.default_rng(8 + dim), case)
+    e, a, b = linearize(xi, xj, z)
+    a_num, b_num = numerical_jacobians(errors, retract, xi, xj, z, d)
+    assert np.allclose(e, errors(xi, xj, z))
+    assert np.abs(a - a_num).max() < tolerance
+    assert np.abs(b - b_num).max() < tolerance
 
 
 def test_se3_error_is_g2o_quaternion_vector_with_positive_w():

@@ -1,29 +1,37 @@
-"""Configuration of the graph SLAM back-end.
+"""Configuration of the graph SLAM back-end: the parameter table.
 
 Every parameter of :class:`~graph_slam_backend.backend.facade.Backend` (and the few the ROS node
 adds around it) is one field of :class:`BackendConfig`.  The field's default, its
-description and its allowed values live in one table (the dataclass field metadata), from
-which
+description, its allowed values and the section it opens (for the generated parameters
+file) live in one table (the dataclass field metadata), from which
 
 * :func:`parameter_descriptors` lists ``(name, default, description)`` triples, so the ROS
   node can declare its parameters from the same table;
 * :meth:`BackendConfig.validate` checks every value (it runs on construction), raising
   :class:`ConfigError` with a message naming the parameter;
-* :func:`load_config` reads a ROS 2 parameters YAML file
-  (``{node_name or '/**': {ros__parameters: {...}}}``).
+* :func:`config_from_parameters` builds a configuration from a ``ros__parameters`` mapping.
 
-This module imports ``yaml`` only inside :func:`load_config`.
+The parameters-file side, :func:`config_from_yaml_dict`, :func:`load_config` (reading a ROS 2
+parameters YAML file, ``{node_name or '/**': {ros__parameters: {...}}}``) and
+:func:`parameters_yaml` (writing ``config/backend.yaml``), lives in
+:mod:`graph_slam_backend.backend.parameters_file`; its names are importable from here too
+(loaded on first use, so this module imports neither it nor ``yaml`` up front).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import textwrap
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
+
+if TYPE_CHECKING:  # at run time through __getattr__ (parameters_file imports this module)
+    from graph_slam_backend.backend.parameters_file import (
+        config_from_yaml_dict,
+        load_config,
+        parameters_yaml,
+    )
 
 __all__ = [
     "BackendConfig",
@@ -64,7 +72,20 @@ class ParameterDescriptor(NamedTuple):
 
 
 def _param(default: Any, description: str, **extra: Any) -> Any:
-    """Declare a dataclass field carrying its description (and optional checks)."""
+    """Declare a dataclass field carrying its description (and optional checks).
+
+    Parameters
+    ----------
+    default
+        Default value (a list default is copied for every instance).
+    description
+        What the parameter does (written to the parameters file and the ROS descriptor).
+    **extra
+        Field metadata read by the checks: ``choices`` (allowed strings), ``kind='frame'``
+        (a frame id), ``minimum`` (inclusive lower bound), ``positive`` (``> 0``; for a list,
+        every item), ``allow_inf`` (accept ``inf`` floats), ``length`` (list length), and
+        ``section`` (heading opened by this field in the generated parameters file).
+    """
     metadata = {"description": description, **extra}
     if isinstance(default, list):
         value = list(default)
@@ -81,7 +102,6 @@ class BackendConfig:
     they map onto ROS ``double[]`` parameters.
     """
 
-    # --- frames (REP 105) -------------------------------------------------------------
     map_frame: str = _param(
         "map", "Global frame of the optimized keyframe poses.", kind="frame",
         section="Frames (REP 105)",
@@ -94,29 +114,23 @@ class BackendConfig:
         "Robot body frame (odometry child_frame_id, frame of loop closure measurements).",
         kind="frame",
     )
-    # --- problem -----------------------------------------------------------------------
     mode: str = _param(
         "2d",
         "'2d': poses (x, y, theta), only the (x, y, yaw) part of inputs is used; "
         "'3d': full SE(3) poses.",
-        choices=MODES,
-        section="Problem",
+        choices=MODES, section="Problem",
     )
-    # --- keyframes -----------------------------------------------------------------------
     keyframe_distance: float = _param(
         0.5,
         "A new keyframe once the robot has moved at least this far (m) since the last "
         "keyframe. 0 makes every odometry message a keyframe; .inf disables.",
-        minimum=0.0,
-        allow_inf=True,
-        section="Keyframes",
+        minimum=0.0, allow_inf=True, section="Keyframes",
     )
     keyframe_angle: float = _param(
         0.35,
         "A new keyframe once the robot has turned at least this much (rad) since the last "
         "keyframe. 0 makes every odometry message a keyframe; values above pi disable.",
-        minimum=0.0,
-        allow_inf=True,
+        minimum=0.0, allow_inf=True,
     )
     keyframe_time: float = _param(
         0.0,
@@ -124,7 +138,6 @@ class BackendConfig:
         "0 disables the time criterion.",
         minimum=0.0,
     )
-    # --- odometry ----------------------------------------------------------------------
     odometry_covariance: str = _param(
         "delta",
         "Meaning of the odometry covariance: 'delta' = covariance of the motion since the "
@@ -132,16 +145,14 @@ class BackendConfig:
         "covariance of the accumulated pose in the odom frame (relative covariance "
         "derived from the two keyframes' covariances); 'fixed' = ignored, "
         "odometry_stddev is used for every odometry edge.",
-        choices=ODOMETRY_COVARIANCE_MODES,
-        section="Odometry",
+        choices=ODOMETRY_COVARIANCE_MODES, section="Odometry",
     )
     odometry_stddev: list[float] = _param(
         [0.05, 0.05, 0.05, 0.01, 0.01, 0.02],
         "Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) of one odometry "
         "edge (keyframe to keyframe, body frame) for odometry_covariance 'fixed' and for "
         "messages with an all-zero (unknown) covariance.",
-        length=6,
-        positive=True,
+        length=6, positive=True,
     )
     unknown_covariance_odometry: str = _param(
         "default",
@@ -153,29 +164,24 @@ class BackendConfig:
         1.0e-6,
         "odometry_covariance 'absolute': eigenvalue floor (variance) applied to the "
         "derived relative covariance so it stays positive definite.",
-        minimum=0.0,
-        exclusive_minimum=True,
+        positive=True,
     )
     odometry_history_seconds: float = _param(
         120.0,
         "Odometry kept for re-anchoring loop closures (s); a closure whose older stamp "
         "is older than this is rejected (unless it is exactly a keyframe stamp).",
-        minimum=0.0,
-        exclusive_minimum=True,
-        allow_inf=True,
+        positive=True, allow_inf=True,
     )
     odometry_history_size: int = _param(
         20000,
         "Maximum number of odometry messages kept for re-anchoring loop closures.",
         minimum=2,
     )
-    # --- loop closures ---------------------------------------------------------------
     closure_queue_size: int = _param(
         100,
         "Loop closures whose newer stamp is ahead of the latest odometry wait in a queue "
         "of this size; further ones are rejected ('queue_full'). 0 disables waiting.",
-        minimum=0,
-        section="Loop closures",
+        minimum=0, section="Loop closures",
     )
     unknown_covariance_loop: str = _param(
         "reject",
@@ -187,30 +193,26 @@ class BackendConfig:
         [0.1, 0.1, 0.1, 0.05, 0.05, 0.05],
         "Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) used for a loop "
         "closure with an all-zero covariance when unknown_covariance_loop is 'default'.",
-        length=6,
-        positive=True,
+        length=6, positive=True,
     )
     closure_future_seconds: float = _param(
         10.0,
         "A loop closure whose newer stamp is more than this far (s) ahead of the latest "
         "odometry is rejected ('future_stamp') instead of queued (queued ones too, when "
         "the odometry arrives); .inf lets any closure wait in the queue.",
-        minimum=0.0,
-        allow_inf=True,
+        minimum=0.0, allow_inf=True,
     )
     rejected_closures_kept: int = _param(
         200,
         "Number of recent rejected loop closures remembered for visualization.",
         minimum=0,
     )
-    # --- robustness --------------------------------------------------------------------
     loop_closure_kernel: str = _param(
         "dcs",
         "Robust kernel on loop closure edges: 'none' (least squares), 'huber', 'cauchy' or "
         "'dcs' (dynamic covariance scaling; down-weights closures the rest of the graph "
         "contradicts, so a few wrong closures do not bend the map).",
-        choices=KERNELS,
-        section="Robustness (wrong loop closures)",
+        choices=KERNELS, section="Robustness (wrong loop closures)",
     )
     loop_closure_kernel_width: float = _param(
         10.0,
@@ -220,8 +222,7 @@ class BackendConfig:
         "against the closure's and the map's uncertainty: phi = 1 also ignores (and the "
         "gate then removes) correct closures after a long loop unless the covariances are "
         "conservative; 10 closes such loops with calibrated covariances.",
-        minimum=0.0,
-        exclusive_minimum=True,
+        positive=True,
     )
     odometry_kernel: str = _param(
         "none",
@@ -232,8 +233,7 @@ class BackendConfig:
     odometry_kernel_width: float = _param(
         1.0,
         "Width of odometry_kernel (units as loop_closure_kernel_width).",
-        minimum=0.0,
-        exclusive_minimum=True,
+        positive=True,
     )
     loop_closure_max_error: float = _param(
         10.0,
@@ -242,8 +242,7 @@ class BackendConfig:
         "distance sqrt(e^T Omega e), exceeds this is removed from the graph "
         "('inconsistent') and the optimization is redone without it from the pre-run "
         "estimate. 0 disables the gate.",
-        minimum=0.0,
-        allow_inf=True,
+        minimum=0.0, allow_inf=True,
     )
     loop_closure_verify: bool = _param(
         False,
@@ -253,59 +252,44 @@ class BackendConfig:
         "loops when covariances are calibrated; admits wrong closures that the map's "
         "uncertainty cannot yet refute (see graph_slam_backend.solver.consistency).",
     )
-    # --- input limits ------------------------------------------------------------------
     max_translation: float = _param(
         1.0e6,
         "Largest accepted absolute value (m) of any translation component of an input "
         "pose (odometry pose, loop closure relative pose); larger ones are rejected "
         "('invalid_pose', detail 'translation_too_large').",
-        minimum=0.0,
-        exclusive_minimum=True,
-        allow_inf=True,
-        section="Input limits",
+        positive=True, allow_inf=True, section="Input limits",
     )
-    # --- covariance -> information limits ------------------------------------------------
     min_variance: float = _param(
         1.0e-9,
         "Smallest variance accepted when inverting a covariance into an information "
         "matrix: smaller (or zero) variances are raised to it, keeping the correlations.",
-        minimum=0.0,
-        exclusive_minimum=True,
-        section="Covariance -> information limits",
+        positive=True, section="Covariance -> information limits",
     )
     max_variance: float = _param(
         1.0e6,
         "Largest variance kept when inverting a covariance: larger ones (e.g. the ROS "
         "'unused axis' values 1e9) are lowered to it, keeping the correlations.",
-        minimum=0.0,
-        exclusive_minimum=True,
+        positive=True,
     )
-    # --- optimization --------------------------------------------------------------------
     solver_algorithm: str = _param(
         "auto", "Solver: 'auto', 'gn' (Gauss-Newton) or 'lm' (Levenberg-Marquardt).",
-        choices=SOLVER_ALGORITHMS,
-        section="Optimization",
+        choices=SOLVER_ALGORITHMS, section="Optimization",
     )
     max_iterations: int = _param(
         20, "Maximum solver iterations per (warm-started) optimization.", minimum=1
     )
-    # --- resume ---------------------------------------------------------------------------
     resume_odometry: str = _param(
         "continue",
         "After Backend.load: 'continue' = the odometry continues in the same odom frame "
         "as the saved run (the next message links to the saved last odometry pose); "
         "'restart' = the odometry frame restarted, the first message is taken to be at "
         "the last saved keyframe.",
-        choices=RESUME_ODOMETRY_MODES,
-        section="Resume (Backend.load)",
+        choices=RESUME_ODOMETRY_MODES, section="Resume (Backend.load)",
     )
-    # --- node ---------------------------------------------------------------------------
     optimization_period: float = _param(
         1.0,
         "Node: seconds between optimizations when the graph has changed.",
-        minimum=0.0,
-        exclusive_minimum=True,
-        section="ROS node",
+        positive=True, section="ROS node",
     )
     publish_tf: bool = _param(True, "Node: broadcast the map -> odom transform.")
     graph_file: str = _param(
@@ -320,6 +304,7 @@ class BackendConfig:
         "0 disables autosave. Replay ignores it.",
         minimum=0.0,
     )
+
     def __post_init__(self) -> None:
         self.validate()
 
@@ -377,6 +362,7 @@ class BackendConfig:
 
 
 def _copy_value(value: Any) -> Any:
+    """A list value copied (other values are immutable)."""
     return list(value) if isinstance(value, list) else value
 
 
@@ -386,6 +372,7 @@ def _field_type(f: dataclasses.Field) -> str:
 
 
 def _check_float(name: str, value: Any, meta: Mapping[str, Any]) -> float:
+    """A number as ``float``: not NaN, finite unless ``allow_inf``, within its bound."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{name}: must be a number (got {value!r})")
     value = float(value)
@@ -396,6 +383,7 @@ def _check_float(name: str, value: Any, meta: Mapping[str, Any]) -> float:
 
 
 def _check_int(name: str, value: Any, meta: Mapping[str, Any]) -> int:
+    """An integer (an integral float is accepted) as ``int``, within its bound."""
     if isinstance(value, bool) or not isinstance(value, int):
         if isinstance(value, float) and value.is_integer():
             value = int(value)
@@ -406,17 +394,19 @@ def _check_int(name: str, value: Any, meta: Mapping[str, Any]) -> int:
 
 
 def _check_minimum(name: str, value: float, meta: Mapping[str, Any]) -> None:
-    minimum = meta.get("minimum")
-    if minimum is None:
+    """The lower bound of a number: ``positive`` (``> 0``) or ``minimum`` (inclusive)."""
+    if meta.get("positive", False):
+        if not value > 0.0:
+            raise ConfigError(f"{name}: must be > 0.0 (got {value!r})")
         return
-    if meta.get("exclusive_minimum", False):
-        if not value > minimum:
-            raise ConfigError(f"{name}: must be > {minimum} (got {value!r})")
-    elif not value >= minimum:
+    minimum = meta.get("minimum")
+    if minimum is not None and not value >= minimum:
         raise ConfigError(f"{name}: must be >= {minimum} (got {value!r})")
 
 
 def _check_float_list(name: str, value: Any, meta: Mapping[str, Any]) -> list[float]:
+    """A sequence of finite numbers as ``list[float]``, of ``length``, each ``> 0`` if
+    ``positive``."""
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
         raise ConfigError(f"{name}: must be a list of numbers (got {value!r})")
     items = list(value)
@@ -493,121 +483,14 @@ def config_from_parameters(values: Mapping[str, Any], strict: bool = True) -> Ba
     return BackendConfig(**kwargs)
 
 
-def _node_key_matches(key: str, node_name: str) -> bool:
-    key = key.strip("/")
-    node_name = node_name.strip("/")
-    return key == node_name or key.endswith("/" + node_name)
+#: Names re-exported from :mod:`graph_slam_backend.backend.parameters_file`.
+_PARAMETERS_FILE_NAMES = frozenset({"config_from_yaml_dict", "load_config", "parameters_yaml"})
 
 
-def config_from_yaml_dict(
-    data: Any, node_name: str | None = None, strict: bool = True
-) -> BackendConfig:
-    """Build a configuration from a parsed ROS 2 parameters file.
+def __getattr__(name: str) -> Any:
+    """The parameters-file functions, imported on first use (that module imports this one)."""
+    if name in _PARAMETERS_FILE_NAMES:
+        from graph_slam_backend.backend import parameters_file
 
-    Parameters
-    ----------
-    data
-        ``{node_key: {'ros__parameters': {...}}}``.  ``'/**'`` applies to every node and
-        is applied first; then the entries whose key names ``node_name`` (``name``,
-        ``/name`` or ``/namespace/name``).  With ``node_name=None`` the wildcard and, if
-        the file has exactly one other node key, that one are used.
-    node_name
-        Name of the node whose parameters to read.
-    strict
-        Refuse unknown parameter names.
-    """
-    if data is None:
-        data = {}
-    if not isinstance(data, Mapping):
-        raise ConfigError("parameters file: top level must be a mapping of node names")
-    keys = [k for k in data if isinstance(k, str)]
-    selected = [k for k in keys if k == "/**"]
-    others = [k for k in keys if k != "/**"]
-    if node_name is not None:
-        selected += [k for k in others if _node_key_matches(k, node_name)]
-    elif len(others) == 1:
-        selected += others
-    elif len(others) > 1:
-        raise ConfigError(
-            f"parameters file: several node entries {others}; pass node_name to choose one"
-        )
-    merged: dict[str, Any] = {}
-    for key in selected:
-        entry = data[key]
-        if not isinstance(entry, Mapping) or "ros__parameters" not in entry:
-            raise ConfigError(f"parameters file: entry {key!r} has no 'ros__parameters'")
-        params = entry["ros__parameters"] or {}
-        if not isinstance(params, Mapping):
-            raise ConfigError(f"parameters file: {key!r}.ros__parameters must be a mapping")
-        merged.update(params)
-    return config_from_parameters(merged, strict=strict)
-
-
-def load_config(
-    path: str | Path, node_name: str | None = None, strict: bool = True
-) -> BackendConfig:
-    """Read a ROS 2 parameters YAML file into a validated :class:`BackendConfig`.
-
-    Raises
-    ------
-    ConfigError
-        Unreadable/invalid YAML, no usable entry, unknown parameter or invalid value.
-    """
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as stream:
-            data = yaml.safe_load(stream)
-    except OSError as exc:
-        raise ConfigError(f"parameters file {path}: {exc}") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"parameters file {path}: invalid YAML: {exc}") from exc
-    return config_from_yaml_dict(data, node_name=node_name, strict=strict)
-
-
-def _yaml_scalar(value: Any) -> str:
-    """A YAML 1.1 literal that both PyYAML and the rcl parser read back as the same type."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, float):
-        if math.isinf(value):
-            return ".inf" if value > 0 else "-.inf"
-        text = repr(value)
-        if "e" in text and "." not in text.split("e")[0]:
-            mantissa, exponent = text.split("e")
-            text = f"{mantissa}.0e{exponent}"
-        return text if ("." in text or "e" in text) else text + ".0"
-    if isinstance(value, list):
-        return "[" + ", ".join(_yaml_scalar(v) for v in value) + "]"
-    return str(value)
-
-
-def parameters_yaml(config: BackendConfig | None = None, node_key: str = "/**") -> str:
-    """A commented ROS 2 parameters file with every parameter (``config/backend.yaml``).
-
-    Parameters
-    ----------
-    config
-        Values to write (default: the defaults).
-    node_key
-        Top-level key: ``'/**'`` (any node) or a node name.
-    """
-    config = config or BackendConfig()
-    lines = [
-        "# Parameters of the graph SLAM back-end (graph_slam_backend.backend.config).",
-        "# Every parameter is listed with its default. '/**' applies to any node name; put",
-        "# the node's name instead (e.g. 'graph_slam_backend:') to target one node.",
-        "# Offline: graph_slam_backend.backend.config.load_config(path, node_name=None).",
-        f"{node_key}:",
-        "  ros__parameters:",
-    ]
-    sections = {f.name: f.metadata.get("section") for f in dataclasses.fields(BackendConfig)}
-    for name, _, description in parameter_descriptors():
-        if sections[name]:
-            title = f"    # --- {sections[name]} "
-            lines.extend(["", title + "-" * max(3, 92 - len(title))])
-        lines.extend("    # " + text for text in textwrap.wrap(description, 88))
-        lines.append(f"    {name}: {_yaml_scalar(getattr(config, name))}")
-    return "\n".join(lines) + "\n"
+        return getattr(parameters_file, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

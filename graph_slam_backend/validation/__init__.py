@@ -1,5 +1,6 @@
 """Input checks: the one validator per kind of input and one enumeration of reasons (numpy only).
 
-:mod:`.pose` checks ROS poses and stamps, :mod:`.covariance` ROS covariances, and
-:class:`.reasons.Reason` names every rejection (the counter suffixes).
+:mod:`.pose` checks ROS poses (per message and vectorised) and stamps, :mod:`.covariance`
+ROS covariances (reference and 2D fast path), :class:`.reasons.Reason` names every
+rejection (the counter suffixes) and :mod:`.errors` holds the exceptions that carry one.
 """

@@ -42,6 +42,7 @@ class Reason(StrEnum):
     NOT_SYMMETRIC = "not_symmetric"
     NEGATIVE_VARIANCE = "negative_variance"
     NOT_POSITIVE_SEMIDEFINITE = "not_positive_semidefinite"
+    SINGULAR = "singular"  # semi-definite, but it must be inverted (information matrices)
     ALL_ZERO = "all_zero"
     # loop closures
     DUPLICATE = "duplicate"

@@ -1,0 +1,134 @@
+"""From validated ROS inputs to graph quantities: internal poses, covariance blocks, information.
+
+Both input paths (odometry in :mod:`.intake`, loop closures in :mod:`.closures`) run the same
+checks of :mod:`graph_slam_backend.validation` through :func:`checked_covariance`, and a
+covariance becomes an information matrix once, when its edge is made
+(:func:`edge_information`, :func:`~graph_slam_backend.noise.information.covariance_to_information`).
+
+Variances above ``max_variance`` (ROS "unused axis" values such as 1e10) are lowered to it,
+keeping the correlations, before a covariance is compounded or re-anchored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from graph_slam_backend.noise.information import (
+    CovarianceLimits,
+    covariance_to_information,
+    embed_2d,
+)
+from graph_slam_backend.validation.covariance import (
+    clamp_large_variances,
+    covariance_block,
+    covariance_problem,
+    covariance_problem_3x3,
+)
+from graph_slam_backend.validation.reasons import Reason
+
+__all__ = [
+    "INTERNAL_POSE",
+    "checked_covariance",
+    "covariance_message",
+    "edge_information",
+]
+
+
+def _internal_pose_2d(raw: list[float]) -> np.ndarray:
+    """``(x, y, yaw)`` of a validated ROS pose (plain floats), yaw in ``[-pi, pi)``."""
+    x, y, _, qx, qy, qz, qw = raw
+    yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return np.array([x, y, yaw - 2.0 * math.pi if yaw >= math.pi else yaw])
+
+
+def _internal_pose_3d(raw: list[float]) -> np.ndarray:
+    """``(x, y, z, qx, qy, qz, qw)`` of a validated ROS pose with a normalized quaternion."""
+    x, y, z, qx, qy, qz, qw = raw
+    n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    return np.array([x, y, z, qx / n, qy / n, qz / n, qw / n])
+
+
+#: Internal pose of a validated ROS pose (the 7 plain floats of
+#: :func:`~graph_slam_backend.validation.pose.check_pose7`), by dimension.
+INTERNAL_POSE: dict[int, Callable[[list[float]], np.ndarray]] = {
+    2: _internal_pose_2d,
+    3: _internal_pose_3d,
+}
+
+
+def _check_block_2d(block: np.ndarray, max_variance: float) -> tuple[np.ndarray, str | None]:
+    """Problem of a 3x3 block in plain floats (the per-message path), large variances lowered."""
+    m = block.tolist()
+    problem = covariance_problem_3x3(m)
+    if problem is None and max(m[0][0], m[1][1], m[2][2]) > max_variance:
+        block = clamp_large_variances(block, max_variance)
+    return block, problem
+
+
+def _check_block_3d(block: np.ndarray, max_variance: float) -> tuple[np.ndarray, str | None]:
+    """Problem of a 6x6 block, large variances lowered."""
+    problem = covariance_problem(block)
+    if problem is None and float(block.diagonal().max()) > max_variance:
+        block = clamp_large_variances(block, max_variance)
+    return block, problem
+
+
+_CHECK_BLOCK = {2: _check_block_2d, 3: _check_block_3d}
+
+
+def checked_covariance(
+    cov6: Any, dim: int, max_variance: float
+) -> tuple[np.ndarray | None, str | None]:
+    """The validated block of a ROS covariance that a dimension uses.
+
+    Parameters
+    ----------
+    cov6
+        ROS 6x6 (or flat 36) covariance; ``None`` = unknown (as all-zero).
+    dim
+        2 (block over ``(x, y, yaw)``) or 3 (the whole matrix).
+    max_variance
+        Variances above it are lowered to it, keeping the correlations.
+
+    Returns
+    -------
+    tuple
+        ``(block, None)`` for a usable covariance, else ``(None, reason)``: ``'bad_shape'``
+        or the reason :func:`~graph_slam_backend.validation.covariance.covariance_problem`
+        gives (``'all_zero'`` for ``None``), so that the caller applies its own policy to
+        unknown covariances.
+    """
+    if cov6 is None:
+        return None, Reason.ALL_ZERO
+    block = covariance_block(cov6, dim)
+    if block is None:
+        return None, Reason.BAD_SHAPE
+    block, problem = _CHECK_BLOCK[dim](block, max_variance)
+    if problem is not None:
+        return None, problem
+    return block, None
+
+
+def covariance_message(reason: str) -> str:
+    """Log text of a covariance rejection."""
+    if reason == Reason.BAD_SHAPE:
+        return "covariance: expected 36 values"
+    return f"covariance is {reason}"
+
+
+def edge_information(
+    cov: np.ndarray, dim: int, limits: CovarianceLimits, field: str
+) -> np.ndarray:
+    """Information (g2o parameterization) of a body-frame ROS-ordered covariance block.
+
+    Raises
+    ------
+    InvalidCovarianceError
+        From :func:`~graph_slam_backend.noise.information.covariance_to_information`.
+    """
+    cov6 = embed_2d(cov) if dim == 2 else cov
+    return covariance_to_information(cov6, f"{dim}d", limits, field)

@@ -1,0 +1,331 @@
+"""Optimization bookkeeping: snapshot, solve, check, apply; the consistency gate's removals.
+
+Threads
+-------
+Optimization is split so that the solver can run outside the caller's lock:
+:meth:`OptimizationCycle.prepare` (:meth:`Backend.prepare_optimization`: a cheap copy, under
+the lock), :func:`run_optimization` (pure, no shared state), :meth:`OptimizationCycle.apply`
+(:meth:`Backend.apply_optimization`, under the lock again).  :meth:`Backend.optimize_now`
+runs all three.
+
+Robustness
+----------
+* Robust kernels per edge kind (``loop_closure_kernel``, ``odometry_kernel``) go into
+  :meth:`OptimizationCycle.solver_config`.
+* Consistency gate (``loop_closure_max_error``, :mod:`graph_slam_backend.solver.consistency`):
+  :func:`run_optimization` removes new closures whose Mahalanobis distance after the
+  optimization exceeds the threshold and re-optimizes without them from the pre-run
+  estimate; :meth:`OptimizationCycle.apply` takes them out of the graph
+  (``closures_rejected_inconsistent``, logged with both stamps, shown in
+  :meth:`Backend.graph_segments` as rejected).
+* Solver faults never replace the last good estimate (:func:`result_fault`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from graph_slam_backend.backend.closures import ClosureBook
+from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.counters import LOG, Counters
+from graph_slam_backend.backend.keyframe_store import KeyframeStore
+from graph_slam_backend.backend.outcomes import (
+    ACCEPTED_STATUSES,
+    OptimizationSnapshot,
+    OptimizationStatus,
+    OptimizationSummary,
+)
+from graph_slam_backend.geometry import group
+from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
+from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
+from graph_slam_backend.validation.reasons import Reason
+
+__all__ = ["OptimizationCycle", "result_fault", "run_optimization"]
+
+_MAX_QUAT_NORM_ERROR = 1e-3  # optimized 3D poses must have (nearly) unit quaternions
+_DIVERGENCE_RTOL = 1e-6  # an optimization whose chi2 rose by more than this is refused
+
+
+def run_optimization(
+    snapshot: OptimizationSnapshot, solver_config: SolverConfig | None = None
+) -> OptimizationResult:
+    """Optimize a snapshot and gate its new loop closures (pure: touches nothing else).
+
+    The snapshot's graph is optimized; if ``snapshot.max_error > 0``, the new closures
+    (``snapshot.new_closures``) whose Mahalanobis distance after optimization exceeds it are
+    dropped and the optimization is redone without them from the pre-run estimate (see
+    :mod:`graph_slam_backend.solver.consistency`).  The snapshot's graph itself is not
+    modified.  A solver exception becomes a ``'failed'`` result (logged), so a caller's
+    optimization thread never dies of it.
+
+    Parameters
+    ----------
+    snapshot
+        From :meth:`Backend.prepare_optimization`.
+    solver_config
+        Overrides ``snapshot.solver_config`` (warm start, ``max_iterations``, kernels from
+        the back-end configuration).
+
+    Returns
+    -------
+    OptimizationResult
+        A :class:`~graph_slam_backend.solver.consistency.GatedOptimizationResult`
+        (``rejected_edges`` etc.), or a plain failed result on an exception.
+    """
+    config = solver_config or snapshot.solver_config
+    graph = snapshot.graph
+    if graph.num_poses == 0:
+        return OptimizationResult(
+            poses=graph.poses.copy(), status=OptimizationStatus.CONVERGED,
+            message="empty graph", iterations=0, chi2_initial=0.0, chi2_final=0.0,
+            chi2_history=[0.0],
+        )
+    try:
+        return gated_optimize(
+            graph, config, snapshot.new_closures, snapshot.max_error, snapshot.verify
+        )
+    except Exception as exc:  # a fault must not kill the caller's optimization thread
+        LOG.exception("optimization raised %s", type(exc).__name__)
+        return OptimizationResult(
+            poses=graph.poses.copy(), status=OptimizationStatus.FAILED,
+            message=f"solver raised {type(exc).__name__}: {exc}",
+            iterations=0, chi2_initial=math.nan, chi2_final=math.nan,
+        )
+
+
+def result_fault(
+    snapshot: OptimizationSnapshot, result: OptimizationResult, dim: int
+) -> tuple[str, str] | None:
+    """Why a result must not replace the estimate, as ``(status, message)``, or None.
+
+    ``'failed'`` etc. (the solver's own status when not an accepted one), ``'invalid'``
+    (poses of the wrong shape, non-finite, 3D quaternions off unit norm; non-finite or
+    negative chi2) or ``'diverged'`` (chi2 rose).
+    """
+    n = snapshot.num_keyframes
+    if result.status not in ACCEPTED_STATUSES:
+        return result.status, result.message or "solver failed"
+    invalid = OptimizationStatus.INVALID
+    poses = np.asarray(result.poses, dtype=float)
+    expected = (n, group(dim).POSE_SIZE)
+    if poses.shape != expected:
+        return invalid, f"poses have shape {poses.shape}, expected {expected}"
+    if not np.isfinite(poses).all():
+        return invalid, f"{int((~np.isfinite(poses)).any(axis=1).sum())} non-finite poses"
+    if dim == 3 and n:
+        error = float(np.abs(np.linalg.norm(poses[:, 3:], axis=1) - 1.0).max())
+        if error > _MAX_QUAT_NORM_ERROR:
+            return invalid, f"quaternion norms off 1 by up to {error:.3g}"
+    chi2_initial, chi2_final = float(result.chi2_initial), float(result.chi2_final)
+    if not math.isfinite(chi2_final):
+        return invalid, f"chi2 is {chi2_final}"
+    if chi2_final < 0.0:
+        return invalid, f"chi2 is negative ({chi2_final:.6g}): an information matrix is indefinite"
+    limit = chi2_initial + _DIVERGENCE_RTOL * abs(chi2_initial) + 1e-9
+    if math.isfinite(chi2_initial) and chi2_final > limit:
+        return OptimizationStatus.DIVERGED, (
+            f"chi2 rose from {chi2_initial:.6g} to {chi2_final:.6g}"
+        )
+    return None
+
+
+def _summary(snapshot: OptimizationSnapshot, result: OptimizationResult) -> OptimizationSummary:
+    """The not-yet-accepted summary of a result."""
+    return OptimizationSummary(
+        accepted=False,
+        status=result.status,
+        keyframes=snapshot.num_keyframes,
+        edges=snapshot.graph.num_edges,
+        iterations=int(result.iterations),
+        chi2_initial=float(result.chi2_initial),
+        chi2_final=float(result.chi2_final),
+        time_ms=1e3 * float(result.time_s),
+        message=result.message,
+    )
+
+
+def _gate_rejections(
+    snapshot: OptimizationSnapshot, result: OptimizationResult, poses: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """New closures to remove ``(edges, distances)`` and those of them found only now.
+
+    The edges :func:`run_optimization` gated out (only new closures count, whatever else a
+    result claims), plus the remaining new closures that fail the gate at the result's
+    poses (``late``: a result that did not come from :func:`run_optimization`).
+    """
+    rejected = np.asarray(getattr(result, "rejected_edges", ()), dtype=np.int64).reshape(-1)
+    distances = np.asarray(getattr(result, "rejected_distances", ()), dtype=float).reshape(-1)
+    if distances.shape != rejected.shape:
+        distances = np.full(rejected.shape, np.nan)
+    mine = np.isin(rejected, snapshot.new_closures)
+    rejected, distances = rejected[mine], distances[mine]
+    candidates = np.setdiff1d(snapshot.new_closures, rejected)
+    late = np.zeros(0, dtype=np.int64)
+    if 0.0 < snapshot.max_error < math.inf and candidates.size:
+        d = edge_distances(snapshot.graph, poses, candidates)
+        late = candidates[d > snapshot.max_error]
+        if late.size:
+            rejected = np.concatenate([rejected, late])
+            distances = np.concatenate([distances, d[d > snapshot.max_error]])
+    return rejected, distances, late
+
+
+class OptimizationCycle:
+    """Which graph version was optimized, and what applying a result does to the back-end.
+
+    Parameters
+    ----------
+    config
+        The back-end configuration.
+    store, closures, counters
+        The back-end's parts a result changes.
+    generation
+        The back-end's generation (changes on reset / load): older snapshots are stale.
+    """
+
+    def __init__(
+        self,
+        config: BackendConfig,
+        store: KeyframeStore,
+        closures: ClosureBook,
+        counters: Counters,
+        generation: int,
+    ) -> None:
+        self.config = config
+        self.dim = config.dim
+        self._store = store
+        self._closures = closures
+        self._counters = counters
+        self.generation = generation
+        self._optimized_version = 0  # the graph version the last applied result covers
+        self._applied_version = 0  # snapshot version of the last applied result
+
+    @property
+    def needs_optimization(self) -> bool:
+        """Whether the graph changed since the last optimization was applied."""
+        return self._store.version != self._optimized_version and self._store.has_edges
+
+    def solver_config(self) -> SolverConfig:
+        """Solver settings from the configuration: warm start, ``max_iterations``, kernels."""
+        cfg = self.config
+        return SolverConfig(
+            algorithm=cfg.solver_algorithm,
+            max_iterations=cfg.max_iterations,
+            initialization="none",
+            kernels=RobustKernels(
+                odometry=RobustKernel(cfg.odometry_kernel, cfg.odometry_kernel_width),
+                loop_closure=RobustKernel(cfg.loop_closure_kernel, cfg.loop_closure_kernel_width),
+            ),
+        )
+
+    def prepare(self) -> OptimizationSnapshot:
+        """Copy what the solver needs (flushes pending keyframes; O(graph size) copy)."""
+        graph = self._store.flush()
+        return OptimizationSnapshot(
+            graph=graph.copy(),
+            solver_config=self.solver_config(),
+            num_keyframes=graph.num_poses,
+            version=self._store.version,
+            generation=self.generation,
+            new_closures=np.array(sorted(self._closures.unverified), dtype=np.int64),
+            max_error=self.config.loop_closure_max_error,
+            verify=self.config.loop_closure_verify,
+        )
+
+    def _is_stale(self, snapshot: OptimizationSnapshot) -> bool:
+        """From before a reset, older than a result already applied, or than a removal."""
+        return (
+            snapshot.generation != self.generation
+            or snapshot.version < self._applied_version
+            or snapshot.version < self._store.removal_version
+        )
+
+    def apply(
+        self, snapshot: OptimizationSnapshot, result: OptimizationResult
+    ) -> OptimizationSummary:
+        """Accept a result computed on ``snapshot`` (see :meth:`Backend.apply_optimization`)."""
+        summary = _summary(snapshot, result)
+        if self._is_stale(snapshot):
+            summary.status = OptimizationStatus.STALE
+            LOG.info("optimization result discarded: the back-end changed meanwhile")
+            return summary
+        self._applied_version = snapshot.version
+        self._optimized_version = snapshot.version
+        fault = result_fault(snapshot, result, self.dim)
+        if fault is not None:
+            summary.status, summary.message = fault
+            self._counters.count("optimizations_failed")
+            self._counters.count(f"optimization_fault_{summary.status}")
+            LOG.warning(
+                "optimization not applied (%s: %s); keeping the last good estimate",
+                summary.status, summary.message,
+            )
+            return summary
+        poses = np.asarray(result.poses, dtype=float)
+        rejected, distances, late = _gate_rejections(snapshot, result, poses)
+        if not late.size:  # every new closure went through the gate
+            self._closures.unverified.difference_update(snapshot.new_closures.tolist())
+        if rejected.size:
+            self._gate_out(rejected, distances, snapshot, accounted=not late.size)
+            summary.closures_rejected = int(rejected.size)
+        if late.size:
+            summary.status = OptimizationStatus.INCONSISTENT
+            summary.message = (
+                f"{late.size} new loop closures contradict the result; removed them and kept "
+                "the previous estimate"
+            )
+            LOG.warning("optimization not applied: %s", summary.message)
+            return summary
+        summary.edges = snapshot.graph.num_edges - int(rejected.size)
+        summary.rebased = self._store.set_estimate(poses)
+        summary.accepted = True
+        self._counters.count("optimizations")
+        LOG.info(
+            "optimized %d keyframes, %d edges: %d iterations, chi2 %.6g -> %.6g, %.1f ms (%s)%s%s",
+            snapshot.num_keyframes, summary.edges, summary.iterations, summary.chi2_initial,
+            summary.chi2_final, summary.time_ms, summary.status,
+            f", {summary.rebased} newer keyframes re-based" if summary.rebased else "",
+            f", {rejected.size} inconsistent loop closures removed" if rejected.size else "",
+        )
+        return summary
+
+    def _gate_out(
+        self,
+        edges: np.ndarray,
+        distances: np.ndarray,
+        snapshot: OptimizationSnapshot,
+        accounted: bool,
+    ) -> None:
+        """Remove closures the consistency gate rejected; count and log each.
+
+        ``accounted``: the result being applied was computed without them, so their
+        removal needs no new optimization.
+        """
+        order = np.argsort(edges)
+        edges, distances = edges[order], distances[order]
+        graph = self._store.flush()
+        for edge, d in zip(edges.tolist(), distances.tolist(), strict=True):
+            ti, tj = self._closures.edge_stamps.get(edge, (-1, -1))
+            k, l_ = int(graph.edge_i[edge]), int(graph.edge_j[edge])
+            self._closures.rejected.append((k, l_, Reason.INCONSISTENT))
+            self._counters.count("closures_rejected_inconsistent")
+            self._counters.values["closures_accepted"] -= 1
+            LOG.warning(
+                "loop closure rejected (inconsistent): %d ns -> %d ns (keyframes %d -> %d) "
+                "is %.3g standard deviations off after optimization "
+                "(loop_closure_max_error %.3g)",
+                ti, tj, k, l_, d, snapshot.max_error,
+            )
+        unchanged = self._store.version == snapshot.version
+        self.remove_edges(edges)
+        if accounted and unchanged:
+            self._optimized_version = self._store.version
+
+    def remove_edges(self, edges: np.ndarray) -> None:
+        """Remove loop closure edges and renumber the bookkeeping that refers to edges."""
+        edges = np.unique(np.asarray(edges, dtype=np.int64))
+        self._store.remove_edges(edges)
+        self._closures.forget_edges(edges)

@@ -1,0 +1,409 @@
+"""The driver of the back-end that the ROS node and bag replay share (ROS-free, no threads).
+
+A :class:`Session` owns a :class:`~graph_slam_backend.backend.facade.Backend` and decides
+what each event triggers:
+
+* an odometry message (:meth:`Session.odometry`): the corrected pose / ``map->odom``
+  outputs, and the path / markers too when it made a keyframe or let queued closures in;
+* a loop closure (:meth:`Session.loop_closure`, ``header.frame_id`` holding ``t_i``):
+  the path / markers once it is accepted or rejected (not while it is queued);
+* a message refused before it reached the back-end (:meth:`Session.reject`,
+  :meth:`Session.reject_error`): counted through the back-end's
+  :meth:`~Backend.count_rejected_odometry` / :meth:`~Backend.count_rejected_closure`, so
+  :attr:`Backend.counters` account for every message received, with one set of names:
+  ``odometry_rejected_<reason>`` / ``closures_rejected_<reason>``,
+  ``<reason>`` a :class:`~graph_slam_backend.validation.reasons.Reason`;
+* a tick of the optimization timer (:meth:`Session.tick`): an optimization if the graph
+  changed (:meth:`Session.prepare_optimization` / :meth:`Session.apply_optimization` for a
+  solve off the caller's lock, :meth:`Session.optimize_now` synchronously).  Callers
+  without a timer (replay) emulate it on their clock with :meth:`Session.timer_ticks`.
+
+Outputs triggered by messages are coalesced: at most one publication per
+:attr:`SessionConfig.publish_min_interval_s` and, with a measured publication time, at
+most :attr:`SessionConfig.publish_max_duty` of the time; an optimization, a reset or a
+resume makes them due at once.  The caller asks :meth:`Session.outputs_due` /
+:meth:`Session.wait_ns`, publishes what :meth:`Session.take_outputs` returns and reports
+it with :meth:`Session.published`.
+
+Time is passed in by the caller as integer nanoseconds: bag (log) time for replay, a
+monotonic clock for the node.  The session is not thread-safe: the caller serializes calls.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from graph_slam_backend.backend.facade import (
+    Backend,
+    ClosureOutcome,
+    OdometryOutcome,
+    OptimizationSnapshot,
+    OptimizationSummary,
+)
+from graph_slam_backend.validation.reasons import Reason
+
+__all__ = [
+    "LOOP_CLOSURE",
+    "ODOMETRY",
+    "PUBLISH_MAX_DUTY",
+    "PUBLISH_MIN_INTERVAL_S",
+    "Outputs",
+    "PreparedOptimization",
+    "Session",
+    "SessionConfig",
+    "StaleOptimization",
+    "rejection_of",
+]
+
+#: Input roles (topic names in the node's interface, prefixes of the message counters).
+ODOMETRY = "odometry"
+LOOP_CLOSURE = "loop_closure"
+
+#: Message-triggered outputs are coalesced to at most one per this interval (optimizations,
+#: resets and loads always publish at once) ...
+PUBLISH_MIN_INTERVAL_S = 0.05
+#: ... and to at most this fraction of the time (a big graph's Path and markers take a while
+#: to build, and the node's worker shares the interpreter with the subscriptions).
+PUBLISH_MAX_DUTY = 0.2
+
+_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """How a :class:`Session` paces its outputs.
+
+    Attributes
+    ----------
+    publish_min_interval_s
+        Message-triggered outputs at most once per this interval (seconds of the caller's
+        clock).
+    publish_max_duty
+        And at most this fraction of the time, from the publication times reported to
+        :meth:`Session.published` (a caller on bag time reports 0: interval only).
+    outputs_on_input
+        Messages make outputs due (the node); ``False``: only optimizations do (replay's
+        ``--outputs optimizations``).
+    """
+
+    publish_min_interval_s: float = PUBLISH_MIN_INTERVAL_S
+    publish_max_duty: float = PUBLISH_MAX_DUTY
+    outputs_on_input: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.publish_min_interval_s >= 0.0:
+            raise ValueError(f"publish_min_interval_s must be >= 0, got "
+                             f"{self.publish_min_interval_s!r}")
+        if not 0.0 < self.publish_max_duty <= 1.0:
+            raise ValueError(f"publish_max_duty must be in (0, 1], got {self.publish_max_duty!r}")
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """Which outputs to publish.
+
+    Attributes
+    ----------
+    graph
+        ``optimized_path`` and ``graph_markers``.
+    pose
+        ``corrected_pose``.  ``map_to_odom`` goes with either.
+    """
+
+    graph: bool = False
+    pose: bool = False
+
+    def __bool__(self) -> bool:
+        return self.graph or self.pose
+
+
+@dataclass(frozen=True)
+class PreparedOptimization:
+    """An optimization to run off the lock: the snapshot and the back-end it came from."""
+
+    backend: Backend
+    snapshot: OptimizationSnapshot
+
+
+class StaleOptimization(RuntimeError):
+    """The back-end was replaced (reset, parameter change) while the solver ran."""
+
+
+def rejection_of(exc: BaseException, undecodable: bool = False) -> tuple[Reason, str | None]:
+    """Rejection reason and detail of a message whose reading raised ``exc``.
+
+    Parameters
+    ----------
+    exc
+        What the message reader raised.  A :class:`ValueError` with a ``reason`` (the
+        readers' ``InvalidPoseError``) is ``invalid_pose`` with that detail; another
+        ``ValueError`` / ``TypeError`` is ``invalid_message``.
+    undecodable
+        ``exc`` came from decoding serialized data: any exception is ``invalid_message``
+        (else one that is neither of the above is ``internal_error``: a bug).
+    """
+    detail = getattr(exc, "reason", None)
+    if isinstance(exc, ValueError) and isinstance(detail, str) and detail:
+        return Reason.INVALID_POSE, detail
+    if undecodable or isinstance(exc, (ValueError, TypeError)):
+        return Reason.INVALID_MESSAGE, None
+    return Reason.INTERNAL_ERROR, None
+
+
+class Session:
+    """Drives a back-end from messages and a clock (see the module docstring).
+
+    Parameters
+    ----------
+    backend
+        The back-end to drive (replace it with :meth:`replace_backend`).
+    parse_frame_id_stamp
+        Reads ``t_i`` from a loop closure's ``header.frame_id`` (integer nanoseconds;
+        raises :class:`ValueError`): ``msg_adapters.parse_frame_id_stamp``.
+    config
+        Output pacing (default :class:`SessionConfig`).
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        parse_frame_id_stamp: Callable[[str], int],
+        config: SessionConfig | None = None,
+    ) -> None:
+        self.config = config or SessionConfig()
+        self._parse_stamp = parse_frame_id_stamp
+        self._interval_ns = int(round(self.config.publish_min_interval_s * _NS))
+        self._messages = {ODOMETRY: 0, LOOP_CLOSURE: 0}
+        self._graph = self._pose = self._now = False
+        self._optimize = False
+        self._news = False
+        self._next_publish: int | None = None  # pending outputs wait until then
+        self._next_tick: int | None = None
+        self.timer_ticks_seen = 0
+        self.backend = backend
+
+    # ----------------------------------------------------------------- back-end
+    def replace_backend(self, backend: Backend) -> None:
+        """Drive another back-end (a parameter change while the graph is empty).
+
+        A running optimization's result is then refused (:class:`StaleOptimization`).
+        """
+        self.backend = backend
+
+    def reset(self, backend: Backend | None = None) -> None:
+        """``~/reset``: drive ``backend`` (new parameters) or reset the current back-end
+        (graph, odometry, queued closures; counters kept); the outputs are due at once."""
+        if backend is not None:
+            self.replace_backend(backend)
+        else:
+            self.backend.reset()
+        self.request_outputs(now=True)
+
+    # ----------------------------------------------------------------- inputs
+    def odometry(
+        self,
+        stamp_ns: int,
+        pose7: Any,
+        cov6: Any = None,
+        frame_id: str | None = None,
+        child_frame_id: str | None = None,
+    ) -> OdometryOutcome:
+        """One odometry message (arguments as :meth:`Backend.add_odometry`)."""
+        self._messages[ODOMETRY] += 1
+        outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
+        if outcome.accepted and self.config.outputs_on_input:
+            graph = outcome.keyframe is not None or outcome.closures_added > 0
+            self._mark(graph=graph, pose=True)
+        return outcome
+
+    def loop_closure(
+        self, stamp_j_ns: int, frame_id: str, rel_pose7: Any, cov6: Any
+    ) -> ClosureOutcome:
+        """One loop closure message: ``t_j`` = its stamp, ``t_i`` from ``frame_id``.
+
+        A ``frame_id`` that does not parse is ``closures_rejected_bad_frame_id_stamp``.
+        """
+        self._messages[LOOP_CLOSURE] += 1
+        try:
+            stamp_i = self._parse_stamp(frame_id)
+        except ValueError as exc:
+            return self.backend.count_rejected_closure(
+                Reason.BAD_FRAME_ID_STAMP, f"header.frame_id: {exc}")
+        outcome = self.backend.add_loop_closure(stamp_i, stamp_j_ns, rel_pose7, cov6)
+        if outcome.status != "queued" and self.config.outputs_on_input:
+            self._mark(graph=True)  # accepted, or rejected: shown in the markers
+        return outcome
+
+    def reject(
+        self, role: str, reason: Reason | str, message: str = "", detail: str | None = None
+    ) -> OdometryOutcome | ClosureOutcome:
+        """Count a message of ``role`` (:data:`ODOMETRY`, :data:`LOOP_CLOSURE`) refused
+        before it reached the back-end: ``odometry_rejected_<reason>`` or
+        ``closures_rejected_<reason>``, and the back-end logs the warning."""
+        if role == ODOMETRY:
+            self._messages[ODOMETRY] += 1
+            return self.backend.count_rejected_odometry(reason, message, detail)
+        if role == LOOP_CLOSURE:
+            self._messages[LOOP_CLOSURE] += 1
+            return self.backend.count_rejected_closure(reason, message, detail)
+        raise ValueError(f"role must be {ODOMETRY!r} or {LOOP_CLOSURE!r}, got {role!r}")
+
+    def reject_error(
+        self, role: str, exc: BaseException, undecodable: bool = False
+    ) -> OdometryOutcome | ClosureOutcome:
+        """Count a message whose reading raised ``exc`` (reason from :func:`rejection_of`)."""
+        reason, detail = rejection_of(exc, undecodable)
+        if reason == Reason.INTERNAL_ERROR:
+            message = repr(exc)
+        else:
+            message = f"undecodable message: {exc}" if undecodable else str(exc)
+        return self.reject(role, reason, message, detail)
+
+    # ----------------------------------------------------------------- optimization
+    def tick(self, now_ns: int) -> None:
+        """A tick of the optimization timer: optimize (soon) if the graph changed."""
+        self.timer_ticks_seen += 1
+        if not self._optimize:
+            self._optimize = self._news = True
+
+    def timer_ticks(self, now_ns: int) -> list[int]:
+        """The emulated optimization timer on the caller's clock: ticks due by ``now_ns``.
+
+        The first call starts the timer (first tick one ``optimization_period`` later).
+        The caller calls :meth:`tick` (and optimizes) for each returned time, in order.
+        """
+        period = max(1, int(round(self.backend.config.optimization_period * _NS)))
+        if self._next_tick is None:
+            self._next_tick = now_ns + period
+        due = []
+        while now_ns >= self._next_tick:
+            due.append(self._next_tick)
+            self._next_tick += period
+        return due
+
+    @property
+    def optimization_requested(self) -> bool:
+        """A timer tick asked for an optimization not yet prepared."""
+        return self._optimize
+
+    def optimization_due(self, force: bool = False) -> bool:
+        """Whether an optimization should run now (``force``: ``~/optimize``, the end)."""
+        return force or (self._optimize and self.backend.needs_optimization)
+
+    def prepare_optimization(self, force: bool = False) -> PreparedOptimization | None:
+        """Snapshot for a solve off the lock, or ``None`` when none is due.
+
+        Clears the timer's request.  Run the solver on ``.snapshot``
+        (:func:`~graph_slam_backend.backend.facade.run_optimization`), then
+        :meth:`apply_optimization`.
+        """
+        due = self.optimization_due(force)
+        self._optimize = False
+        if not due:
+            return None
+        return PreparedOptimization(self.backend, self.backend.prepare_optimization())
+
+    def apply_optimization(
+        self, prepared: PreparedOptimization, result: Any
+    ) -> OptimizationSummary:
+        """Apply a solver result; the outputs are due at once.
+
+        Raises
+        ------
+        StaleOptimization
+            The back-end was replaced meanwhile (nothing applied).
+        """
+        self.request_outputs(now=True)
+        if prepared.backend is not self.backend:
+            raise StaleOptimization("the back-end was reset during the optimization")
+        return self.backend.apply_optimization(prepared.snapshot, result)
+
+    def optimize_now(self, force: bool = False) -> OptimizationSummary | None:
+        """Optimize synchronously if due (:meth:`optimization_due`); outputs due at once."""
+        due = self.optimization_due(force)
+        self._optimize = False
+        if not due:
+            return None
+        summary = self.backend.optimize_now()
+        self.request_outputs(now=True)
+        return summary
+
+    # ----------------------------------------------------------------- outputs
+    def _mark(self, graph: bool = False, pose: bool = False) -> None:
+        if (graph and not self._graph) or (pose and not self._pose):
+            self._graph |= graph
+            self._pose |= pose
+            self._news = True
+
+    def request_outputs(self, now: bool = True) -> None:
+        """Make every output due (``now``: without waiting for the coalescing interval)."""
+        if not (self._graph and self._pose and self._now >= now):
+            self._graph = self._pose = True
+            self._now = self._now or now
+            self._news = True
+
+    def take_news(self) -> bool:
+        """Whether something became due or was requested since the last call (wake-ups)."""
+        news, self._news = self._news, False
+        return news
+
+    @property
+    def pending(self) -> Outputs:
+        """Outputs waiting to be published."""
+        return Outputs(self._graph, self._pose)
+
+    def outputs_due(self, now_ns: int) -> bool:
+        """Whether pending outputs are due at ``now_ns`` (coalescing interval over)."""
+        if not (self._graph or self._pose):
+            return False
+        return self._now or self._next_publish is None or now_ns >= self._next_publish
+
+    def wait_ns(self, now_ns: int) -> int | None:
+        """Nanoseconds until something is due: 0 now, ``None`` when nothing is pending.
+
+        Due: a requested optimization, or pending outputs whose interval is over.
+        """
+        if self._optimize or self.outputs_due(now_ns):
+            return 0
+        if self._graph or self._pose:
+            return max(1, self._next_publish - now_ns)
+        return None
+
+    def take_outputs(self) -> Outputs:
+        """The pending outputs, cleared: publish them, then call :meth:`published`."""
+        out = Outputs(self._graph, self._pose)
+        self._graph = self._pose = self._now = False
+        return out
+
+    def published(self, began_ns: int, took_ns: int = 0) -> None:
+        """Outputs were published at ``began_ns`` and took ``took_ns`` to build and send."""
+        spacing = max(self._interval_ns, int(took_ns / self.config.publish_max_duty))
+        self._next_publish = began_ns + spacing
+
+    # ----------------------------------------------------------------- counters
+    def counters(self) -> dict[str, int]:
+        """Every counter: the back-end's and the messages offered per input role.
+
+        ``odometry_messages`` / ``loop_closure_messages`` count every message offered
+        (equal to the back-end's ``odometry_received`` / ``closures_received``); faults
+        are ``odometry_rejected_<reason>`` / ``closures_rejected_<reason>``.
+        """
+        out = self.backend.counters
+        out["odometry_messages"] = self._messages[ODOMETRY]
+        out["loop_closure_messages"] = self._messages[LOOP_CLOSURE]
+        return out
+
+    def stats(self) -> dict[str, Any]:
+        """:meth:`counters` and the graph size (``keyframes``, ``edges``,
+        ``pending_closures``, ``needs_optimization``): ``~/stats`` and ``summary.json``."""
+        b = self.backend
+        out: dict[str, Any] = self.counters()
+        out.update(
+            keyframes=b.num_keyframes,
+            edges=b.graph.num_edges,
+            pending_closures=b.pending_closures,
+            needs_optimization=b.needs_optimization,
+        )
+        return out

@@ -1,0 +1,95 @@
+"""The node's ``graph_file``: resume at start-up, ``~/save_graph``, autosave (rclpy-free)."""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend.session import Session
+
+__all__ = ["GraphFile", "StartupError", "initial_backend"]
+
+
+class StartupError(RuntimeError):
+    """The node cannot start (invalid parameter, unusable ``graph_file``)."""
+
+
+def initial_backend(config: BackendConfig, graph_file: str, logger: Any) -> Backend:
+    """A back-end resumed from ``graph_file`` if it exists, else a new one.
+
+    Raises
+    ------
+    StartupError
+        The file exists but cannot be resumed from (it is never overwritten then).
+    """
+    path = os.path.expanduser(graph_file) if graph_file else ""
+    if not path or not os.path.exists(path):
+        return Backend(config)
+    try:
+        backend = Backend.load(path, config)
+    except Exception as exc:  # any unreadable / foreign file: refuse to overwrite it
+        raise StartupError(
+            f"graph_file {path!r}: cannot resume from it ({exc}); move it away or set "
+            f"graph_file to another path"
+        ) from None
+    logger.info(
+        f"resumed from {path}: {backend.num_keyframes} keyframes, "
+        f"{backend.graph.num_edges} edges"
+    )
+    return backend
+
+
+class GraphFile:
+    """Saves the session's back-end to ``graph_file`` (``Backend.save``: atomic g2o + resume data).
+
+    Parameters
+    ----------
+    session, lock
+        The driver and the lock that guards it.
+    path
+        The current ``graph_file`` parameter (read at every save).
+    logger
+        The node's logger.
+    """
+
+    def __init__(self, session: Session, lock: threading.Lock, path: Callable[[], str],
+                 logger: Any) -> None:
+        self._session = session
+        self._lock = lock
+        self._path = path
+        self._logger = logger
+        self._saved_key: tuple | None = None
+
+    def _state_key(self) -> tuple:
+        """Changes whenever the saved state would (caller holds the lock)."""
+        b = self._session.backend
+        return (id(b), b.num_keyframes, b.graph.num_edges, b.last_odometry_stamp,
+                b.pending_closures, b.counters.get("optimizations"))
+
+    def save(self, why: str, only_if_changed: bool = False) -> tuple[bool, str]:
+        """Save; ``(success, message)`` (also logged).  ``why`` prefixes the log line."""
+        path = self._path()
+        if not path:
+            return False, "graph_file parameter is empty: nothing to save to"
+        path = os.path.expanduser(path)
+        try:
+            with self._lock:
+                backend = self._session.backend
+                if backend.num_keyframes == 0:  # read_g2o refuses a file without poses
+                    return False, f"the graph is empty: nothing saved ({path} left as it is)"
+                key = (path, self._state_key())
+                if only_if_changed and key == self._saved_key:
+                    return True, "unchanged since the last save"
+                sidecar = backend.save(path)
+                self._saved_key = key
+                size = (backend.num_keyframes, backend.graph.num_edges)
+        except Exception as exc:
+            self._logger.error(f"{why}: saving to {path} failed: {exc}")
+            return False, f"saving to {path} failed: {exc}"
+        message = f"saved {size[0]} keyframes, {size[1]} edges to {path} (resume data {sidecar})"
+        self._logger.info(f"{why}: {message}")
+        return True, message

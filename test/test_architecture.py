@@ -1,0 +1,157 @@
+"""The package layout keeps its promises: tiers import only downward, the core loads no ROS.
+
+The dependency rule is stated in ``graph_slam_backend/__init__.py``; these tests read every
+module's imports (lazy ones inside functions included) and import the ROS-free tiers in a
+fresh interpreter.  The size limits are the ones the architecture issue set: a module over
+500 lines, a class over 400 or a function over 100 is a sign that it holds two concepts.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+PACKAGE = REPO / "graph_slam_backend"
+
+#: Tier of each folder; a module may import its own folder and folders of a lower rank.
+#: Folders of equal rank (ros, bags) are independent of each other.
+RANKS = {
+    "geometry": 0,
+    "validation": 1,
+    "noise": 2,
+    "graph": 3,
+    "solver": 4,
+    "io": 5,
+    "eval": 6,
+    "backend": 7,
+    "msg_adapters": 8,
+    "ros": 9,
+    "bags": 9,
+    "tools": 10,
+    "entry": 11,  # the thin modules at the package root
+}
+ROS_FREE = ("geometry", "validation", "noise", "graph", "solver", "io", "eval", "backend")
+ROS_MODULE_PREFIXES = ("rclpy", "rosbags", "rcl_interfaces", "std_srvs", "tf2_ros", "mcap_ros2")
+
+
+def _tier(module: str) -> str | None:
+    """Tier of a dotted module name of this project, ``None`` for anything else."""
+    parts = module.split(".")
+    if parts[0] == "msg_adapters":
+        return "msg_adapters"
+    if parts[0] != "graph_slam_backend":
+        return None
+    if len(parts) == 1:
+        return "root"
+    return parts[1] if parts[1] in RANKS else "entry"
+
+
+def _modules() -> list[tuple[str, Path]]:
+    out = []
+    for path in sorted(PACKAGE.rglob("*.py")) + sorted((REPO / "msg_adapters").rglob("*.py")):
+        rel = path.relative_to(REPO).with_suffix("")
+        parts = list(rel.parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out.append((".".join(parts), path))
+    return out
+
+
+def _imports(module: str, path: Path) -> set[str]:
+    """Every module ``module`` imports, absolute, lazy imports included."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([base] if base else []))
+            found.add(base)
+            found.update(f"{base}.{alias.name}" for alias in node.names)
+    return found
+
+
+def test_tiers_import_only_downward():
+    violations = []
+    for module, path in _modules():
+        source = _tier(module)
+        if source == "root":
+            continue
+        for target_module in _imports(module, path):
+            target = _tier(target_module)
+            if target in (None, "root") or target == source:
+                continue
+            if RANKS[target] >= RANKS[source]:
+                violations.append(f"{module} ({source}) imports {target_module} ({target})")
+    assert not violations, "imports against the dependency rule:\n" + "\n".join(violations)
+
+
+def test_ros_free_tiers_load_no_ros_module():
+    modules = [m for m, _ in _modules() if _tier(m) in ROS_FREE]
+    code = (
+        "import importlib, json, sys\n"
+        f"for name in {modules!r}: importlib.import_module(name)\n"
+        "print(json.dumps(sorted(sys.modules)))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True, cwd=REPO)
+    loaded = json.loads(done.stdout)
+    ros = [m for m in loaded if m.startswith(ROS_MODULE_PREFIXES) or m.endswith("_msgs")
+           or "_msgs." in m]
+    assert not ros, f"the ROS-free tiers loaded {ros[:10]}"
+    assert "scipy" in loaded and "numpy" in loaded  # the check did import the core
+
+
+def _loads_rclpy(module: str) -> bool:
+    code = f"import sys, {module}; print('rclpy' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True, cwd=REPO)
+    return done.stdout.strip() == "True"
+
+
+def test_few_modules_load_rclpy_when_imported_alone():
+    """The rclpy dependency stays in a handful of modules (at most 6)."""
+    candidates = [m for m, _ in _modules() if _tier(m) not in ROS_FREE]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        flags = list(pool.map(_loads_rclpy, candidates))
+    loading = [m for m, flag in zip(candidates, flags, strict=True) if flag]
+    assert len(loading) <= 6, f"{len(loading)} modules load rclpy: {loading}"
+
+
+def _definitions(tree: ast.AST) -> list[tuple[str, str, int]]:
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef):
+            out.append(("class", node.name, node.end_lineno - node.lineno + 1))
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            out.append(("function", node.name, node.end_lineno - node.lineno + 1))
+    return out
+
+
+@pytest.mark.parametrize("module,path", _modules(), ids=[m for m, _ in _modules()])
+def test_module_size_limits(module, path):
+    text = path.read_text(encoding="utf-8")
+    lines = text.count("\n")
+    assert lines <= 500, f"{module}: {lines} lines"
+    limits = {"class": 400, "function": 100}
+    too_long = [f"{kind} {name}: {n} lines" for kind, name, n in _definitions(ast.parse(text))
+                if n > limits[kind]]
+    assert not too_long, f"{module}: {too_long}"
+
+
+def test_the_node_module_is_thin_and_the_root_small():
+    node = PACKAGE / "ros" / "node.py"
+    assert node.read_text(encoding="utf-8").count("\n") <= 350
+    root_modules = sorted(p.name for p in PACKAGE.glob("*.py"))
+    assert len(root_modules) <= 8, root_modules
