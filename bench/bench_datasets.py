@@ -132,22 +132,6 @@ class DatasetInfo:
     reader_notes: list[str] = field(default_factory=list)
 
 
-@dataclass
-class RunOutcome:
-    """What one timed solver run hands back to the harness."""
-
-    time_s: float
-    iterations: int
-    chi2_initial_own: float
-    chi2_final_own: float
-    status: str
-    poses: np.ndarray | None
-    vertex_ids: np.ndarray | None
-    chi2_history: list[float]
-    detail: str = ""
-    notes: str = ""
-
-
 # --------------------------------------------------------------------------------------
 # Environment header
 # --------------------------------------------------------------------------------------
@@ -272,42 +256,26 @@ def our_config(overrides: dict[str, object], max_iterations: int, rel_tol: float
     return SolverConfig(max_iterations=max_iterations, relative_tolerance=rel_tol, **overrides)
 
 
-def run_ours(graph: object, config: object) -> RunOutcome:
-    """Time one call of our ``optimize`` on ``graph``."""
+def run_ours(solver: str, graph: object, config: object) -> peers.PeerResult:
+    """Time one call of our ``optimize`` on ``graph`` (variant ``solver``)."""
     from graph_slam_backend.solver.optimizer import optimize
 
     start = time.perf_counter()
     res = optimize(graph, config)
     elapsed = time.perf_counter() - start
-    return RunOutcome(
+    return peers.PeerResult(
+        solver=solver,
         time_s=elapsed,
         iterations=int(res.iterations),
-        chi2_initial_own=float(res.chi2_initial),
-        chi2_final_own=float(res.chi2_final),
+        chi2_initial=float(res.chi2_initial),
+        chi2_final=float(res.chi2_final),
         status=str(res.status),
-        poses=np.asarray(res.poses),
         vertex_ids=None,
+        poses=np.asarray(res.poses),
         chi2_history=[float(c) for c in res.chi2_history],
         detail=f"{getattr(res, 'algorithm', '?')}, init {getattr(res, 'initialization', '?')}, "
         f"{getattr(res, 'linear_solver', '?')}",
         notes=str(getattr(res, "message", "") or ""),
-    )
-
-
-def run_peer(name: str, path: Path, max_iterations: int, rel_tol: float) -> RunOutcome:
-    """Time one run of a peer solver."""
-    res = peers.PEERS[name](path, max_iterations, rel_tol)
-    return RunOutcome(
-        time_s=res.time_s,
-        iterations=res.iterations,
-        chi2_initial_own=res.chi2_initial,
-        chi2_final_own=res.chi2_final,
-        status=res.status,
-        poses=res.poses,
-        vertex_ids=res.vertex_ids,
-        chi2_history=res.chi2_history,
-        detail=res.detail,
-        notes=res.notes,
     )
 
 
@@ -341,14 +309,16 @@ def count_elements(path: Path) -> tuple[int, int, int]:
     return dim, vertices, edges
 
 
-def best_of(run: Callable[[], RunOutcome], repeat: int) -> tuple[RunOutcome, list[float]]:
+def best_of(
+    run: Callable[[], peers.PeerResult], repeat: int
+) -> tuple[peers.PeerResult, list[float]]:
     """Run ``repeat`` times; return the fastest outcome and all times."""
     outcomes = [run() for _ in range(max(1, repeat))]
     best = min(outcomes, key=lambda o: o.time_s)
     return best, [o.time_s for o in outcomes]
 
 
-def make_row(info: DatasetInfo, solver: str, outcome: RunOutcome, times: list[float],
+def make_row(info: DatasetInfo, solver: str, outcome: peers.PeerResult, times: list[float],
              graph: object | None) -> Row:
     """Turn a run outcome into a table row, scoring its estimate with our chi2."""
     chi2_ours = None
@@ -362,8 +332,8 @@ def make_row(info: DatasetInfo, solver: str, outcome: RunOutcome, times: list[fl
     return Row(
         dataset=info.name, dim=info.dim, vertices=info.vertices, edges=info.edges,
         solver=solver, status=outcome.status, time_s=outcome.time_s, times_s=times,
-        iterations=outcome.iterations, chi2_initial_own=outcome.chi2_initial_own,
-        chi2_final_own=outcome.chi2_final_own, chi2_final_ours=chi2_ours,
+        iterations=outcome.iterations, chi2_initial_own=outcome.chi2_initial,
+        chi2_final_own=outcome.chi2_final, chi2_final_ours=chi2_ours,
         chi2_history=outcome.chi2_history, detail=outcome.detail, notes=outcome.notes,
     )
 
@@ -416,12 +386,13 @@ def run_solver(solver: str, info: DatasetInfo, graph: object | None,
                 config = our_config(OUR_VARIANTS[solver], args.max_iterations, args.rel_tol)
             except (ImportError, TypeError) as exc:
                 return _skip_row(info, solver, str(exc))
-            outcome, times = best_of(lambda: run_ours(graph, config), args.repeat)
+            outcome, times = best_of(lambda: run_ours(solver, graph, config), args.repeat)
         else:
             if info.vertices > args.peer_max_vertices:
                 return _skip_row(info, solver, f"> --peer-max-vertices {args.peer_max_vertices}")
             outcome, times = best_of(
-                lambda: run_peer(solver, path, args.max_iterations, args.rel_tol), args.repeat)
+                lambda: peers.PEERS[solver](path, args.max_iterations, args.rel_tol),
+                args.repeat)
         return make_row(info, solver, outcome, times, graph)
     except Exception as exc:  # noqa: BLE001 - a bench keeps going past one solver's failure
         traceback.print_exc(file=sys.stderr)

@@ -31,7 +31,7 @@ GTSAM_ABSOLUTE_TOL = 1e-12
 
 @dataclass
 class PeerResult:
-    """Outcome of one peer optimization run.
+    """Outcome of one peer optimization run (bench_datasets also reports ours in it).
 
     Attributes
     ----------
@@ -47,8 +47,9 @@ class PeerResult:
         The peer's own chi2 of the final estimate.
     status : str
         ``"converged"``, ``"max_iterations"``, ``"error_increased"`` or ``"failed"``.
-    vertex_ids : numpy.ndarray
-        (N,) int vertex ids, in the same order as ``poses``.
+    vertex_ids : numpy.ndarray or None
+        (N,) int vertex ids, in the same order as ``poses``; None when ``poses`` are
+        already in the internal order of our graph (our own optimizer's result).
     poses : numpy.ndarray
         (N, 3) or (N, 7) final estimate in our convention.
     chi2_history : list of float
@@ -65,7 +66,7 @@ class PeerResult:
     chi2_initial: float
     chi2_final: float
     status: str
-    vertex_ids: np.ndarray
+    vertex_ids: np.ndarray | None
     poses: np.ndarray
     chi2_history: list[float] = field(default_factory=list)
     detail: str = ""

@@ -9,9 +9,10 @@ message, or with the raw values, as the bag replay's fast decoder hands them ove
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -92,6 +93,27 @@ def assert_unchanged(before: dict, after: dict) -> None:
     assert before.keys() == after.keys()
     for name in before:
         np.testing.assert_array_equal(before[name], after[name], err_msg=name)
+
+
+@contextlib.contextmanager
+def rejected_without_change(b: Backend, kind: str, reason: str, caplog) -> Iterator[None]:
+    """Around one bad message: it is rejected for ``reason`` and changes nothing.
+
+    After the block, a warning naming ``(reason)`` was logged, the back-end state is
+    unchanged, and of the ``kind`` counters (``"odometry"`` or ``"closures"``)
+    ``received`` and ``rejected_<reason>`` went up by one, ``accepted`` not at all.
+    """
+    before = state(b)
+    counters = b.counters
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
+        yield
+    assert any(f"({reason})" in r.getMessage() for r in caplog.records)
+    assert_unchanged(before, state(b))
+    after = b.counters
+    rejected = f"{kind}_rejected_{reason}"
+    assert after[rejected] == counters.get(rejected, 0) + 1
+    assert after[f"{kind}_received"] == counters[f"{kind}_received"] + 1
+    assert after[f"{kind}_accepted"] == counters[f"{kind}_accepted"]
 
 
 def next_odometry(dim: int) -> tuple[int, np.ndarray, np.ndarray]:
@@ -204,19 +226,10 @@ ODOMETRY_CASES = [
                          ids=[c[0] for c in ODOMETRY_CASES])
 def test_bad_odometry_is_rejected_and_changes_nothing(dim, case, make, reason, detail, caplog):
     b = prepared(dim)
-    before = state(b)
-    counters = b.counters
     args, kwargs = make(dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
+    with rejected_without_change(b, "odometry", reason, caplog):
         out = b.add_odometry(*args, **kwargs)
-    assert not out.accepted and out.reason == reason and out.detail == detail, out
-    assert any(f"({reason})" in r.getMessage() for r in caplog.records)
-    assert_unchanged(before, state(b))
-    after = b.counters
-    assert after[f"odometry_rejected_{reason}"] == counters.get(f"odometry_rejected_{reason}",
-                                                                 0) + 1
-    assert after["odometry_received"] == counters["odometry_received"] + 1
-    assert after["odometry_accepted"] == counters["odometry_accepted"]
+        assert not out.accepted and out.reason == reason and out.detail == detail, out
     # the stream goes on: the valid message is taken afterwards
     assert b.add_odometry(*next_odometry(dim)).accepted
 
@@ -339,22 +352,13 @@ CLOSURE_CASES = [
                          ids=[c[0] for c in CLOSURE_CASES])
 def test_bad_closure_is_rejected_and_changes_nothing(dim, case, make, reason, detail, caplog):
     b = prepared(dim)
-    before = state(b)
-    counters = b.counters
     if make == "self_loop":  # both stamps nearest to the last keyframe
         last = int(b.keyframe_stamps()[-1])
         make = _stamps(last, last + DT)
     args, kwargs = make(dim)
-    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.backend.facade"):
+    with rejected_without_change(b, "closures", reason, caplog):
         out = b.add_loop_closure(*args, **kwargs)
-    assert out.status == "rejected" and out.reason == reason and out.detail == detail, out
-    assert any(f"({reason})" in r.getMessage() for r in caplog.records)
-    assert_unchanged(before, state(b))
-    after = b.counters
-    assert after[f"closures_rejected_{reason}"] == counters.get(f"closures_rejected_{reason}",
-                                                                 0) + 1
-    assert after["closures_received"] == counters["closures_received"] + 1
-    assert after["closures_accepted"] == counters["closures_accepted"]
+        assert out.status == "rejected" and out.reason == reason and out.detail == detail, out
     assert b.optimize_now().closures_rejected == 0
 
 

@@ -9,12 +9,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from graph_slam_backend.backend.config import (
-    BackendConfig,
-    ConfigError,
+from graph_slam_backend.backend.config import BackendConfig, ConfigError, parameter_descriptors
+from graph_slam_backend.backend.parameters_file import (
     config_from_yaml_dict,
     load_config,
-    parameter_descriptors,
     parameters_yaml,
 )
 
@@ -207,16 +205,6 @@ def test_bad_yaml_refused(tmp_path, text, fragment):
 def test_missing_file_refused(tmp_path):
     with pytest.raises(ConfigError, match="parameters file"):
         load_config(tmp_path / "missing.yaml")
-
-
-def test_parameters_file_names_are_reexported_by_config():
-    from graph_slam_backend.backend import config, parameters_file
-
-    for name in parameters_file.__all__:
-        assert getattr(config, name) is getattr(parameters_file, name)
-        assert name in config.__all__
-    with pytest.raises(AttributeError):
-        config.no_such_name  # noqa: B018
 
 
 def test_positive_parameters_refuse_zero_with_message():

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
-from graph_slam_backend.backend.config import parameters_yaml
+from graph_slam_backend.backend.parameters_file import parameters_yaml
 from graph_slam_backend.bags.bag_io import BagReader, BagWriter, jazzy_typestore
 from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
 from graph_slam_backend.bags.replay import (

@@ -37,6 +37,7 @@ the total has grown; delivery is confirmed through the node's ``~/stats`` counte
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import os
 import random
@@ -507,18 +508,36 @@ def after_kill(cycle: Cycle, phase: Phase, landed: Landed | None) -> Saved:
     return saved
 
 
-# ----------------------------------------------------------------------------- tests
-def test_kill_during_autosave_then_restart_resumes(
+@contextlib.contextmanager
+def restart_cycles(
     installed_prefix: Any, client: Client, seed_graph: Path, tmp_path: Path
-) -> None:
-    """Kills while the g2o file is written and between saves; every restart resumes."""
-    rng = random.Random(11)
+) -> Iterator[tuple[Cycle, Saved]]:
+    """Set-up of a kill-and-restart test: the seed graph copied to ``tmp_path / "run"``.
+
+    Yields the :class:`Cycle` over that file (the client publishing, continuing after the
+    seed's keyframes) and what the seed holds; afterwards the publisher is destroyed and
+    the cycle's report printed.
+    """
     graph_file = copy_seed(seed_graph, tmp_path / "run")
     cycle = Cycle(installed_prefix, client, graph_file)
     client.make_publisher()
     client.next_index = SEED_KEYFRAMES
     saved = check_saved(graph_file, None)
     try:
+        yield cycle, saved
+    finally:
+        client.node.destroy_publisher(client.publisher)
+        print("\n".join(cycle.report))
+
+
+# ----------------------------------------------------------------------------- tests
+def test_kill_during_autosave_then_restart_resumes(
+    installed_prefix: Any, client: Client, seed_graph: Path, tmp_path: Path
+) -> None:
+    """Kills while the g2o file is written and between saves; every restart resumes."""
+    rng = random.Random(11)
+    with restart_cycles(installed_prefix, client, seed_graph, tmp_path) as (cycle, saved):
+        graph_file = cycle.graph_file
         for phase in (Phase.G2O_WRITE, Phase.AFTER_SAVE, Phase.G2O_WRITE):
             node = start_and_check_resume(cycle, saved)
             landed = kill_during_save(cycle, node, phase, rng)
@@ -551,9 +570,6 @@ def test_kill_during_autosave_then_restart_resumes(
         assert "Traceback" not in "".join(
             p.read_text(errors="replace") for p in graph_file.parent.glob("node-*.log")
         )
-    finally:
-        client.node.destroy_publisher(client.publisher)
-        print("\n".join(cycle.report))
 
 
 class NodeRefusedToResume(AssertionError):
@@ -565,13 +581,9 @@ def test_kill_between_g2o_and_sidecar_rename_then_restart_resumes(
 ) -> None:
     """Kills between the two renames of a save, then at random moments; restarts resume."""
     rng = random.Random(23)
-    graph_file = copy_seed(seed_graph, tmp_path / "run")
-    cycle = Cycle(installed_prefix, client, graph_file)
-    client.make_publisher()
-    client.next_index = SEED_KEYFRAMES
-    saved = check_saved(graph_file, None)
-    hits = 0
-    try:
+    with restart_cycles(installed_prefix, client, seed_graph, tmp_path) as (cycle, saved):
+        graph_file = cycle.graph_file
+        hits = 0
         phases = [Phase.BETWEEN_RENAMES] * 3 + [Phase.RANDOM] * 2
         for phase in phases:
             if phase is Phase.RANDOM and not hits:
@@ -597,6 +609,3 @@ def test_kill_between_g2o_and_sidecar_rename_then_restart_resumes(
                 finally:
                     probe.kill()
             saved = after_kill(cycle, phase, landed)
-    finally:
-        client.node.destroy_publisher(client.publisher)
-        print("\n".join(cycle.report))

@@ -49,19 +49,19 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.backend.counters import LOG, Counters, WarnOnce
-from graph_slam_backend.backend.keyframe_store import KeyframeStore, renumbered
+from graph_slam_backend.backend.counters import LOG, WarnOnce
+from graph_slam_backend.backend.keyframe_store import renumbered
 from graph_slam_backend.backend.measurements import (
     INTERNAL_POSE,
     checked_covariance,
     covariance_message,
     edge_information,
 )
-from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
+from graph_slam_backend.backend.odometry_history import StampOutOfRange
 from graph_slam_backend.backend.outcomes import ClosureOutcome, ClosureStatus
+from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.geometry import group
-from graph_slam_backend.noise.information import CovarianceLimits, InvalidCovarianceError
+from graph_slam_backend.noise.information import InvalidCovarianceError
 from graph_slam_backend.noise.propagation import (
     parent_to_body_covariance,
     propagate_covariance,
@@ -84,7 +84,7 @@ class PendingClosure:
     defaulted: bool
 
 
-class ClosureBook:
+class ClosureBook(BackendPart):
     """Loop closures: checks, queue, insertion into the graph, and their bookkeeping.
 
     Attributes
@@ -101,19 +101,9 @@ class ClosureBook:
         Closure edges not yet through the consistency gate.
     """
 
-    def __init__(
-        self,
-        config: BackendConfig,
-        store: KeyframeStore,
-        history: OdometryHistory,
-        counters: Counters,
-    ) -> None:
-        self.config = config
-        self.dim = config.dim
-        self._store = store
-        self._history = history
-        self._counters = counters
-        self._limits = CovarianceLimits(config.min_variance, config.max_variance)
+    def __init__(self, shared: SharedState) -> None:
+        super().__init__(shared)
+        config = shared.config
         self._default_cov = stddev_covariance(config.loop_default_stddev, self.dim)
         self._warn_once = WarnOnce()
         self._future_ns = (

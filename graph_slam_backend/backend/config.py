@@ -14,8 +14,7 @@ file) live in one table (the dataclass field metadata), from which
 The parameters-file side, :func:`config_from_yaml_dict`, :func:`load_config` (reading a ROS 2
 parameters YAML file, ``{node_name or '/**': {ros__parameters: {...}}}``) and
 :func:`parameters_yaml` (writing ``config/backend.yaml``), lives in
-:mod:`graph_slam_backend.backend.parameters_file`; its names are importable from here too
-(loaded on first use, so this module imports neither it nor ``yaml`` up front).
+:mod:`graph_slam_backend.backend.parameters_file` (this module imports no ``yaml``).
 """
 
 from __future__ import annotations
@@ -24,24 +23,14 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
-
-if TYPE_CHECKING:  # at run time through __getattr__ (parameters_file imports this module)
-    from graph_slam_backend.backend.parameters_file import (
-        config_from_yaml_dict,
-        load_config,
-        parameters_yaml,
-    )
+from typing import Any, NamedTuple
 
 __all__ = [
     "BackendConfig",
     "ConfigError",
     "ParameterDescriptor",
     "config_from_parameters",
-    "config_from_yaml_dict",
-    "load_config",
     "parameter_descriptors",
-    "parameters_yaml",
 ]
 
 MODES = ("2d", "3d")
@@ -482,15 +471,3 @@ def config_from_parameters(values: Mapping[str, Any], strict: bool = True) -> Ba
             raise ConfigError(f"{key}: unknown parameter")
     return BackendConfig(**kwargs)
 
-
-#: Names re-exported from :mod:`graph_slam_backend.backend.parameters_file`.
-_PARAMETERS_FILE_NAMES = frozenset({"config_from_yaml_dict", "load_config", "parameters_yaml"})
-
-
-def __getattr__(name: str) -> Any:
-    """The parameters-file functions, imported on first use (that module imports this one)."""
-    if name in _PARAMETERS_FILE_NAMES:
-        from graph_slam_backend.backend import parameters_file
-
-        return getattr(parameters_file, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

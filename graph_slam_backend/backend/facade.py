@@ -31,7 +31,6 @@ The reasons are :class:`~graph_slam_backend.validation.reasons.Reason` values.
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any
@@ -43,8 +42,6 @@ from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import Counters
 from graph_slam_backend.backend.intake import OdometryIntake
-from graph_slam_backend.backend.keyframe_store import KeyframeStore
-from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.backend.optimization import OptimizationCycle, run_optimization
 from graph_slam_backend.backend.outcomes import (
     ClosureOutcome,
@@ -57,6 +54,7 @@ from graph_slam_backend.backend.outcomes import (
     OptimizationSummary,
 )
 from graph_slam_backend.backend.outputs import Outputs
+from graph_slam_backend.backend.parts import SharedState
 from graph_slam_backend.backend.persistence import SIDECAR_FORMAT
 from graph_slam_backend.geometry import group, pose7_to_pose, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import PoseGraph
@@ -107,19 +105,11 @@ class Backend:
     # ----------------------------------------------------------------- state
     def _init_state(self) -> None:
         """Fresh parts (everything but the configuration, counters and generation)."""
-        cfg = self.config
-        max_age = cfg.odometry_history_seconds
-        history = OdometryHistory(
-            self.pose_size,
-            cfg.odometry_history_size,
-            None if math.isinf(max_age) else int(round(max_age * 1e9)),
-        )
-        self._keyframes = KeyframeStore(self.dim)
-        self._intake = OdometryIntake(cfg, self._keyframes, history, self._counters)
-        self._closures = ClosureBook(cfg, self._keyframes, history, self._counters)
-        self._optimization = OptimizationCycle(
-            cfg, self._keyframes, self._closures, self._counters, self._generation
-        )
+        shared = SharedState.fresh(self.config, self._counters)
+        self._keyframes = shared.keyframes
+        self._intake = OdometryIntake(shared)
+        self._closures = ClosureBook(shared)
+        self._optimization = OptimizationCycle(shared, self._closures, self._generation)
         self._outputs = Outputs(self._keyframes, self._intake, self._closures)
 
     def reset(self) -> None:

@@ -43,9 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.backend.counters import LOG, Counters, WarnOnce
-from graph_slam_backend.backend.keyframe_store import KeyframeStore
+from graph_slam_backend.backend.counters import LOG, WarnOnce
 from graph_slam_backend.backend.keyframes import (
     IntervalCovariance,
     KeyframePolicy,
@@ -57,10 +55,10 @@ from graph_slam_backend.backend.measurements import (
     covariance_message,
     edge_information,
 )
-from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.backend.outcomes import OdometryOutcome
+from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.geometry import group
-from graph_slam_backend.noise.information import CovarianceLimits, InvalidCovarianceError
+from graph_slam_backend.noise.information import InvalidCovarianceError
 from graph_slam_backend.noise.propagation import parent_to_body_covariance, stddev_covariance
 from graph_slam_backend.validation.pose import check_pose7, stamp_reason
 from graph_slam_backend.validation.reasons import Reason
@@ -110,7 +108,7 @@ _REFERENCE = {2: _reference_2d, 3: _reference_3d}
 _RELATIVE = {2: _relative_2d, 3: _relative_3d}
 
 
-class OdometryIntake:
+class OdometryIntake(BackendPart):
     """Checks odometry messages and turns them into keyframes (see the module docstring).
 
     Attributes
@@ -122,25 +120,13 @@ class OdometryIntake:
         Odometry motion since the last keyframe, ``between(O_kf, O_last)``.
     interval
         Covariance of that motion.
-    history
-        The recent odometry (shared with the loop closure path).
     """
 
-    def __init__(
-        self,
-        config: BackendConfig,
-        store: KeyframeStore,
-        history: OdometryHistory,
-        counters: Counters,
-    ) -> None:
-        self.config = config
-        self.dim = config.dim
-        self._store = store
-        self.history = history
-        self._counters = counters
-        self._counts = counters.values  # the live dict, for the per-message increments
+    def __init__(self, shared: SharedState) -> None:
+        super().__init__(shared)
+        config = shared.config
+        self._counts = shared.counters.values  # the live dict, for the per-message increments
         self._policy = KeyframePolicy.from_config(config)
-        self._limits = CovarianceLimits(config.min_variance, config.max_variance)
         self.default_cov = stddev_covariance(config.odometry_stddev, self.dim)
         self.interval = IntervalCovariance(
             self.dim, config.odometry_covariance, self.default_cov,
@@ -172,14 +158,8 @@ class OdometryIntake:
         return self.reject(reason, message or reason, detail)
 
     # ----------------------------------------------------------------- messages
-    def add(
-        self,
-        stamp_ns: int,
-        pose7: Any,
-        cov6: Any = None,
-        frame_id: str | None = None,
-        child_frame_id: str | None = None,
-    ) -> OdometryOutcome:
+    def add(self, stamp_ns: int, pose7: Any, cov6: Any, frame_id: str | None,
+            child_frame_id: str | None) -> OdometryOutcome:
         """Take one odometry message (:meth:`Backend.add_odometry`, minus the closure queue)."""
         counts = self._counts
         counts["odometry_received"] += 1
@@ -218,7 +198,7 @@ class OdometryIntake:
             self._restart(pose, block)
         else:
             keyframe = self._advance(stamp - newest, stamp, pose, block)
-        self.history.append(stamp, pose)
+        self._history.append(stamp, pose)
         self.last_stamp, self.last_pose, self.last_cov_block = stamp, pose, block
         return OdometryOutcome(True, None, keyframe)
 
@@ -319,7 +299,7 @@ class OdometryIntake:
         if self.config.resume_odometry == "continue":
             self.rel = np.asarray(relative, dtype=float)
             self.interval.restore(interval)
-            self.history.append(self.last_stamp, self.last_pose)
+            self._history.append(self.last_stamp, self.last_pose)
         else:
             self._restart_pending = True
             self.rel = group(self.dim).identity()

@@ -28,15 +28,14 @@ import math
 import numpy as np
 
 from graph_slam_backend.backend.closures import ClosureBook
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.backend.counters import LOG, Counters
-from graph_slam_backend.backend.keyframe_store import KeyframeStore
+from graph_slam_backend.backend.counters import LOG
 from graph_slam_backend.backend.outcomes import (
     ACCEPTED_STATUSES,
     OptimizationSnapshot,
     OptimizationStatus,
     OptimizationSummary,
 )
+from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.geometry import group
 from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
@@ -173,32 +172,22 @@ def _gate_rejections(
     return rejected, distances, late
 
 
-class OptimizationCycle:
+class OptimizationCycle(BackendPart):
     """Which graph version was optimized, and what applying a result does to the back-end.
 
     Parameters
     ----------
-    config
-        The back-end configuration.
-    store, closures, counters
-        The back-end's parts a result changes.
+    shared
+        The back-end's shared state (configuration, keyframes, counters).
+    closures
+        The loop closures (the gate removes some).
     generation
         The back-end's generation (changes on reset / load): older snapshots are stale.
     """
 
-    def __init__(
-        self,
-        config: BackendConfig,
-        store: KeyframeStore,
-        closures: ClosureBook,
-        counters: Counters,
-        generation: int,
-    ) -> None:
-        self.config = config
-        self.dim = config.dim
-        self._store = store
+    def __init__(self, shared: SharedState, closures: ClosureBook, generation: int) -> None:
+        super().__init__(shared)
         self._closures = closures
-        self._counters = counters
         self.generation = generation
         self._optimized_version = 0  # the graph version the last applied result covers
         self._applied_version = 0  # snapshot version of the last applied result

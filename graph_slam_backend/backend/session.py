@@ -38,6 +38,7 @@ from typing import Any
 from graph_slam_backend.backend.facade import (
     Backend,
     ClosureOutcome,
+    ClosureStatus,
     OdometryOutcome,
     OptimizationSnapshot,
     OptimizationSummary,
@@ -202,14 +203,8 @@ class Session:
         self.request_outputs(now=True)
 
     # ----------------------------------------------------------------- inputs
-    def odometry(
-        self,
-        stamp_ns: int,
-        pose7: Any,
-        cov6: Any = None,
-        frame_id: str | None = None,
-        child_frame_id: str | None = None,
-    ) -> OdometryOutcome:
+    def odometry(self, stamp_ns: int, pose7: Any, cov6: Any = None, frame_id: str | None = None,
+                 child_frame_id: str | None = None) -> OdometryOutcome:
         """One odometry message (arguments as :meth:`Backend.add_odometry`)."""
         self._messages[ODOMETRY] += 1
         outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
@@ -232,7 +227,7 @@ class Session:
             return self.backend.count_rejected_closure(
                 Reason.BAD_FRAME_ID_STAMP, f"header.frame_id: {exc}")
         outcome = self.backend.add_loop_closure(stamp_i, stamp_j_ns, rel_pose7, cov6)
-        if outcome.status != "queued" and self.config.outputs_on_input:
+        if outcome.status != ClosureStatus.QUEUED and self.config.outputs_on_input:
             self._mark(graph=True)  # accepted, or rejected: shown in the markers
         return outcome
 

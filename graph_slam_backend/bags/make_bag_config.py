@@ -5,10 +5,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from graph_slam_backend.bags.replay_params import ReplayTopics
+
 __all__ = ["NS", "MakeBagConfig"]
 
 #: Nanoseconds per second.
 NS = 1_000_000_000
+
+#: The bag's topics default to replay's inputs, so a made bag replays as it is.
+_REPLAY_INPUTS = ReplayTopics()
 
 
 @dataclass
@@ -37,7 +42,7 @@ class MakeBagConfig:
     ground_truth_format
         ``'poses'`` (PoseStamped stream) or ``'path'`` (one nav_msgs/Path).
     odometry_topic, loop_closure_topic, ground_truth_topic
-        Topic names.
+        Topic names (default: replay's inputs, :class:`~.replay_params.ReplayTopics`).
     odom_frame, base_frame, map_frame
         Frame ids (ground truth is written in ``map_frame``).
     """
@@ -51,9 +56,9 @@ class MakeBagConfig:
     seed: int = 0
     start_time_s: float = 1000.0
     ground_truth_format: str = "poses"
-    odometry_topic: str = "odometry"
-    loop_closure_topic: str = "loop_closure"
-    ground_truth_topic: str = "ground_truth"
+    odometry_topic: str = _REPLAY_INPUTS.odometry
+    loop_closure_topic: str = _REPLAY_INPUTS.loop_closure
+    ground_truth_topic: str = _REPLAY_INPUTS.ground_truth
     odom_frame: str = "odom"
     base_frame: str = "base_link"
     map_frame: str = "map"

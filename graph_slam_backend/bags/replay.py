@@ -10,7 +10,7 @@ loop-closure messages (topics from the parameters file, ``odometry_topic`` /
 ``loop_closure_topic`` if it has them, else ``odometry`` / ``loop_closure``) go in
 recorded (log time) order into the very :class:`~graph_slam_backend.backend.facade.Backend`
 the node uses, built from the same parameters file
-(:func:`graph_slam_backend.backend.config.load_config`).  The node's optimization timer is
+(:func:`graph_slam_backend.backend.parameters_file.load_config`).  The node's optimization timer is
 emulated on bag time: at every ``optimization_period`` after the first message (log time),
 if the graph changed, the back-end optimizes, synchronously (what the node's worker thread
 does while messages keep arriving happens here at the tick; the node's timer runs on the

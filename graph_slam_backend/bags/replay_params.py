@@ -6,7 +6,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError, config_from_yaml_dict
+from graph_slam_backend.backend.config import BackendConfig, ConfigError
+from graph_slam_backend.backend.parameters_file import config_from_yaml_dict
 
 __all__ = ["ReplayTopics", "load_parameters"]
 

@@ -245,18 +245,8 @@ def tangent_rotation(a: np.ndarray) -> np.ndarray:
 def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Spherical linear interpolation of unit quaternions ``(..., 4)`` along the shorter arc.
 
-    Parameters
-    ----------
-    q0, q1 : np.ndarray
-        Unit quaternions ``(x, y, z, w)``, broadcast against each other.
-    s : np.ndarray
-        Fractions in ``[0, 1]``, shape broadcastable to the batch shape.
-
-    Returns
-    -------
-    np.ndarray
-        Unit quaternions ``(..., 4)``.
-
+    ``q0``, ``q1`` are ``(x, y, z, w)`` and broadcast against each other; the fractions
+    ``s`` (in ``[0, 1]``) broadcast against the batch shape.  Returns unit quaternions.
     """
     q0 = np.asarray(q0, dtype=float)
     q1 = np.asarray(q1, dtype=float)
@@ -274,22 +264,10 @@ def slerp(q0: np.ndarray, q1: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def interpolate(a: np.ndarray, b: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Interpolate poses: translation linearly, rotation by :func:`slerp`.
+    """Interpolate poses ``(..., 7)``: translation linearly, rotation by :func:`slerp`.
 
-    ``s = 0`` returns ``a`` exactly (as tf2 does between two transforms).
-
-    Parameters
-    ----------
-    a, b : np.ndarray
-        Poses ``(..., 7)``.
-    s : np.ndarray
-        Fractions in ``[0, 1]``, shape = the batch shape.
-
-    Returns
-    -------
-    np.ndarray
-        Interpolated poses ``(..., 7)``.
-
+    ``s`` (fractions in ``[0, 1]``, the batch shape) as in
+    :func:`graph_slam_backend.geometry.se2.interpolate`; ``s = 0`` returns ``a`` exactly.
     """
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)

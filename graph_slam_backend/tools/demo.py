@@ -46,7 +46,7 @@ def _parameters_file() -> Path | None:
 def run_demo(out: Path, scenario: str = "manhattan", duration_s: float = 400.0,
              wrong_closure_fraction: float = 0.0, seed: int = 7) -> dict:
     """Run the demo into ``out`` and return the replay summary."""
-    from graph_slam_backend.backend.config import parameters_yaml
+    from graph_slam_backend.backend.parameters_file import parameters_yaml
     from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
     from graph_slam_backend.bags.replay import ReplayOptions, load_parameters, replay
 
