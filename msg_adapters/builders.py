@@ -121,7 +121,7 @@ def _gc_paused() -> Iterator[None]:
 def _pose_stamped_list(
     types: Any, secs: list[int], nsecs: list[int], frame: str, rows: list[list[float]]
 ) -> list[Any]:
-    """Generic construction (all fields given: works for rosbags dataclasses)."""
+    """Build the messages generically (all fields given: works for rosbags dataclasses)."""
     Time, Header, Pose, Point, Quat, PoseStamped = (  # noqa: N806 - classes
         types.Time,
         types.Header,
@@ -145,8 +145,11 @@ def _pose_stamped_list(
 def _pose_stamped_list_rclpy(
     types: Any, secs: list[int], nsecs: list[int], frame: str, rows: list[list[float]]
 ) -> list[Any]:
-    """rclpy construction: rosidl constructors always build default sub-messages,
-    so filling the defaults in place avoids creating every object twice."""
+    """Build the messages for rclpy by filling in their default sub-messages in place.
+
+    rosidl constructors always build default sub-messages, so filling the defaults in place
+    avoids creating every object twice.
+    """
     PoseStamped = types.PoseStamped  # noqa: N806 - class
     out = []
     for s, n, r in zip(secs, nsecs, rows, strict=True):

@@ -13,6 +13,7 @@ wrapped to ``[-pi, pi)``, yaw being the rotation about z.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +21,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from graph_slam_backend.validation.errors import InvalidPoseError
-from graph_slam_backend.validation.pose import QUATERNION_NORM_TOLERANCE, check_pose7_batch
+from graph_slam_backend.validation.pose import (
+    QUATERNION_NORM_TOLERANCE,
+    check_pose7,
+    check_pose7_batch,
+)
 
 __all__ = [
     "DEFAULT_POSE_LIMITS",
@@ -142,14 +147,30 @@ def pose_to_array(
     InvalidPoseError
         See :func:`validate_pose7`.
     """
-    return validate_pose7(_xyz(pose.position) + _xyzw(pose.orientation), limits, field)
+    return _single_pose(_xyz(pose.position) + _xyzw(pose.orientation), limits, field)
 
 
 def transform_to_array(
     transform: Any, limits: PoseLimits = DEFAULT_POSE_LIMITS, field: str = "transform"
 ) -> FloatArray:
     """Read a ``geometry_msgs/Transform`` (``translation``, ``rotation``) into ``(7,)``."""
-    return validate_pose7(_xyz(transform.translation) + _xyzw(transform.rotation), limits, field)
+    return _single_pose(_xyz(transform.translation) + _xyzw(transform.rotation), limits, field)
+
+
+def _single_pose(values: list[float], limits: PoseLimits, field: str) -> FloatArray:
+    """Check one message's pose with the per-message validator and normalize it.
+
+    The same verdict, reason and message as :func:`validate_pose7` on a ``(7,)`` pose, in
+    plain floats: this is the path of every live message.
+    """
+    checked, reason, message = check_pose7(
+        values, limits.max_translation, limits.quaternion_tolerance
+    )
+    if checked is None:
+        raise InvalidPoseError(reason, f"{field} {message}")
+    x, y, z, qx, qy, qz, qw = checked
+    norm = math.hypot(qx, qy, qz, qw)
+    return np.array([x, y, z, qx / norm, qy / norm, qz / norm, qw / norm])
 
 
 def _check_pose7(pose7: ArrayLike) -> list[float]:

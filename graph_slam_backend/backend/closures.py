@@ -139,7 +139,7 @@ class ClosureBook(BackendPart):
     def count_rejected(
         self, reason: str, message: str = "", detail: str | None = None
     ) -> ClosureOutcome:
-        """A closure rejected before :meth:`add`: counted as received and rejected."""
+        """Count a closure rejected before :meth:`add` as received and rejected."""
         self._counters.values["closures_received"] += 1
         return self.reject(reason, message or reason, detail=detail)
 
@@ -173,7 +173,7 @@ class ClosureBook(BackendPart):
     def _check(
         self, ti: int, tj: int, rel_pose7: Any, cov6: Any, frame_id: str | None
     ) -> PendingClosure | ClosureOutcome:
-        """The validated closure, or the rejection (stamps, frame, pose, covariance)."""
+        """Validate a closure (stamps, frame, pose, covariance); return it or the rejection."""
         cfg = self.config
         if frame_id is not None and frame_id != cfg.base_frame:
             return self.reject(

@@ -324,7 +324,7 @@ class BackendConfig:
         return 2 if self.mode == "2d" else 3
 
     def replace(self, **changes: Any) -> BackendConfig:
-        """A validated copy with some fields changed."""
+        """Return a validated copy with some fields changed."""
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -351,17 +351,17 @@ class BackendConfig:
 
 
 def _copy_value(value: Any) -> Any:
-    """A list value copied (other values are immutable)."""
+    """Copy a list value (other values are immutable and returned as they are)."""
     return list(value) if isinstance(value, list) else value
 
 
 def _field_type(f: dataclasses.Field) -> str:
-    """The field's declared type as a string ('str', 'float', 'int', 'bool', 'list[float]')."""
+    """Return a field's declared type name ('str', 'float', 'int', 'bool', 'list[float]')."""
     return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
 
 
 def _check_float(name: str, value: Any, meta: Mapping[str, Any]) -> float:
-    """A number as ``float``: not NaN, finite unless ``allow_inf``, within its bound."""
+    """Validate a number as ``float``: not NaN, finite unless ``allow_inf``, within its bound."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{name}: must be a number (got {value!r})")
     value = float(value)
@@ -372,7 +372,7 @@ def _check_float(name: str, value: Any, meta: Mapping[str, Any]) -> float:
 
 
 def _check_int(name: str, value: Any, meta: Mapping[str, Any]) -> int:
-    """An integer (an integral float is accepted) as ``int``, within its bound."""
+    """Validate an integer (an integral float is accepted) as ``int``, within its bound."""
     if isinstance(value, bool) or not isinstance(value, int):
         if isinstance(value, float) and value.is_integer():
             value = int(value)
@@ -383,7 +383,7 @@ def _check_int(name: str, value: Any, meta: Mapping[str, Any]) -> int:
 
 
 def _check_minimum(name: str, value: float, meta: Mapping[str, Any]) -> None:
-    """The lower bound of a number: ``positive`` (``> 0``) or ``minimum`` (inclusive)."""
+    """Check the lower bound of a number: ``positive`` (``> 0``) or ``minimum`` (inclusive)."""
     if meta.get("positive", False):
         if not value > 0.0:
             raise ConfigError(f"{name}: must be > 0.0 (got {value!r})")
@@ -394,8 +394,10 @@ def _check_minimum(name: str, value: float, meta: Mapping[str, Any]) -> None:
 
 
 def _check_float_list(name: str, value: Any, meta: Mapping[str, Any]) -> list[float]:
-    """A sequence of finite numbers as ``list[float]``, of ``length``, each ``> 0`` if
-    ``positive``."""
+    """Validate a sequence of finite numbers as ``list[float]``.
+
+    It must have ``length`` items (when set), each ``> 0`` if ``positive``.
+    """
     if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
         raise ConfigError(f"{name}: must be a list of numbers (got {value!r})")
     items = list(value)
@@ -442,7 +444,7 @@ def _check_field(f: dataclasses.Field, value: Any) -> Any:
 
 
 def parameter_descriptors() -> list[ParameterDescriptor]:
-    """The parameter table: ``(name, default, description)`` for every parameter.
+    """Return the parameter table: ``(name, default, description)`` for every parameter.
 
     Defaults are fresh copies (lists of float for ``double[]`` parameters).  Allowed
     values are appended to the description of choice parameters.

@@ -39,7 +39,7 @@ class Counters:
         self.values[name] = self.values.get(name, 0) + amount
 
     def copy(self) -> dict[str, int]:
-        """The counters as a new dictionary."""
+        """Return the counters as a new dictionary."""
         return dict(self.values)
 
     def restore(self, saved: dict[str, Any]) -> None:

@@ -329,7 +329,7 @@ class Backend:
         return list(self._closures.rejected)
 
     def loop_closure_stamps(self) -> dict[int, tuple[int, int]]:
-        """The loop closures in the graph: ``{edge index: (stamp_i_ns, stamp_j_ns)}`` (a copy).
+        """Return the graph's loop closures as ``{edge index: (stamp_i_ns, stamp_j_ns)}`` (a copy).
 
         The stamps are those the closure was received with (before re-anchoring onto
         keyframes).

@@ -153,7 +153,7 @@ class OdometryIntake(BackendPart):
     def count_rejected(
         self, reason: str, message: str = "", detail: str | None = None
     ) -> OdometryOutcome:
-        """A message rejected before :meth:`add`: counted as received and rejected."""
+        """Count a message rejected before :meth:`add` as received and rejected."""
         self._counts["odometry_received"] += 1
         return self.reject(reason, message or reason, detail)
 
@@ -203,7 +203,7 @@ class OdometryIntake(BackendPart):
         return OdometryOutcome(True, None, keyframe)
 
     def _covariance(self, cov6: Any) -> tuple[np.ndarray | None, OdometryOutcome | None]:
-        """Validated covariance block of a message (None = unknown) or a rejection."""
+        """Validate a message's covariance: its block (None = unknown) or a rejection."""
         block, problem = checked_covariance(cov6, self.dim, self._limits.max_variance)
         if problem is None:
             return block, None

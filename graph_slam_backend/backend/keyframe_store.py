@@ -29,7 +29,7 @@ __all__ = ["KeyframeStore", "renumbered"]
 
 
 def renumbered(edges: np.ndarray, removed: np.ndarray) -> np.ndarray:
-    """Indices of surviving ``edges`` after the sorted, unique ``removed`` edges are gone."""
+    """Renumber the surviving ``edges`` once the sorted, unique ``removed`` edges are gone."""
     return edges - np.searchsorted(removed, edges)
 
 
@@ -79,7 +79,7 @@ class KeyframeStore:
         return self._graph.num_edges > 0 or bool(self._measurements)
 
     def add_first(self, stamp: int, pose: np.ndarray) -> int:
-        """The first keyframe: the fixed origin of the graph, at its odometry pose."""
+        """Add the first keyframe: the fixed origin of the graph, at its odometry pose."""
         index = self._graph.add_pose(pose, fixed=True)
         self.edge_into.append_one(-1)
         self._append(stamp, pose)
@@ -88,7 +88,7 @@ class KeyframeStore:
     def add(
         self, stamp: int, pose: np.ndarray, measurement: np.ndarray, information: np.ndarray
     ) -> int:
-        """A pending keyframe linked to the previous one by an odometry edge."""
+        """Add a pending keyframe linked to the previous one by an odometry edge."""
         index = self.stamps.size
         self._measurements.append(measurement)
         self._information.append(information)

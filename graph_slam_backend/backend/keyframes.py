@@ -62,7 +62,7 @@ _FOLD_BATCH = 256
 
 
 def motion_magnitude(relative: np.ndarray, dim: int) -> tuple[float, float]:
-    """Translation length (m) and rotation angle (rad, in ``[0, pi]``) of a relative pose."""
+    """Measure a relative pose: translation length (m), rotation angle (rad, in ``[0, pi]``)."""
     if dim == 2:
         return math.hypot(relative[0], relative[1]), abs(relative[2])
     distance = math.sqrt(relative[0] ** 2 + relative[1] ** 2 + relative[2] ** 2)

@@ -83,7 +83,7 @@ _CHECK_BLOCK = {2: _check_block_2d, 3: _check_block_3d}
 def checked_covariance(
     cov6: Any, dim: int, max_variance: float
 ) -> tuple[np.ndarray | None, str | None]:
-    """The validated block of a ROS covariance that a dimension uses.
+    """Validate the block of a ROS covariance that a dimension uses.
 
     Parameters
     ----------

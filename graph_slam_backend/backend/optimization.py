@@ -132,7 +132,7 @@ def result_fault(
 
 
 def _summary(snapshot: OptimizationSnapshot, result: OptimizationResult) -> OptimizationSummary:
-    """The not-yet-accepted summary of a result."""
+    """Build the not-yet-accepted summary of a result."""
     return OptimizationSummary(
         accepted=False,
         status=result.status,
@@ -149,7 +149,7 @@ def _summary(snapshot: OptimizationSnapshot, result: OptimizationResult) -> Opti
 def _gate_rejections(
     snapshot: OptimizationSnapshot, result: OptimizationResult, poses: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """New closures to remove ``(edges, distances)`` and those of them found only now.
+    """Find the new closures to remove ``(edges, distances)`` and those of them found only now.
 
     The edges :func:`run_optimization` gated out (only new closures count, whatever else a
     result claims), plus the remaining new closures that fail the gate at the result's

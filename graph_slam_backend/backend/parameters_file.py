@@ -43,7 +43,7 @@ def _node_key_matches(key: str, node_name: str) -> bool:
 
 
 def _selected_keys(data: Mapping[Any, Any], node_name: str | None) -> list[str]:
-    """The node keys that apply, in the order they are merged (wildcard first)."""
+    """Select the node keys that apply, in the order they are merged (wildcard first)."""
     keys = [k for k in data if isinstance(k, str)]
     selected = [k for k in keys if k == WILDCARD_KEY]
     others = [k for k in keys if k != WILDCARD_KEY]
@@ -135,7 +135,7 @@ def load_config(
 
 
 def _yaml_scalar(value: Any) -> str:
-    """A YAML 1.1 literal that both PyYAML and the rcl parser read back as the same type."""
+    """Format a YAML 1.1 literal that both PyYAML and the rcl parser read back as the same type."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
@@ -154,7 +154,7 @@ def _yaml_scalar(value: Any) -> str:
 
 
 def parameters_yaml(config: BackendConfig | None = None, node_key: str = WILDCARD_KEY) -> str:
-    """A commented ROS 2 parameters file with every parameter (``config/backend.yaml``).
+    """Generate a commented ROS 2 parameters file with every parameter (``config/backend.yaml``).
 
     Parameters
     ----------

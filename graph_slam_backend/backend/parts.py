@@ -48,7 +48,7 @@ class SharedState:
 
     @classmethod
     def fresh(cls, config: BackendConfig, counters: Counters) -> SharedState:
-        """An empty keyframe store and odometry history for ``config``."""
+        """Create an empty keyframe store and odometry history for ``config``."""
         max_age = config.odometry_history_seconds
         history = OdometryHistory(
             group(config.dim).POSE_SIZE,

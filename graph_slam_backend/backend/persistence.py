@@ -170,7 +170,7 @@ def read_saved(
 
 
 def _rebuilt_graph(graph: PoseGraph, state: dict[str, Any]) -> PoseGraph:
-    """The g2o graph with the edge kinds and the gauge of the sidecar.
+    """Rebuild the g2o graph with the edge kinds and the gauge of the sidecar.
 
     The g2o file does not say which edges are closures or which poses are fixed.
     """

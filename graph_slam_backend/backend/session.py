@@ -194,8 +194,11 @@ class Session:
         self.backend = backend
 
     def reset(self, backend: Backend | None = None) -> None:
-        """``~/reset``: drive ``backend`` (new parameters) or reset the current back-end
-        (graph, odometry, queued closures; counters kept); the outputs are due at once."""
+        """Handle ``~/reset``: drive ``backend`` (new parameters) or reset the current back-end.
+
+        A reset clears the graph, the odometry and the queued closures (counters are kept).
+        Either way the outputs are due at once.
+        """
         if backend is not None:
             self.replace_backend(backend)
         else:
@@ -234,9 +237,12 @@ class Session:
     def reject(
         self, role: str, reason: Reason | str, message: str = "", detail: str | None = None
     ) -> OdometryOutcome | ClosureOutcome:
-        """Count a message of ``role`` (:data:`ODOMETRY`, :data:`LOOP_CLOSURE`) refused
-        before it reached the back-end: ``odometry_rejected_<reason>`` or
-        ``closures_rejected_<reason>``, and the back-end logs the warning."""
+        """Count a message of ``role`` refused before it reached the back-end.
+
+        ``role`` is :data:`ODOMETRY` or :data:`LOOP_CLOSURE`; the message counts as
+        ``odometry_rejected_<reason>`` or ``closures_rejected_<reason>``, and the back-end logs
+        the warning.
+        """
         if role == ODOMETRY:
             self._messages[ODOMETRY] += 1
             return self.backend.count_rejected_odometry(reason, message, detail)
@@ -258,13 +264,13 @@ class Session:
 
     # ----------------------------------------------------------------- optimization
     def tick(self, now_ns: int) -> None:
-        """A tick of the optimization timer: optimize (soon) if the graph changed."""
+        """Handle a tick of the optimization timer: optimize (soon) if the graph changed."""
         self.timer_ticks_seen += 1
         if not self._optimize:
             self._optimize = self._news = True
 
     def timer_ticks(self, now_ns: int) -> list[int]:
-        """The emulated optimization timer on the caller's clock: ticks due by ``now_ns``.
+        """Emulate the optimization timer on the caller's clock: return the ticks due by ``now_ns``.
 
         The first call starts the timer (first tick one ``optimization_period`` later).
         The caller calls :meth:`tick` (and optimizes) for each returned time, in order.
@@ -367,13 +373,13 @@ class Session:
         return None
 
     def take_outputs(self) -> Outputs:
-        """The pending outputs, cleared: publish them, then call :meth:`published`."""
+        """Take and clear the pending outputs: publish them, then call :meth:`published`."""
         out = Outputs(self._graph, self._pose)
         self._graph = self._pose = self._now = False
         return out
 
     def published(self, began_ns: int, took_ns: int = 0) -> None:
-        """Outputs were published at ``began_ns`` and took ``took_ns`` to build and send."""
+        """Record outputs published at ``began_ns`` that took ``took_ns`` to build and send."""
         spacing = max(self._interval_ns, int(took_ns / self.config.publish_max_duty))
         self._next_publish = began_ns + spacing
 
@@ -391,8 +397,11 @@ class Session:
         return out
 
     def stats(self) -> dict[str, Any]:
-        """:meth:`counters` and the graph size (``keyframes``, ``edges``,
-        ``pending_closures``, ``needs_optimization``): ``~/stats`` and ``summary.json``."""
+        """Return :meth:`counters` plus the graph size, as in ``~/stats`` and ``summary.json``.
+
+        The graph size is ``keyframes``, ``edges``, ``pending_closures`` and
+        ``needs_optimization``.
+        """
         b = self.backend
         out: dict[str, Any] = self.counters()
         out.update(

@@ -1,2 +1,1 @@
-"""rosbag2 tier (rosbags): bag I/O, offline replay on the session driver, live play, make_bag.
-"""
+"""rosbag2 tier (rosbags): bag I/O, offline replay on the session driver, live play, make_bag."""

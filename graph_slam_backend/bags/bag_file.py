@@ -1,5 +1,7 @@
-"""The open/close lifetime shared by :class:`~.bag_reader.BagReader` and
-:class:`~.bag_writer.BagWriter`."""
+"""The open/close lifetime shared by the bag reader and the bag writer.
+
+Used by :class:`~.bag_reader.BagReader` and :class:`~.bag_writer.BagWriter`.
+"""
 
 from __future__ import annotations
 

@@ -21,7 +21,7 @@ __all__ = ["bag_form", "corrupt_closures", "edge_covariances", "symmetric_part"]
 
 
 def symmetric_part(matrices: np.ndarray) -> np.ndarray:
-    """``(A + A^T) / 2`` for a batch of square matrices ``(..., d, d)``."""
+    """Return the symmetric part ``(A + A^T) / 2`` of a batch of square matrices ``(..., d, d)``."""
     return 0.5 * (matrices + np.swapaxes(matrices, -1, -2))
 
 
@@ -75,7 +75,7 @@ def _odometry_edges(i: np.ndarray, j: np.ndarray, num_poses: int) -> np.ndarray:
 
 
 def bag_form(graph: PoseGraph) -> PoseGraph:
-    """The graph as a bag can carry it: an odometry chain plus older -> newer closures.
+    """Reshape the graph as a bag can carry it: an odometry chain plus older -> newer closures.
 
     Nodes keep their order (internal index ``k`` = node ``k``).  For every ``k`` the first
     edge between ``k`` and ``k+1`` is the odometry edge (inverted if stored ``k+1 -> k``);
@@ -140,8 +140,11 @@ def bag_form(graph: PoseGraph) -> PoseGraph:
 def _random_offsets(
     dim: int, length: np.ndarray, angle: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
-    """Poses ``length`` away in a random direction (in the plane in 2D), rotated by
-    ``angle`` (about z in 2D, a random axis in 3D)."""
+    """Draw poses ``length`` away in a random direction, rotated by ``angle``.
+
+    In 2D the direction is in the plane and the rotation is about z; in 3D the rotation is
+    about a random axis.
+    """
     count = length.size
     if dim == 2:
         heading = rng.uniform(-np.pi, np.pi, size=count)

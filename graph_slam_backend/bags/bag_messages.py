@@ -38,8 +38,7 @@ LOG = logging.getLogger("graph_slam_backend.bags.make_bag")
 
 @dataclass(frozen=True)
 class BagMessages:
-    """The odometry and loop-closure messages of a bag, as arrays (``M`` odometry, ``L``
-    closure messages).
+    """The odometry (``M``) and loop-closure (``L``) messages of a bag, as arrays.
 
     Attributes
     ----------
@@ -84,7 +83,7 @@ class BagMessages:
 
 
 def bag_messages(graph: PoseGraph, config: MakeBagConfig, rng: np.random.Generator) -> BagMessages:
-    """The messages that encode a graph in bag form (see the module docstring).
+    """Build the messages that encode a graph in bag form (see the module docstring).
 
     Parameters
     ----------
@@ -181,8 +180,10 @@ def _delta_covariances(
     rel: np.ndarray, k: np.ndarray, j: np.ndarray, m: int, odo_meas: np.ndarray,
     odo_cov: np.ndarray, dim: int,
 ) -> np.ndarray:
-    """Per-message motion covariances whose compounding gives the edge covariances
-    (``delta``, see the module docstring)."""
+    """Split the edge covariances into per-message motion covariances that compound to them.
+
+    This is the ``delta`` meaning of the odometry covariance; see the module docstring.
+    """
     lie = group(dim)
     s_edge = propagate_covariance(odo_cov, lie.adjoint(odo_meas)) / m  # (N-1, d, d)
     out = np.empty((rel.shape[0],) + odo_cov.shape[1:])
@@ -201,8 +202,7 @@ def _absolute_covariances(
     rel: np.ndarray, k: np.ndarray, j: np.ndarray, m: int, odo_meas: np.ndarray,
     odo_cov: np.ndarray, poses: np.ndarray, dim: int,
 ) -> np.ndarray:
-    """Accumulated pose covariances along the odom axes (``absolute``, see the module
-    docstring)."""
+    """Accumulate pose covariances along the odom axes (``absolute``, see the module docstring)."""
     lie = group(dim)
     n = odo_meas.shape[0] + 1
     d = odo_cov.shape[-1]
@@ -232,7 +232,7 @@ def _closure_message_indices(
     """Odometry message indices for the two stamps of each closure (next to the nodes)."""
 
     def near(node: np.ndarray) -> np.ndarray:
-        """A message index within half an interval of each node (never past the ends)."""
+        """Pick a message index within half an interval of each node (never past the ends)."""
         idx = node * m  # message index of the node itself
         forward_max = m // 2  # offsets up to half an interval stay nearest (ties: older)
         backward_max = m - m // 2 - 1

@@ -49,7 +49,7 @@ class TopicInfo:
 
 
 def _resolve_bag_path(path: Path) -> Path:
-    """The path rosbags' Reader should open (folder with metadata, or one storage file)."""
+    """Resolve the path rosbags' Reader should open (folder with metadata, or one storage file)."""
     if not path.exists():
         raise FileNotFoundError(f"bag {path} does not exist")
     if path.is_dir() and not (path / "metadata.yaml").exists():
@@ -150,15 +150,17 @@ class BagReader(BagFile):
         return int(self._handle.message_count)
 
     def count(self, topics: Iterable[str] | None = None) -> int:
-        """Number of messages on ``topics`` (all topics if ``None``)."""
+        """Count the messages on ``topics`` (all topics if ``None``)."""
         infos = self.topics
         names = infos.keys() if topics is None else [t for t in topics if t in infos]
         return sum(infos[name].count for name in names)
 
     # -- messages ---------------------------------------------------------------------
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
-        """Raw messages of ``topics`` (all if ``None``; unknown names are ignored), in
-        recorded order."""
+        """Yield the raw messages of ``topics`` in recorded order.
+
+        ``None`` means all topics; unknown names are ignored.
+        """
         self._check()
         wanted = None if topics is None else set(topics)
         conns = [

@@ -72,7 +72,7 @@ class BagWriter(BagFile):
             self._open = False
 
     def _close_after_error(self) -> None:
-        """An exception in the ``with`` block aborts the bag (:meth:`abort`)."""
+        """Abort the bag (:meth:`abort`) after an exception in the ``with`` block."""
         self.abort()
 
     def add_topic(

@@ -33,7 +33,7 @@ _U32 = struct.Struct("<I")
 def decode_pose_with_covariance(
     data: bytes | memoryview, msgtype: str, typestore: Any = None
 ) -> tuple[int, str, str | None, np.ndarray, np.ndarray]:
-    """The pose part of a ``PoseWithCovarianceStamped`` or ``nav_msgs/Odometry`` message.
+    """Decode the pose part of a ``PoseWithCovarianceStamped`` or ``nav_msgs/Odometry`` message.
 
     Reads little-endian plain CDR directly (header stamp and frame, the child frame of an
     ``Odometry``, the 7 pose values and the 36 covariance values); other encodings go
@@ -95,7 +95,7 @@ def _decode_slow(
 
 
 def _cdr_string(text: str) -> bytes:
-    """A CDR string: ``uint32`` length (with the NUL), the UTF-8 bytes, NUL."""
+    """Encode a CDR string: ``uint32`` length (with the NUL), the UTF-8 bytes, NUL."""
     raw = text.encode() + b"\x00"
     return _U32.pack(len(raw)) + raw
 

@@ -89,7 +89,7 @@ __all__ = [
 def simulate_source(
     scenario: str, num_poses: int, seed: int = 0
 ) -> tuple[PoseGraph, np.ndarray]:
-    """A simulated graph (``manhattan`` 2D or ``helix`` 3D) and its ground truth.
+    """Simulate a graph (``manhattan`` 2D or ``helix`` 3D) and its ground truth.
 
     Parameters
     ----------
@@ -115,7 +115,7 @@ def simulate_source(
 
 # ------------------------------------------------------------------------------ CLI
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the command."""
+    """Build the argument parser of the command."""
     parser = argparse.ArgumentParser(
         prog="make_bag",
         description="Write a rosbag2 (MCAP) bag of odometry and loop closures from a pose "

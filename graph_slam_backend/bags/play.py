@@ -76,7 +76,7 @@ def _message_class(msgtype: str) -> Any:
 
 
 def _qos_profile(recorded: tuple[Any, ...], min_depth: int) -> Any:
-    """rclpy QoS from the first recorded offered profile (a rosbags ``Qos``)."""
+    """Build an rclpy QoS from the first recorded offered profile (a rosbags ``Qos``)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     reliability = ReliabilityPolicy.RELIABLE
@@ -227,7 +227,7 @@ def _wait_for_subscribers(publishers: dict[str, Any], opts: PlayOptions) -> None
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the command."""
+    """Build the argument parser of the command."""
     parser = argparse.ArgumentParser(
         prog="play", description="Publish a bag's messages on ROS 2 topics at recorded timing.")
     parser.add_argument("bag", help="rosbag2 folder or .mcap file")

@@ -16,7 +16,7 @@ def make_qos(
     depth: int = 10,
     history: str = "keep_last",
 ) -> Any:
-    """A ``rosbags.interfaces.Qos`` with unspecified (infinite) deadline/lifespan/lease.
+    """Make a ``rosbags.interfaces.Qos`` with unspecified (infinite) deadline/lifespan/lease.
 
     Parameters
     ----------
@@ -63,7 +63,7 @@ LATCHED_QOS = make_qos(durability="transient_local", depth=1)
 
 
 def qos_to_dict(qos: Any) -> dict[str, Any]:
-    """A QoS profile as plain values (the v9 ``metadata.yaml`` spelling).
+    """Convert a QoS profile to plain values (the v9 ``metadata.yaml`` spelling).
 
     Parameters
     ----------

@@ -323,7 +323,7 @@ def replay(
 
 
 def _input_topics(reader: Any, topics: ReplayTopics, config: BackendConfig) -> dict:
-    """The bag's input topics by role (``None``: absent); refuses wrong types."""
+    """Find the bag's input topics by role (``None``: absent); refuse wrong types."""
     infos = reader.topics
     names = {"odometry": topics.find(topics.odometry, infos),
              "loop_closure": topics.find(topics.loop_closure, infos),
@@ -347,7 +347,7 @@ def _input_topics(reader: Any, topics: ReplayTopics, config: BackendConfig) -> d
 
 
 def _progress_bar(opts: ReplayOptions, total: int) -> Any:
-    """A tqdm bar on stderr for long bags (see :attr:`ReplayOptions.progress`), or None."""
+    """Make a tqdm bar on stderr for long bags (see :attr:`ReplayOptions.progress`), or None."""
     show = (not opts.quiet and total >= _PROGRESS_MIN_MESSAGES) if opts.progress is None \
         else opts.progress
     if not show:
@@ -359,7 +359,7 @@ def _progress_bar(opts: ReplayOptions, total: int) -> Any:
 
 
 def _result(run: _Run, ground_truth: Any, out_dir: Path | None) -> ReplayResult:
-    """The result and the summary; the files when ``out_dir`` is set."""
+    """Build the result and the summary; write the files when ``out_dir`` is set."""
     backend = run.session.backend
     stamps = backend.keyframe_stamps()
     optimized = backend.keyframe_poses()

@@ -14,7 +14,7 @@ __all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the command."""
+    """Build the argument parser of the command."""
     parser = argparse.ArgumentParser(
         prog="replay",
         description="Replay a bag's odometry and loop closures through the back-end offline "

@@ -34,7 +34,7 @@ class _Outputs:
         self.path_stale = False
 
     def final_path(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """The last ``optimized_path`` published: ``(stamps (N,), poses7 (N, 7))``."""
+        """Return the last ``optimized_path`` published: ``(stamps (N,), poses7 (N, 7))``."""
         if self.path_stale:
             b = self.backend
             self.last_path = (b.keyframe_stamps(), pose_to_pose7(b.keyframe_poses(), b.dim))
@@ -42,7 +42,7 @@ class _Outputs:
         return self.last_path
 
     def publish(self, now_ns: int, graph: bool, pose: bool) -> None:
-        """What the node's ``_publish(graph, pose)`` sends, recorded at ``now_ns``.
+        """Record what the node's ``_publish(graph, pose)`` sends, at ``now_ns``.
 
         ``graph``: ``optimized_path``; ``pose``: ``corrected_pose``; always ``map_to_odom``.
         Header stamps are the latest odometry stamp (``now_ns`` before any odometry).

@@ -28,7 +28,7 @@ class ReplayTopics:
         return name.lstrip("/")
 
     def find(self, wanted: str, available: dict) -> str | None:
-        """The bag topic matching ``wanted`` with or without a leading slash."""
+        """Find the bag topic matching ``wanted`` with or without a leading slash."""
         for name in available:
             if self._canonical(name) == self._canonical(wanted):
                 return name

@@ -53,7 +53,7 @@ class RunRecord:
 
 
 def build_summary(session: Session, run: RunRecord) -> dict:
-    """The ``summary.json`` content; counters from :meth:`Session.stats` (as ``~/stats``)."""
+    """Build the ``summary.json`` content; counters from :meth:`Session.stats` (as ``~/stats``)."""
     stats = session.stats()
     c = session.counters()
     config = session.backend.config

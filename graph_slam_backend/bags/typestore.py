@@ -19,7 +19,7 @@ _TYPESTORE: Any = None
 
 
 def jazzy_typestore() -> Any:
-    """The shared ``rosbags`` typestore of ROS 2 Jazzy (created on first use)."""
+    """Return the shared ``rosbags`` typestore of ROS 2 Jazzy (created on first use)."""
     global _TYPESTORE
     if _TYPESTORE is None:
         from rosbags.typesys import Stores, get_typestore
@@ -29,15 +29,15 @@ def jazzy_typestore() -> Any:
 
 
 def definition_types(msgtype: str, text: str) -> dict[str, Any]:
-    """The types of a message definition stored in a bag, for ``typestore.register``.
+    r"""Parse a message definition stored in a bag into types for ``typestore.register``.
 
     Parameters
     ----------
     msgtype
         Full type name of the connection (``pkg/msg/Name``).
     text
-        Its stored definition: IDL (``=====\\nIDL: pkg/msg/Name\\n...`` sections) or
-        ``ros2msg`` (the main definition, then ``=====\\nMSG: pkg/Name\\n...`` sections for the
+        Its stored definition: IDL (``=====\nIDL: pkg/msg/Name\n...`` sections) or
+        ``ros2msg`` (the main definition, then ``=====\nMSG: pkg/Name\n...`` sections for the
         types it uses).
 
     Returns

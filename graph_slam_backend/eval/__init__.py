@@ -1,2 +1,1 @@
-"""Evaluation: trajectory metrics (ATE / RPE), simulated pose graphs, plots.
-"""
+"""Evaluation: trajectory metrics (ATE / RPE), simulated pose graphs, plots."""

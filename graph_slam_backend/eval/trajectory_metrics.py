@@ -68,7 +68,10 @@ class Alignment:
     scale: float = 1.0
 
     def as_pose(self) -> np.ndarray:
-        """The rigid part as a pose: ``(x, y, theta)`` in 2D, ``(x, y, z, qx, qy, qz, qw)``."""
+        """Return the rigid part as a pose.
+
+        ``(x, y, theta)`` in 2D, ``(x, y, z, qx, qy, qz, qw)`` in 3D.
+        """
         if self.rotation.shape == (2, 2):
             theta = float(np.arctan2(self.rotation[1, 0], self.rotation[0, 0]))
             return np.array([*self.translation, theta])
@@ -255,7 +258,7 @@ def apply_alignment(poses: np.ndarray, alignment: Alignment) -> np.ndarray:
 def align_trajectory(
     estimate: np.ndarray, reference: np.ndarray, with_scale: bool = False
 ) -> tuple[np.ndarray, Alignment]:
-    """The estimate moved onto the reference by the least-squares rigid motion.
+    """Move the estimate onto the reference by the least-squares rigid motion.
 
     Returns
     -------
@@ -337,7 +340,7 @@ def relative_pose_error(
 def interpolate_reference(
     query_stamps: np.ndarray, stamps: np.ndarray, poses: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Reference poses at ``query_stamps``, interpolated between the bracketing samples.
+    """Interpolate the reference poses at ``query_stamps`` between the bracketing samples.
 
     Interpolation as :mod:`graph_slam_backend.backend.odometry_history` (linear translation,
     shortest-way yaw / slerp; exact at sample stamps).

@@ -23,7 +23,7 @@ _GROUPS = {2: se2, 3: se3}
 
 
 def group(dim: int) -> ModuleType:
-    """The pose group of a dimension: :mod:`.se2` for 2, :mod:`.se3` for 3.
+    """Return the pose group of a dimension: :mod:`.se2` for 2, :mod:`.se3` for 3.
 
     Raises
     ------
@@ -42,5 +42,5 @@ def pose7_to_pose(pose7: np.ndarray, dim: int) -> np.ndarray:
 
 
 def pose_to_pose7(pose: np.ndarray, dim: int) -> np.ndarray:
-    """Internal pose of ``dim`` to a ROS pose ``(x, y, z, qx, qy, qz, qw)``."""
+    """Convert an internal pose of ``dim`` to a ROS pose ``(x, y, z, qx, qy, qz, qw)``."""
     return group(dim).to_pose7(pose)

@@ -286,5 +286,5 @@ def from_pose7(pose7: np.ndarray) -> np.ndarray:
 
 
 def to_pose7(a: np.ndarray) -> np.ndarray:
-    """Internal pose to a ROS pose (the same numbers, copied)."""
+    """Convert an internal pose to a ROS pose (the same numbers, copied)."""
     return np.array(a, dtype=float, copy=True)

@@ -1,2 +1,1 @@
-"""The pose graph store: poses, edges, kinds, fixed subset, in growable arrays (numpy only).
-"""
+"""The pose graph store: poses, edges, kinds, fixed subset, in growable arrays (numpy only)."""

@@ -1,2 +1,1 @@
-"""Files: g2o read/write and atomic, crash-safe writes (numpy only).
-"""
+"""Files: g2o read/write and atomic, crash-safe writes (numpy only)."""

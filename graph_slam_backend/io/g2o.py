@@ -1,6 +1,6 @@
-"""Reading and writing g2o files: ``VERTEX_SE2``, ``EDGE_SE2``, ``VERTEX_SE3:QUAT``,
-``EDGE_SE3:QUAT`` and ``FIX``.
+"""Reading and writing g2o files (2D and 3D pose graphs).
 
+Supported tags: ``VERTEX_SE2``, ``EDGE_SE2``, ``VERTEX_SE3:QUAT``, ``EDGE_SE3:QUAT`` and ``FIX``.
 Information matrices are stored in g2o files as their upper triangle, row by row. Unknown
 tags are counted and reported (a warning through :mod:`logging` and in
 :attr:`G2oReport.unknown_tags`); malformed lines raise :class:`G2oParseError` naming the line.

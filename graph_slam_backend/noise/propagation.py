@@ -29,7 +29,7 @@ __all__ = [
 
 
 def propagate_covariance(cov: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    """``A C A^T`` for batches of matrices (broadcasting)."""
+    """Propagate a covariance: ``A C A^T`` for batches of matrices (broadcasting)."""
     return transform @ cov @ np.swapaxes(transform, -1, -2)
 
 

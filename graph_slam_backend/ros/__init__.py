@@ -1,2 +1,1 @@
-"""The rclpy tier: the node (glue only), its worker thread, the log bridge and ``main``.
-"""
+"""The rclpy tier: the node (glue only), its worker thread, the log bridge and ``main``."""

@@ -19,7 +19,7 @@ class StartupError(RuntimeError):
 
 
 def initial_backend(config: BackendConfig, graph_file: str, logger: Any) -> Backend:
-    """A back-end resumed from ``graph_file`` if it exists, else a new one.
+    """Resume a back-end from ``graph_file`` if it exists, else create a new one.
 
     Raises
     ------
@@ -65,7 +65,7 @@ class GraphFile:
         self._saved_key: tuple | None = None
 
     def _state_key(self) -> tuple:
-        """Changes whenever the saved state would (caller holds the lock)."""
+        """Return a key that changes whenever the saved state would (caller holds the lock)."""
         b = self._session.backend
         return (id(b), b.num_keyframes, b.graph.num_edges, b.last_odometry_stamp,
                 b.pending_closures, b.counters.get("optimizations"))

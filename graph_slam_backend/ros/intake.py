@@ -24,7 +24,7 @@ _NO_LOCK = contextlib.nullcontext()
 
 
 def pose_limits(config: BackendConfig) -> PoseLimits:
-    """The readers' acceptance limits for a configuration (its ``max_translation``)."""
+    """Return the readers' acceptance limits for a configuration (its ``max_translation``)."""
     max_translation = getattr(config, "max_translation", None)
     return PoseLimits(max_translation=max_translation) if max_translation else PoseLimits()
 
@@ -103,7 +103,7 @@ class QueueDrain:
         self.enabled = True
 
     def take(self) -> Any:
-        """The next queued message, or ``None``."""
+        """Take the next queued message, or return ``None``."""
         if not self.enabled:
             return None
         sub = self._sub

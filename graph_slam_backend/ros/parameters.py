@@ -44,7 +44,7 @@ class NodeParameters:
         return {name: self._node.get_parameter(name).value for name in self.names}
 
     def config(self, changes: dict[str, Any] | None = None) -> BackendConfig:
-        """The configuration of the current values, with ``changes`` (raises ConfigError)."""
+        """Build the configuration of the current values, with ``changes`` (raises ConfigError)."""
         values = {**self.values(), **(changes or {})}
         return BackendConfig(**{name: values[name] for name in self.names})
 

@@ -72,7 +72,7 @@ class Worker:
         self._thread.start()
 
     def notify(self) -> None:
-        """The session has news (call without holding the back-end lock)."""
+        """Tell the worker the session has news (call without holding the back-end lock)."""
         with self._wake:
             self._wake.notify()
 

@@ -130,7 +130,7 @@ def _usable(result: OptimizationResult) -> bool:
 
 
 def _without(graph: PoseGraph, edges: np.ndarray) -> tuple[PoseGraph, np.ndarray]:
-    """A copy of ``graph`` without ``edges`` and the old-to-new edge index map (-1: gone)."""
+    """Copy ``graph`` without ``edges``; also return the old-to-new edge index map (-1: gone)."""
     out = graph.copy()
     keep = np.ones(graph.num_edges, dtype=bool)
     keep[edges] = False
@@ -139,7 +139,7 @@ def _without(graph: PoseGraph, edges: np.ndarray) -> tuple[PoseGraph, np.ndarray
 
 
 def _with_edges(graph: PoseGraph, source: PoseGraph, edges: np.ndarray) -> PoseGraph:
-    """A copy of ``graph`` with ``source``'s ``edges`` appended (same kinds)."""
+    """Copy ``graph`` with ``source``'s ``edges`` appended (same kinds)."""
     out = graph.copy()
     out.add_edges(source.edge_i[edges], source.edge_j[edges], source.measurements[edges],
                   source.information[edges], source.edge_kind[edges], check_definite=False)
@@ -179,7 +179,7 @@ class _Solver:
         return result
 
     def irls_weights(self, graph: PoseGraph, poses: np.ndarray) -> tuple[np.ndarray, float]:
-        """The kernels' weights ``rho'(s)`` at ``poses`` and the frozen objective there."""
+        """Compute the kernels' weights ``rho'(s)`` at ``poses`` and the frozen objective there."""
         s = weighted_squares(edge_errors(graph, poses), graph.information)
         if self.config.kernels.active:
             _, w = self.config.kernels.cost_and_weight(s, graph.edge_kind)

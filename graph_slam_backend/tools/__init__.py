@@ -1,2 +1,1 @@
-"""Command-line tools that need no ROS: ``optimize`` (g2o files) and ``demo``.
-"""
+"""Command-line tools that need no ROS: ``optimize`` (g2o files) and ``demo``."""

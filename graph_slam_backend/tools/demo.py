@@ -31,7 +31,7 @@ REPO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "backend.yaml"
 
 
 def _parameters_file() -> Path | None:
-    """The node's parameters file: the repository's, else the installed package share."""
+    """Find the node's parameters file: the repository's, else the installed package share's."""
     if REPO_CONFIG.is_file():
         return REPO_CONFIG
     try:

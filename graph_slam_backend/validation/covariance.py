@@ -110,7 +110,7 @@ def _symmetric_part(block: np.ndarray) -> np.ndarray:
 def asymmetric_pairs(block: np.ndarray, symmetry_rtol: float = SYMMETRY_RTOL) -> np.ndarray:
     """Mask of the entries with ``|C_ij - C_ji| > symmetry_rtol * sqrt(|C_ii C_jj|) + floor``."""
     std = np.sqrt(np.abs(block.diagonal()))
-    return np.abs(block - block.T) > symmetry_rtol * np.outer(std, std) + _FLOOR
+    return np.abs(block - block.T) > symmetry_rtol * (std[:, None] * std) + _FLOOR
 
 
 def zero_variance_cross_terms(block: np.ndarray) -> np.ndarray:

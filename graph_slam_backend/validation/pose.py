@@ -87,7 +87,9 @@ def check_pose7(
         ``''`` or a description of the fault.
     """
     try:
-        if isinstance(pose7, np.ndarray) and pose7.dtype == np.float64:
+        if type(pose7) is list and all(type(v) is float for v in pose7):
+            values = pose7  # the per-message path: plain floats already
+        elif isinstance(pose7, np.ndarray) and pose7.dtype == np.float64:
             values = pose7.reshape(-1).tolist()
         else:
             values = [float(v) for v in np.asarray(pose7, dtype=float).reshape(-1)]
