@@ -25,7 +25,12 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- launch/backend.launch.py (ros2 launch); not needed by the executables themselves. -->
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
 
+  <!-- colcon test runs pytest (setup.py declares it too: extras_require["test"]). -->
   <test_depend>python3-pytest</test_depend>
 
   <export>

@@ -2,26 +2,35 @@
 
 Executables
 -----------
-``ros2 run graph_slam_backend X`` runs ``<prefix>/lib/graph_slam_backend/X``. The usual
-ament_python recipe makes X a console script and sends all console scripts to that
-directory through ``setup.cfg`` (``[install] install_scripts``). That only holds for
-``setup.py install`` (what colcon runs): pip builds a wheel and always writes console
-scripts to ``<prefix>/bin``, so a console script called ``node`` would shadow Node.js on
-PATH. So we split the two roles:
+``ros2 run graph_slam_backend X`` runs ``<prefix>/lib/graph_slam_backend/X``, and
+``ros2 pkg executables graph_slam_backend`` lists every executable file in that directory.
+The usual ament_python recipe makes X a console script and sends all console scripts there
+through ``setup.cfg`` (``[install] install_scripts``). That only holds for ``setup.py
+install`` (what colcon runs): pip builds a wheel and always writes console scripts to
+``<prefix>/bin``, so a console script called ``node`` would shadow Node.js on PATH. So we
+split the two roles:
 
 * The console scripts all carry a ``graph_slam_`` prefix (``graph_slam_optimize``,
   ``graph_slam_node``, ...). The installer (pip or setuptools) writes each one with the
-  shebang of the interpreter that installed the package. colcon puts them in
-  ``lib/graph_slam_backend/``, pip puts them in ``<prefix>/bin``.
+  shebang of the interpreter that installed the package, into ``<prefix>/bin``: pip always,
+  colcon because ``setup.cfg`` says so (``[install] install_scripts`` for ``colcon build``,
+  ``[develop] script_dir`` for ``colcon build --symlink-install``).
 * The ROS executables (``optimize``, ``node``, ``replay``, ``play``, ``make_bag``) are
   small POSIX-shell launchers from ``launchers/``, installed as data files into
-  ``lib/graph_slam_backend/`` (files keep their executable bit in the wheel). Each one
-  execs ``graph_slam_<name>`` from its own directory (colcon layout) or from
-  ``../../bin`` (pip layout: the scheme's scripts dir is ``<data dir>/bin`` for venvs,
-  ``--prefix``, ``--user`` and system installs alike).
+  ``lib/graph_slam_backend/`` (files keep their executable bit in the wheel; colcon's
+  symlink install links them). Each one execs ``graph_slam_<name>`` from ``../../bin``
+  (the scheme's scripts dir is ``<data dir>/bin`` for colcon, venvs, ``--prefix``,
+  ``--user`` and system installs alike).
 
-The result is the same tree for colcon and for a non-editable pip install, and nothing
+The result is the same tree for colcon, colcon ``--symlink-install`` and a non-editable pip
+install: ``lib/graph_slam_backend`` holds exactly the five ROS executables, and nothing
 generic lands on PATH. ``pip install -e`` installs no data files (development only).
+
+Tests and launch file
+---------------------
+``extras_require["test"]`` names pytest, which is how ``colcon test`` (colcon-core's pytest
+step) recognises the package's tests; ``package.xml`` declares it as a ``test_depend`` for
+rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch``.
 """
 
 from glob import glob
@@ -41,11 +50,14 @@ setup(
     # rclpy and the message packages are declared in package.xml (rosdep / the ROS install);
     # requirements/ros.txt pins their PyPI builds for a venv.
     install_requires=["numpy>=1.26", "scipy>=1.11", "PyYAML"],
+    # `colcon test` runs pytest only for packages that declare it as a test dependency.
+    extras_require={"test": ["pytest"]},
     zip_safe=False,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         (f"lib/{PACKAGE}", [f"launchers/{name}" for name in ROS_EXECUTABLES]),
     ],
     entry_points={

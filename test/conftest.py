@@ -1,8 +1,9 @@
 """Shared pytest fixtures.
 
-* ``ros_env`` (session, autouse): isolates ROS 2 for this test run (own domain id,
-  localhost-only discovery, log dir in a temp dir, Fast DDS) in ``os.environ`` and
-  returns those variables, for ``subprocess.run(..., env={**os.environ, **ros_env})``.
+* ``ros_env`` (session, autouse): isolates ROS 2 for this test run (the caller's
+  ``ROS_DOMAIN_ID`` if set, else one of its own; localhost-only discovery, log dir in a
+  temp dir, Fast DDS) in ``os.environ`` and returns those variables, for
+  ``subprocess.run(..., env={**os.environ, **ros_env})``.
 * ``installed_prefix`` (session): a real, non-editable pip install of the repository into
   a temp prefix, with a full environment for subprocesses and ``ros2_run(exe)``, which
   resolves an executable exactly as ``ros2 run graph_slam_backend exe`` does.
@@ -19,7 +20,7 @@ import shutil
 import subprocess
 import sys
 import sysconfig
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,13 +48,22 @@ def pytest_configure(config: pytest.Config) -> None:
     )
 
 
+def session_domain_id(environ: Mapping[str, str]) -> str:
+    """The caller's ``ROS_DOMAIN_ID`` if set, else a per-run one (1..101, from the pid).
+
+    The per-run domain keeps parallel runs on one machine from seeing each other's nodes;
+    a caller who chose a domain (CI, a developer's shell) gets exactly that one.
+    """
+    chosen = environ.get("ROS_DOMAIN_ID", "").strip()
+    return chosen if chosen else str(1 + os.getpid() % 101)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def ros_env(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
     """ROS 2 isolation variables, set in os.environ for the whole session."""
     values = {
         "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-        # Per-run domain so parallel runs on one machine do not see each other's nodes.
-        "ROS_DOMAIN_ID": str(1 + os.getpid() % 101),
+        "ROS_DOMAIN_ID": session_domain_id(os.environ),
         "ROS_LOG_DIR": str(tmp_path_factory.mktemp("ros_log")),
         "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp",
     }

@@ -42,6 +42,27 @@ def test_ros_executable_resolves(installed_prefix, executable: str) -> None:
     assert path.parent == installed_prefix.prefix / "lib" / PACKAGE
 
 
+def test_lib_dir_holds_exactly_the_ros_executables(installed_prefix) -> None:
+    """What ``ros2 pkg executables graph_slam_backend`` lists: the five tools, no scripts."""
+    lib_dir = installed_prefix.prefix / "lib" / PACKAGE
+    assert sorted(p.name for p in lib_dir.iterdir()) == sorted(ROS_EXECUTABLES)
+
+
+def test_launch_file_installed(installed_prefix) -> None:
+    """The launch file is installed and its default params_file is the installed config."""
+    share = installed_prefix.prefix / "share" / PACKAGE
+    launch_file = share / "launch" / "backend.launch.py"
+    assert launch_file.read_text() == (REPO_ROOT / "launch" / "backend.launch.py").read_text()
+    probe = "import runpy, sys; print(runpy.run_path(sys.argv[1])['default_params_file']())"
+    found = subprocess.run(
+        [sys.executable, "-c", probe, str(launch_file)], env=installed_prefix.env,
+        capture_output=True, text=True, timeout=60,
+    )
+    assert found.returncode == 0, found.stderr
+    assert Path(found.stdout.strip()) == share / "config" / "backend.yaml"
+    assert (share / "config" / "backend.yaml").is_file()
+
+
 def test_no_generic_console_script_on_path(installed_prefix) -> None:
     bin_dir = installed_prefix.bin_dir
     installed = sorted(p.name for p in bin_dir.iterdir()) if bin_dir.is_dir() else []

@@ -1,0 +1,55 @@
+"""The test session keeps the caller's ROS_DOMAIN_ID; without one it picks its own per run.
+
+The end-to-end check runs pytest on this file's reporter test in a child process with
+``ROS_DOMAIN_ID`` set and reads what the child's session used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import session_domain_id
+
+REPORT_VARIABLE = "GRAPH_SLAM_DOMAIN_ID_REPORT"
+THIS_FILE = Path(__file__).resolve()
+
+
+def test_caller_domain_is_kept() -> None:
+    assert session_domain_id({"ROS_DOMAIN_ID": "42"}) == "42"
+    assert session_domain_id({"ROS_DOMAIN_ID": " 7 "}) == "7"
+
+
+def test_without_caller_domain_one_per_run() -> None:
+    for environ in ({}, {"ROS_DOMAIN_ID": ""}):
+        assert session_domain_id(environ) == str(1 + os.getpid() % 101)
+
+
+def test_session_environment_uses_it(ros_env: dict[str, str]) -> None:
+    assert os.environ["ROS_DOMAIN_ID"] == ros_env["ROS_DOMAIN_ID"]
+
+
+def test_report_session_domain(ros_env: dict[str, str]) -> None:
+    """Reporter for the child session of the test below; nothing to do in a normal run."""
+    report = os.environ.get(REPORT_VARIABLE)
+    if report is None:
+        pytest.skip(f"runs only as the child of the test below ({REPORT_VARIABLE} unset)")
+    Path(report).write_text(json.dumps({"domain": os.environ["ROS_DOMAIN_ID"]}))
+
+
+def test_child_session_keeps_the_caller_domain(tmp_path: Path) -> None:
+    report = tmp_path / "report.json"
+    caller_domain = "150"  # outside the per-run range 1..101
+    env = {**os.environ, REPORT_VARIABLE: str(report), "ROS_DOMAIN_ID": caller_domain}
+    child = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+         f"{THIS_FILE}::test_report_session_domain"],
+        cwd=THIS_FILE.parent.parent, env=env, capture_output=True, text=True, timeout=120,
+    )
+    assert child.returncode == 0, f"stdout:\n{child.stdout}\nstderr:\n{child.stderr}"
+    reported = json.loads(report.read_text())
+    assert reported["domain"] == caller_domain
