@@ -1,6 +1,7 @@
 # graph_slam_backend developer entry points. Needs only Python >= 3.11, make and PyPI.
 #   make demo    run the end-to-end demo
-#   make test    ruff + the whole pytest suite
+#   make test    ruff + the whole pytest suite (ROS tests on the caller's ROS_DOMAIN_ID if
+#                set, e.g. make test ROS_DOMAIN_ID=42, else on a domain of their own)
 #   make lint    ruff only
 #   make config  regenerate config/backend.yaml from the parameter table
 #   make bench   comparison benchmark against g2o / GTSAM (installs bench/requirements.txt;
