@@ -9,13 +9,20 @@ against ``*_groundtruth.g2o``. Prints a markdown table; numbers are not asserted
 Besides the simulated scenarios of the tests, two synthetic ones are run too (``manhattan``,
 ``helix``: graph_slam_backend.eval.simulation, 2000 poses, ground truth known).
 
+``--streamed``: the synthetic scenarios are also streamed through the back-end as a bag replay
+would (bench/streaming.py: closures in record order, an optimization every 2 s of bag time,
+the shipped robust defaults), with the aliasing guard and without it
+(``loop_closure_group_window`` 0); ATE over the keyframes against the clean stream's.
+
 Usage: ``.venv/bin/python bench/bench_outliers.py [m3500 city10000 manhattan helix]
-[--fractions 0.1 0.25]``
+[--fractions 0.1 0.25] [--streamed]``
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
+import sys
 import time
 from pathlib import Path
 
@@ -27,6 +34,7 @@ from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.robust_pipeline import optimize_robust
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+STREAMED_POSES = 1500
 
 
 def methods() -> dict:
@@ -67,6 +75,8 @@ def main() -> None:
                                                         "helix"])
     parser.add_argument("--fractions", nargs="*", type=float, default=[0.1, 0.25])
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--streamed", action="store_true",
+                        help="also stream the synthetic scenarios through the back-end")
     args = parser.parse_args()
     print("| dataset | wrong closures | method | ATE [m] | ATE / clean | time [s] |")
     print("|---|---:|---|---:|---:|---:|")
@@ -83,6 +93,30 @@ def main() -> None:
                 ate = absolute_trajectory_error(poses, truth).translation.rmse
                 print(f"| {name} | {int(wrong.sum())} ({fraction:.0%}) | {label} | {ate:.3f} | "
                       f"{ate / clean:.2f} | {seconds:.2f} |", flush=True)
+    if args.streamed:
+        streamed(args)
+
+
+def streamed(args: argparse.Namespace) -> None:
+    """Stream the synthetic scenarios with random wrong closures; print a second table."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from streaming import stream_graph
+
+    logging.disable(logging.WARNING)  # every rejection logs a warning
+    print("\n| scenario (streamed) | wrong closures | aliasing guard | ATE [m] | ATE / clean | "
+          "wrong rejected | true rejected | time [s] |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for name in [n for n in args.datasets if n in ("manhattan", "helix")]:
+        sim = simulate(SimulationConfig(scenario=name, num_poses=STREAMED_POSES, seed=1))
+        clean = stream_graph(sim.graph, sim.ground_truth).ate
+        print(f"| {name} | 0 | on | {clean:.3f} | 1.00 | | | |")
+        for fraction in args.fractions:
+            corrupted, wrong = add_wrong_closures(sim.graph, fraction, args.seed)
+            for guard, window in (("on", {}), ("off", {"loop_closure_group_window": 0})):
+                out = stream_graph(corrupted, sim.ground_truth, wrong, **window)
+                print(f"| {name} | {int(wrong.sum())} ({fraction:.0%}) | {guard} | {out.ate:.3f} | "
+                      f"{out.ate / clean:.2f} | {out.wrong_rejected}/{out.wrong_total} | "
+                      f"{out.true_rejected}/{out.true_total} | {out.seconds:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -46,11 +46,50 @@
     # odometry_covariance 'absolute': eigenvalue floor (variance) applied to the derived
     # relative covariance so it stays positive definite.
     relative_covariance_floor: 1.0e-06
-    # Odometry kept for re-anchoring loop closures (s); a closure whose older stamp is older
-    # than this is rejected (unless it is exactly a keyframe stamp).
-    odometry_history_seconds: 120.0
-    # Maximum number of odometry messages kept for re-anchoring loop closures.
-    odometry_history_size: 20000
+    # Odometry kept for re-anchoring loop closures (s); .inf keeps the whole run (64 bytes a
+    # message in 3D). A finite value is a memory cap: a closure whose older stamp is older
+    # than this is rejected ('too_old') unless it is a keyframe stamp.
+    odometry_history_seconds: .inf
+    # Maximum number of odometry messages kept for re-anchoring loop closures; 0 keeps every
+    # message (1 h of 50 Hz 3D odometry, 180000 messages, takes 16.8 MB). A positive value (>=
+    # 2) is a memory cap, as odometry_history_seconds.
+    odometry_history_size: 0
+    # Longest time (s) between two consecutive odometry messages that a loop closure stamp is
+    # interpolated across; a closure stamp inside a longer gap (messages lost, the front-end
+    # paused, a restart) is rejected ('in_gap'). Stamps at a message or keyframe are always
+    # exact. .inf interpolates across any gap.
+    max_interpolation_gap: 0.5
+
+    # --- Odometry faults ------------------------------------------------------------------
+    # Odometry stamp jump (s) beyond which a message is held instead of taken: more than this
+    # after the previous message (a clock glitch, a second publisher) or more than this before
+    # it (a clock reset). The jump is taken once stamp_jump_confirmations later messages
+    # follow on from the held one; a message that follows on from the previous clock drops it
+    # ('stamp_jump'). A confirmed backward jump starts a new trajectory segment. Smaller steps
+    # back are 'out_of_order'.
+    max_stamp_jump: 10.0
+    # Messages that must follow on from a held stamp jump or an implausible step (teleport)
+    # before it is taken as real; until then they are held too.
+    stamp_jump_confirmations: 3
+    # Fastest plausible odometry motion (m/s) between two messages (at least 0.05 s apart for
+    # this test); a faster step is an odometry fault: dropped as a spike ('teleport') if the
+    # next messages contradict it, else a new trajectory segment starts at it (not chained
+    # through it). .inf disables.
+    max_linear_speed: 30.0
+    # Fastest plausible odometry rotation (rad/s) between two messages, as max_linear_speed.
+    # .inf disables.
+    max_angular_speed: 10.0
+    # Largest plausible odometry step, in standard deviations of the message's own covariance
+    # (a lower bound of the Mahalanobis distance: translation length over the square root of
+    # the translational variances' sum, rotation angle likewise); a larger step is held as
+    # max_linear_speed's are, so a jump at a low odometry rate is caught where the speed
+    # limits are not. Keep it well above a normal step's (about 50 in 2D and 8 in 3D for
+    # make_bag's 10 Hz streams). Messages without a covariance are not tested. .inf disables.
+    max_step_mahalanobis: 200.0
+    # Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) of the very weak link that
+    # holds a new trajectory segment's first keyframe at the last trusted pose; loop closures
+    # between segments override it.
+    segment_link_stddev: [100.0, 100.0, 100.0, 3.0, 3.0, 3.0]
 
     # --- Loop closures --------------------------------------------------------------------
     # Loop closures whose newer stamp is ahead of the latest odometry wait in a queue of this
@@ -91,6 +130,13 @@
     # sqrt(e^T Omega e), exceeds this is removed from the graph ('inconsistent') and the
     # optimization is redone without it from the pre-run estimate. 0 disables the gate.
     loop_closure_max_error: 10.0
+    # Aliasing guard: a new loop closure that claims the same wrong place as a closure the
+    # consistency gate rejected within this many keyframes before it (its claimed pose within
+    # loop_closure_max_error of the rejected one's, and nearer to it than to any accepted
+    # closure of that window) is rejected as 'aliased' before the solve, so a group of
+    # mutually consistent wrong closures cannot win by number. Short: the odometry that
+    # carries a claim across the window must add little drift. 0 disables.
+    loop_closure_group_window: 10
     # Consistency gate: before removing a closure, test it again at full weight against the
     # rest of the graph (its innovation under its covariance plus the graph's uncertainty,
     # same threshold) and keep it if it passes. Helps close long loops when covariances are
@@ -135,5 +181,8 @@
     # it.
     graph_file: ""
     # Node: seconds between automatic saves to graph_file (also saved at shutdown); 0 disables
-    # autosave. Replay ignores it.
+    # autosave, else at least 1 s (a save rewrites the whole graph). Replay ignores it.
     autosave_period: 0.0
+    # Node: warn (throttled) when no odometry message arrived for this many seconds after the
+    # first one (steady clock); 0 disables the warning.
+    odometry_timeout: 5.0

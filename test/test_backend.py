@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from trajectories import linear_trajectory
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import (
@@ -124,16 +125,6 @@ def curvy_trajectory(n, dim, rng=None, dt=0.05):
     pos = np.stack([4.0 * np.sin(0.25 * t), 4.0 * (1 - np.cos(0.25 * t)), 0.2 * t], -1)
     rotvec = np.stack([0.2 * np.sin(0.7 * t), 0.15 * np.cos(0.5 * t), 0.25 * t], -1)
     return np.concatenate([pos, se3.from_rotation_vector(rotvec)], -1)
-
-
-def linear_trajectory(n, dim, dt=0.05):
-    """Constant linear and angular velocity about a fixed axis: interpolation is exact."""
-    t = np.arange(n) * dt
-    if dim == 2:
-        return np.stack([0.5 + 0.8 * t, -0.2 + 0.3 * t, se2.wrap_angle(0.1 + 0.6 * t)], -1)
-    pos = np.stack([0.5 + 0.8 * t, -0.2 + 0.3 * t, 0.1 * t], -1)
-    axis = np.array([0.2, -0.3, 0.9]) / np.linalg.norm([0.2, -0.3, 0.9])
-    return np.concatenate([pos, se3.from_rotation_vector(np.outer(0.6 * t, axis))], -1)
 
 
 def stamps(n, start=T0, dt=DT):

@@ -65,6 +65,9 @@ def start_node(installed_prefix: Any, base: Path, mode: str, *extra: str,
         "loop_closure_kernel:=none", "loop_closure_max_error:=0.0",
         # a closure may overtake its odometry (other topic): let it wait in the queue
         "closure_future_seconds:=1000.0",
+        # the traffic is a simulated graph, one message per pose: 90-degree turns within
+        # 0.1 s, which the odometry fault checks would take for teleports
+        "max_linear_speed:=.inf", "max_angular_speed:=.inf", "max_step_mahalanobis:=.inf",
         *extra,
     ]
     node = ros_harness.start_node(installed_prefix, base / "node.log", params)

@@ -67,3 +67,18 @@ def test_robust_kernel_options(tmp_path, capsys):
         assert exc.code == 2
     else:
         raise AssertionError("an unknown kernel must be refused")
+
+
+def test_huge_vertex_id_and_edges_without_vertices_exit_2_with_one_line(tmp_path):
+    cases = {
+        "huge.g2o": ("VERTEX_SE2 9223372036854775808 0 0 0\n", "larger than"),
+        "edges.g2o": ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\n", "unknown vertex 0"),
+    }
+    for name, (text, words) in cases.items():
+        path = tmp_path / name
+        path.write_text(text)
+        run = subprocess.run([sys.executable, "-m", "graph_slam_backend.optimize", str(path)],
+                             capture_output=True, text=True, timeout=120)
+        assert run.returncode == 2, run.stderr
+        assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr
+        assert "line 1" in run.stderr and words in run.stderr

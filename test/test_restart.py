@@ -1,16 +1,19 @@
 """A ``kill -9`` of the node during an autosave, then a restart, resumes from the last save.
 
 The node runs as its own process (``installed_prefix.ros2_run("node")``, as ``ros2 run``)
-with ``graph_file`` in a temporary folder and ``autosave_period`` 0.2 s, while this process
+with ``graph_file`` in a temporary folder and ``autosave_period`` 1 s (the least allowed),
+while this process
 streams 2D odometry along a circle (every message is a keyframe).  The node starts from a
 graph of :data:`SEED_KEYFRAMES` keyframes written by :meth:`Backend.save` here, so that one
 save takes some 100 ms and can be hit on purpose.
 
-:meth:`Backend.save` writes ``graph.g2o`` then ``graph.g2o.json`` (the resume data), each
-as a temporary file ``<name>.<random>.tmp`` in the same folder that is then renamed over
-the old one.  A watcher thread polls the folder and sends SIGKILL at a chosen moment of a
-save (:class:`Phase`); afterwards the inode numbers of the two files tell where the kill
-landed (:func:`classify`): before the g2o rename, between the two renames, or after both.
+:meth:`Backend.save` first copies a complete current pair to ``graph.g2o.prev`` /
+``graph.g2o.prev.json`` (hard links), then writes ``graph.g2o`` then ``graph.g2o.json``
+(the resume data), each as a temporary file ``<name>.<random>.tmp`` in the same folder that
+is then renamed over the old one.  A watcher thread polls the folder and sends SIGKILL at
+a chosen moment of a save (:class:`Phase`); afterwards the inode numbers of the two files
+tell where the kill landed (:func:`classify`): before the g2o rename, between the two
+renames, or after both.
 
 After every kill:
 
@@ -26,7 +29,10 @@ After every kill:
 The first test kills while the g2o temporary file is written and right after a save; the
 second kills between the two renames, then at random moments: there the new g2o file stands
 beside the previous resume data, and :meth:`Backend.load` resumes from the previous complete
-pair (``graph.g2o.prev`` beside it).
+pair (``graph.g2o.prev`` beside it).  After such a kill the probe node is killed again
+between the renames of its own first autosave (two interrupted saves in a row: the case
+that left ``graph_file`` unloadable before the two-slot saves), and the node must still
+start from the newest complete pair.  Every start removes the stray temporary files.
 
 Peers: a SIGKILLed node's subscription stays in the DDS discovery data until its lease
 expires (Fast DDS: 20 s), so "the publisher has a matched subscription" proves nothing after
@@ -72,6 +78,8 @@ SIDECAR_NAME = GRAPH_NAME + ".json"
 #: ``tempfile.mkstemp(prefix=name + ".", suffix=".tmp")``: the random part has no dot.
 G2O_TMP = re.compile(re.escape(GRAPH_NAME) + r"\.[^.]+\.tmp")
 SIDECAR_TMP = re.compile(re.escape(SIDECAR_NAME) + r"\.[^.]+\.tmp")
+#: ``keep_previous``'s hard links to the previous slot: ``<name>.prev[.json].<pid>.link.tmp``.
+LINK_TMP = re.compile(re.escape(GRAPH_NAME) + r"\.prev(?:\.json)?\.\d+\.link\.tmp")
 
 T0_NS = 1_000_000_000_000  # stamp of trajectory pose 0: 1000 s
 DT_NS = 10_000_000  # 10 ms between poses (stamp time)
@@ -79,7 +87,7 @@ STEP_M = 0.01  # arc length between poses
 RADIUS_M = 20.0
 SEED_KEYFRAMES = 6000  # one save: ~60 ms formatting g2o text, then fsyncs (~100 ms in all)
 STREAM_HZ = 400.0  # publish rate while waiting for a save to kill
-AUTOSAVE_PERIOD_S = 0.2
+AUTOSAVE_PERIOD_S = 1.0  # the least autosave_period the node accepts
 POSE_TOLERANCE = 1e-6
 STARTUP_S = 30.0  # node start-up incl. loading the graph, on a busy 2-core machine
 SAVE_WAIT_S = 20.0  # for the save to kill in
@@ -145,7 +153,8 @@ class Saved:
 
 def stray_temp_files(folder: Path) -> list[str]:
     """Names of left-over temporary files of :meth:`Backend.save` in ``folder``."""
-    return sorted(n for n in os.listdir(folder) if G2O_TMP.fullmatch(n) or SIDECAR_TMP.fullmatch(n))
+    return sorted(n for n in os.listdir(folder)
+                  if G2O_TMP.fullmatch(n) or SIDECAR_TMP.fullmatch(n) or LINK_TMP.fullmatch(n))
 
 
 def check_folder(folder: Path) -> list[str]:
@@ -235,7 +244,7 @@ class Phase(enum.Enum):
     G2O_WRITE = "while the g2o temporary file is being written"
     BETWEEN_RENAMES = "after the g2o rename, before the sidecar rename"
     AFTER_SAVE = "right after a save completed"
-    RANDOM = "at a random moment while saving every 0.2 s"
+    RANDOM = "at a random moment while autosaving every second"
 
 
 class Landed(enum.Enum):
@@ -428,6 +437,7 @@ def start_and_check_resume(cycle: Cycle, saved: Saved) -> NodeProcess:
     client = cycle.client
     cycle.run += 1
     matched_before = client.matched_total(client.publisher)
+    left_by_kills = stray_temp_files(cycle.graph_file.parent)  # a start removes these
     node = start_node(cycle.installed_prefix, cycle.graph_file, cycle.run)
     try:
         n = saved.num_keyframes
@@ -442,6 +452,8 @@ def start_and_check_resume(cycle: Cycle, saved: Saved) -> NodeProcess:
         stats = client.stats(node)
         assert stats["keyframes"] == n, f"resumed {stats['keyframes']} keyframes, saved {n}"
         assert f"resumed from {cycle.graph_file}: {n} keyframes" in node.output(), node.tail()
+        still = set(left_by_kills) & set(stray_temp_files(cycle.graph_file.parent))
+        assert not still, f"stray temporaries not removed at start-up: {sorted(still)}"
         cycle.resumed = saved
 
         # The next odometry continues the trajectory (the robot kept moving while the node
@@ -576,6 +588,40 @@ class NodeRefusedToResume(AssertionError):
     """The restarted node exited instead of resuming (the expected failure below)."""
 
 
+def probe_starts(cycle: Cycle, run: int, kill_first_save: bool) -> Landed | None:
+    """Start a node on ``graph_file``: it must get ready (not exit); then kill it.
+
+    ``kill_first_save``: a watcher armed before the start SIGKILLs it between the renames
+    of its first autosave; returns where that kill landed (``None``: no kill).
+    """
+    folder = cycle.graph_file.parent
+    probe = start_node(cycle.installed_prefix, cycle.graph_file, run)
+    watcher = KillWatcher(folder, probe.process.pid, Phase.BETWEEN_RENAMES)
+    try:
+        with watcher if kill_first_save else contextlib.nullcontext():
+            cycle.client.spin_until(
+                lambda: "ready:" in probe.output() or probe.process.poll() is not None,
+                STARTUP_S, "the node to start on the files of a kill between the renames",
+            )
+            if probe.process.poll() is not None and not watcher.killing.is_set():
+                raise NodeRefusedToResume(
+                    f"after a kill between the renames the node exited with code "
+                    f"{probe.process.returncode}:\n{probe.tail()}"
+                )
+            if kill_first_save:
+                cycle.client.spin_until(
+                    lambda: watcher.killed.is_set() or probe.process.poll() is not None,
+                    SAVE_WAIT_S, "the probe's first autosave to kill between its renames",
+                )
+    finally:
+        probe.kill()
+    if watcher.error is not None:
+        raise watcher.error
+    if not kill_first_save or watcher.inodes_at_save_start is None:
+        return None
+    return classify(folder, watcher.inodes_at_save_start)
+
+
 def test_kill_between_g2o_and_sidecar_rename_then_restart_resumes(
     installed_prefix: Any, client: Client, seed_graph: Path, tmp_path: Path
 ) -> None:
@@ -594,18 +640,12 @@ def test_kill_between_g2o_and_sidecar_rename_then_restart_resumes(
             check_folder(graph_file.parent)
             read_g2o(graph_file)  # the g2o file alone is complete in any case
             if landed is Landed.BETWEEN_RENAMES:
-                # the node must start again, from a complete pair
-                probe = start_node(installed_prefix, graph_file, 100 + cycle.run)
-                try:
-                    client.spin_until(
-                        lambda p=probe: "ready:" in p.output() or p.process.poll() is not None,
-                        STARTUP_S, "the node to start on the files of a kill between the renames",
-                    )
-                    if probe.process.poll() is not None:
-                        raise NodeRefusedToResume(
-                            f"after a kill between the renames the node exited with code "
-                            f"{probe.process.returncode}:\n{probe.tail()}"
-                        )
-                finally:
-                    probe.kill()
+                # the node must start again, from a complete pair; killed again between
+                # the renames of its first autosave, it must still start
+                again = probe_starts(cycle, 100 + cycle.run, kill_first_save=True)
+                cycle.report.append(f"probe killed in its first autosave: landed "
+                                    f"{again.value if again else 'nowhere'}")
+                check_folder(graph_file.parent)
+                if again is Landed.BETWEEN_RENAMES:
+                    probe_starts(cycle, 200 + cycle.run, kill_first_save=False)
             saved = after_kill(cycle, phase, landed)

@@ -11,11 +11,26 @@ the keyframes ``k``, ``l`` nearest to ``t_i`` and ``t_j`` through the recorded o
 
 where ``O(t)`` is the odometry pose at ``t`` (interpolated between the bracketing
 messages, see :mod:`graph_slam_backend.backend.odometry_history`; exact at a message stamp,
-and a keyframe's own stamp is always exact even after the history dropped it).  With
+and a keyframe's own stamp is always exact even after the history dropped it).  The history
+keeps the whole run by default, so ``t_i`` may be any stamp since the first odometry; it is
+never interpolated across a gap longer than ``max_interpolation_gap`` nor across a
+trajectory break, and ``k`` (``l``) is the nearest keyframe in the trajectory segment of
+``t_i`` (``t_j``), so that ``inv(O_k) O(t_i)`` never spans a break.  With
 ``B = inv(O(t_j)) O_l`` and ``Z_kl = A Z B``, a right perturbation of ``Z`` becomes
 ``Ad(B^-1)`` times itself on ``Z_kl``, so ``C_kl = Ad(B^-1) C Ad(B^-1)^T``.  A closure whose
 newer stamp the odometry has not reached yet waits in the queue; each accepted odometry
 message lets through those it covers (:meth:`ClosureBook.drain`).
+
+Clock epochs
+------------
+After a clock reset the same stamp can name places in two clock epochs.  Each stamp is
+resolved to an epoch (:mod:`graph_slam_backend.backend.clock_epochs`: ``t_j`` in the
+current one, ``t_i`` in the newest epoch that holds it, possibly an older one, so a closure
+back to a place stamped in the old clock may have ``t_i > t_j``); the order check compares
+``(epoch, stamp)``, and ``k``, ``O(t_i)`` (``l``, ``O(t_j)``) are looked up in that epoch's
+keyframes and odometry.  A closure queued ahead of the odometry in an epoch that ends (a
+clock reset) before it was covered is rejected ``clock_reset``; one stamped in the clock
+of a held reset waits for it.
 
 Covariance frames
 -----------------
@@ -30,8 +45,12 @@ A rejected closure changes nothing but the counters (``closures_rejected_<reason
 list of recent rejections (:meth:`Backend.rejected_closures`), and logs a warning naming the
 reason.  Reasons: the stamp and pose reasons of the odometry path, ``stamp_order``,
 ``duplicate`` (same stamp pair as one in the graph, the queue, or removed by the gate),
-``unknown_stamp`` (before the first odometry), ``too_old`` (outside the kept history and
-not a keyframe stamp), ``future_stamp`` (more than ``closure_future_seconds`` ahead of the
+``unknown_stamp`` (before the first odometry of every clock epoch that could hold it),
+``clock_reset`` (see above), ``too_old`` (older than the kept history and
+not a keyframe stamp: dropped by ``odometry_history_seconds`` / ``odometry_history_size``,
+or not kept across a resume), ``in_gap`` (between two odometry messages more than
+``max_interpolation_gap`` apart or across a trajectory break, or no keyframe in its
+segment), ``future_stamp`` (more than ``closure_future_seconds`` ahead of the
 odometry; nearer ones wait in the queue), ``queue_full``, ``self_loop``, the covariance
 reasons of :func:`~graph_slam_backend.backend.measurements.checked_covariance` (the same
 validator as odometry; ``all_zero`` gets ``loop_default_stddev`` by default), those of
@@ -49,6 +68,7 @@ from typing import Any
 
 import numpy as np
 
+from graph_slam_backend.backend.clock_epochs import epoch_spans, resolve_closure
 from graph_slam_backend.backend.counters import LOG, WarnOnce
 from graph_slam_backend.backend.keyframe_store import renumbered
 from graph_slam_backend.backend.measurements import (
@@ -57,7 +77,7 @@ from graph_slam_backend.backend.measurements import (
     covariance_message,
     edge_information,
 )
-from graph_slam_backend.backend.odometry_history import StampOutOfRange
+from graph_slam_backend.backend.odometry_history import StampOutOfRange, format_stamp
 from graph_slam_backend.backend.outcomes import ClosureOutcome, ClosureStatus
 from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.geometry import group
@@ -72,6 +92,9 @@ from graph_slam_backend.validation.reasons import Reason
 
 __all__ = ["ClosureBook", "PendingClosure"]
 
+#: The parameter behind each way the history can miss an old stamp.
+_CAP_PARAMETERS = {"max_age": "odometry_history_seconds", "max_size": "odometry_history_size"}
+
 
 @dataclass
 class PendingClosure:
@@ -82,6 +105,8 @@ class PendingClosure:
     measurement: np.ndarray  # internal pose (p,)
     cov_body: np.ndarray  # (d, d), body frame at t_j, ROS order
     defaulted: bool
+    epoch_i: int | None = None  # clock epochs of the stamps (None: not resolved yet)
+    epoch_j: int | None = None
 
 
 class ClosureBook(BackendPart):
@@ -110,6 +135,8 @@ class ClosureBook(BackendPart):
             None if math.isinf(config.closure_future_seconds)
             else int(round(config.closure_future_seconds * 1e9))
         )
+        gap = config.max_interpolation_gap
+        self._max_gap_ns = None if math.isinf(gap) else int(round(gap * 1e9))
         self.queue: deque[PendingClosure] = deque()
         self.rejected: deque[tuple[int, int, str]] = deque(maxlen=config.rejected_closures_kept)
         self.edge_stamps: dict[int, tuple[int, int]] = {}
@@ -163,12 +190,35 @@ class ClosureBook(BackendPart):
         if isinstance(checked, ClosureOutcome):
             return checked
         ti, tj = checked.stamp_i, checked.stamp_j
-        early = self._early_stamp_problem(ti)
+        early = self._early_stamp_problem(ti, checked.epoch_i)
         if early is not None:
             return self.reject(early[0], early[1], ti, tj)
-        if odometry_stamp is None or tj > odometry_stamp:
+        if self._waits(checked, odometry_stamp):
             return self._enqueue(checked, odometry_stamp)
         return self.insert(checked)
+
+    def _waits(self, c: PendingClosure, odometry_stamp: int | None) -> bool:
+        """Whether a resolved closure must wait: its newer stamp is not covered yet."""
+        if c.epoch_j is None or odometry_stamp is None:
+            return True
+        current = self._current_epoch()
+        return c.epoch_j > current or (c.epoch_j == current and c.stamp_j > odometry_stamp)
+
+    # ----------------------------------------------------------------- clock epochs
+    def _epoch_spans(self, held: bool = True) -> list:
+        """Every epoch's stamp span (see :mod:`.clock_epochs`), a held reset's last."""
+        return epoch_spans(
+            self._store.epoch_spans(), self._history.epoch_spans(),
+            self._history.held_reset if held else None,
+        )
+
+    def _current_epoch(self) -> int:
+        """Return the number of the current clock epoch (a held reset not counted)."""
+        return max(len(self._epoch_spans(held=False)) - 1, 0)
+
+    def _resolve(self, ti: int, tj: int) -> tuple[int | None, int | None] | tuple[str, str]:
+        """Resolve the clock epochs ``(e_i, e_j)`` of a closure's stamps, or ``(reason, text)``."""
+        return resolve_closure(ti, tj, self._epoch_spans(), self._future_ns)
 
     def _check(
         self, ti: int, tj: int, rel_pose7: Any, cov6: Any, frame_id: str | None
@@ -181,10 +231,9 @@ class ClosureBook(BackendPart):
             )
         if ti <= 0 or tj <= 0:
             return self.reject(stamp_reason(min(ti, tj)), f"stamps ({ti}, {tj} ns) are not set")
-        if ti >= tj:
-            return self.reject(
-                Reason.STAMP_ORDER, f"stamp_i {ti} ns must be older than stamp_j {tj} ns"
-            )
+        epochs = self._resolve(ti, tj)
+        if isinstance(epochs[0], str):
+            return self.reject(epochs[0], epochs[1], ti, tj)
         if (ti, tj) in self.keys:
             return self.reject(
                 Reason.DUPLICATE, f"a closure between {ti} and {tj} ns was already received",
@@ -205,9 +254,10 @@ class ClosureBook(BackendPart):
                 "loop closure covariance is all zero (unknown): using loop_default_stddev "
                 "(warned once)",
             )
-        if block is None:
-            return PendingClosure(ti, tj, z, self._default_cov.copy(), True)
-        return PendingClosure(ti, tj, z, parent_to_body_covariance(block, z, self.dim), False)
+        cov = self._default_cov.copy() if block is None else parent_to_body_covariance(
+            block, z, self.dim
+        )
+        return PendingClosure(ti, tj, z, cov, block is None, *epochs)
 
     def _enqueue(self, c: PendingClosure, odometry_stamp: int | None) -> ClosureOutcome:
         """Queue a closure ahead of the odometry, unless too far ahead or the queue is full."""
@@ -242,49 +292,112 @@ class ClosureBook(BackendPart):
             return False
         return stamp_j - odometry_stamp > self._future_ns
 
-    def _early_stamp_problem(self, ti: int) -> tuple[str, str] | None:
+    def _early_stamp_problem(self, ti: int, epoch_i: int | None) -> tuple[str, str] | None:
         """Reject the older stamp before queueing if it can already never be resolved."""
-        if not self._store.size:
+        if not self._store.size or epoch_i is None:
             return None
-        first = int(self._store.stamps.view()[0])
-        if ti < first:
-            return (
-                Reason.UNKNOWN_STAMP, f"stamp_i {ti} ns is before the first odometry ({first} ns)"
-            )
-        if self._store.is_keyframe_stamp(ti):
+        if self._store.is_keyframe_stamp(ti, epoch_i):
             return None
-        oldest = self._history.oldest_stamp
-        if oldest is not None and ti < oldest:
-            return Reason.TOO_OLD, f"stamp_i {ti} ns is older than the kept odometry ({oldest} ns)"
+        oldest = self._history.oldest_in(epoch_i)
+        if (oldest is not None and ti < oldest) or (
+            oldest is None and epoch_i < self._history.epoch
+        ):
+            return Reason.TOO_OLD, self._too_old_message(ti, oldest)
         return None
 
+    def _too_old_message(self, stamp: int, oldest: int | None) -> str:
+        """Why the history cannot resolve ``stamp`` (older than it), naming the parameter."""
+        cap = self._history.eviction_cap(stamp)
+        kept = "no odometry" if oldest is None else f"the odometry from {format_stamp(oldest)}"
+        head = f"stamp {format_stamp(stamp)} is not a keyframe stamp and {kept} is kept"
+        if cap in _CAP_PARAMETERS:
+            name = _CAP_PARAMETERS[cap]
+            return f"{head}: dropped by the cap {name} ({getattr(self.config, name)})"
+        return (
+            f"{head}: the odometry history is not saved, so stamps before a resume resolve "
+            "only at keyframe stamps"
+        )
+
     # ----------------------------------------------------------------- into the graph
-    def _odometry_at(self, stamp: int, keyframe: int) -> np.ndarray:
-        """Odometry pose at ``stamp`` (exact at keyframe stamps, else from the history)."""
+    def _odometry_at(self, stamp: int, keyframe: int, epoch: int) -> np.ndarray:
+        """Odometry pose at ``stamp`` of ``epoch`` (exact at keyframe stamps, else history)."""
         exact = self._store.exact_odometry(stamp, keyframe)
-        return self._history.lookup(stamp) if exact is None else exact
+        if exact is not None:
+            return exact
+        return self._history.lookup(stamp, self._max_gap_ns, epoch)
+
+    def _keyframe_near(self, stamp: int, epoch: int) -> int | None:
+        """Find the nearest keyframe to ``stamp`` in its epoch and segment (``None``: none)."""
+        store, history = self._store, self._history
+        k = store.nearest(stamp, epoch)
+        if not history.num_breaks:
+            return k
+        kf = store.stamps.view()
+        segment = history.segment_of(stamp, epoch)
+        if history.segment_of(kf[k], epoch) == segment:
+            return k
+        other = k + 1 if kf[k] < stamp else k - 1
+        if 0 <= other < store.size and store.epoch_of(other) == store.epoch_of(k) and \
+                history.segment_of(kf[other], epoch) == segment:
+            return other
+        return None
+
+    def _unresolved(self, c: PendingClosure, exc: StampOutOfRange) -> ClosureOutcome:
+        """Reject a closure whose stamp the odometry history cannot resolve."""
+        if exc.reason == "in_gap":
+            why = (
+                "the odometry is not interpolated across a trajectory break"
+                if exc.across_break
+                else f"longer than max_interpolation_gap ({self.config.max_interpolation_gap} s)"
+            )
+            return self.reject(
+                Reason.IN_GAP,
+                f"closure ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}): {exc}, {why}",
+                c.stamp_i, c.stamp_j,
+            )
+        if exc.reason in ("too_old", "empty"):  # 'empty': history lost at a resume
+            return self.reject(
+                Reason.TOO_OLD, self._too_old_message(exc.stamp or c.stamp_i,
+                                                      self._history.oldest_stamp),
+                c.stamp_i, c.stamp_j,
+            )
+        return self.reject(exc.reason, str(exc), c.stamp_i, c.stamp_j)
 
     def insert(self, c: PendingClosure) -> ClosureOutcome:
         """Re-anchor a validated closure between keyframes and add it to the graph."""
         store = self._store
         if not store.size:
             return self.reject(Reason.UNKNOWN_STAMP, "no odometry received yet")
-        if c.stamp_i < int(store.stamps.view()[0]):
+        if c.epoch_j is None:
+            epochs = self._resolve(c.stamp_i, c.stamp_j)
+            if isinstance(epochs[0], str) or epochs[0] is None:
+                reason, message = epochs if epochs[0] is not None else (
+                    Reason.UNKNOWN_STAMP, "no odometry received yet"
+                )
+                return self.reject(reason, message, c.stamp_i, c.stamp_j)
+            c.epoch_i, c.epoch_j = epochs
+        early = self._early_stamp_problem(c.stamp_i, c.epoch_i)
+        if early is not None:
+            return self.reject(early[0], early[1], c.stamp_i, c.stamp_j)
+        k = self._keyframe_near(c.stamp_i, c.epoch_i)
+        l_ = self._keyframe_near(c.stamp_j, c.epoch_j)
+        if k is None or l_ is None:
             return self.reject(
-                Reason.UNKNOWN_STAMP, f"stamp_i {c.stamp_i} ns is before the first odometry"
+                Reason.IN_GAP,
+                f"closure ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}): no keyframe "
+                "in the trajectory segment of a stamp (it lies before a break's first keyframe)",
+                c.stamp_i, c.stamp_j,
             )
-        k, l_ = store.nearest(c.stamp_i), store.nearest(c.stamp_j)
         if k == l_:
             return self.reject(
                 Reason.SELF_LOOP,
                 f"both stamps ({c.stamp_i}, {c.stamp_j} ns) are nearest to keyframe {k}",
             )
         try:
-            o_i = self._odometry_at(c.stamp_i, k)
-            o_j = self._odometry_at(c.stamp_j, l_)
-        except StampOutOfRange as exc:  # 'empty' = history lost at a resume: too old as well
-            reason = Reason.TOO_OLD if exc.reason == "empty" else exc.reason
-            return self.reject(reason, str(exc), c.stamp_i, c.stamp_j)
+            o_i = self._odometry_at(c.stamp_i, k, c.epoch_i)
+            o_j = self._odometry_at(c.stamp_j, l_, c.epoch_j)
+        except StampOutOfRange as exc:
+            return self._unresolved(c, exc)
         g = group(self.dim)
         kf_odom = store.odometry.view()
         a = g.between(kf_odom[k], o_i)
@@ -305,23 +418,48 @@ class ClosureBook(BackendPart):
         return ClosureOutcome(ClosureStatus.ACCEPTED, None, edge, (k, l_))
 
     def drain(self, stamp: int) -> int:
-        """Insert the waiting closures whose newer stamp the odometry now covers."""
+        """Insert the waiting closures whose newer stamp the odometry now covers.
+
+        A closure queued in a clock epoch that has ended since (the clock was reset before
+        the odometry reached its newer stamp) can never be covered: it is rejected
+        ``clock_reset``.  One that waited for a held clock reset that was contradicted, or
+        restored from a save, is resolved again.
+        """
         added = 0
         keep: deque[PendingClosure] = deque()
-        while self.queue:
-            c = self.queue.popleft()
-            if c.stamp_j > stamp:
-                if not self._is_too_far_ahead(c.stamp_j, stamp):
-                    keep.append(c)
-                    continue
-                # queued before any odometry arrived, too far ahead of it
-                self.keys.discard((c.stamp_i, c.stamp_j))
-                self._reject_future(c, stamp, "the odometry")
-                continue
+        current = self._current_epoch()
+        for c in list(self.queue):
             self.keys.discard((c.stamp_i, c.stamp_j))
+            if c.epoch_j is None or c.epoch_j > current:
+                epochs = self._resolve(c.stamp_i, c.stamp_j)
+                if isinstance(epochs[0], str):
+                    self.reject(epochs[0], epochs[1], c.stamp_i, c.stamp_j)
+                    continue
+                c.epoch_i, c.epoch_j = epochs
+            if c.epoch_j is not None and c.epoch_j < current:
+                span = self._epoch_spans(held=False)[c.epoch_j]
+                if span is None or c.stamp_j > span[1]:
+                    self._reject_reset(c)
+                    continue
+            elif c.epoch_j is None or c.epoch_j > current or c.stamp_j > stamp:
+                if self._is_too_far_ahead(c.stamp_j, stamp):
+                    self._reject_future(c, stamp, "the odometry")  # queued before any odometry
+                    continue
+                keep.append(c)
+                self.keys.add((c.stamp_i, c.stamp_j))
+                continue
             added += self.insert(c).accepted
         self.queue = keep
         return added
+
+    def _reject_reset(self, c: PendingClosure) -> ClosureOutcome:
+        """Reject a queued closure whose clock epoch ended before its newer stamp."""
+        return self.reject(
+            Reason.CLOCK_RESET,
+            f"closure ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}) waited for the "
+            f"odometry of clock epoch {c.epoch_j}, but the clock was reset before it got there",
+            c.stamp_i, c.stamp_j,
+        )
 
     # ----------------------------------------------------------------- edge removal
     def forget_edges(self, removed: np.ndarray) -> None:

@@ -45,6 +45,8 @@ UNKNOWN_ODOMETRY_POLICIES = ("default", "reject")
 UNKNOWN_LOOP_POLICIES = ("reject", "default")
 SOLVER_ALGORITHMS = ("auto", "gn", "lm")
 RESUME_ODOMETRY_MODES = ("continue", "restart")
+#: The shortest autosave period (seconds; 0 is off): a save rewrites the whole graph.
+MIN_AUTOSAVE_PERIOD = 1.0
 #: Robust kernels of :mod:`graph_slam_backend.solver.kernels` (kept here: this module stays light).
 KERNELS = ("none", "huber", "cauchy", "dcs")
 
@@ -136,15 +138,75 @@ class BackendConfig:
         positive=True,
     )
     odometry_history_seconds: float = _param(
-        120.0,
-        "Odometry kept for re-anchoring loop closures (s); a closure whose older stamp "
-        "is older than this is rejected (unless it is exactly a keyframe stamp).",
+        float("inf"),
+        "Odometry kept for re-anchoring loop closures (s); .inf keeps the whole run (64 "
+        "bytes a message in 3D). A finite value is a memory cap: a closure whose older "
+        "stamp is older than this is rejected ('too_old') unless it is a keyframe stamp.",
         positive=True, allow_inf=True,
     )
     odometry_history_size: int = _param(
-        20000,
-        "Maximum number of odometry messages kept for re-anchoring loop closures.",
-        minimum=2,
+        0,
+        "Maximum number of odometry messages kept for re-anchoring loop closures; 0 keeps "
+        "every message (1 h of 50 Hz 3D odometry, 180000 messages, takes 16.8 MB). A "
+        "positive value (>= 2) is a memory cap, as odometry_history_seconds.",
+        minimum=0,
+    )
+    max_interpolation_gap: float = _param(
+        0.5,
+        "Longest time (s) between two consecutive odometry messages that a loop closure "
+        "stamp is interpolated across; a closure stamp inside a longer gap (messages lost, "
+        "the front-end paused, a restart) is rejected ('in_gap'). Stamps at a message or "
+        "keyframe are always exact. .inf interpolates across any gap.",
+        positive=True, allow_inf=True,
+    )
+    max_stamp_jump: float = _param(
+        10.0,
+        "Odometry stamp jump (s) beyond which a message is held instead of taken: more "
+        "than this after the previous message (a clock glitch, a second publisher) or "
+        "more than this before it (a clock reset). The jump is taken once "
+        "stamp_jump_confirmations later messages follow on from the held one; a message "
+        "that follows on from the previous clock drops it ('stamp_jump'). A confirmed "
+        "backward jump starts a new trajectory segment. Smaller steps back are "
+        "'out_of_order'.",
+        positive=True, section="Odometry faults",
+    )
+    stamp_jump_confirmations: int = _param(
+        3,
+        "Messages that must follow on from a held stamp jump or an implausible step "
+        "(teleport) before it is taken as real; until then they are held too.",
+        minimum=1,
+    )
+    max_linear_speed: float = _param(
+        30.0,
+        "Fastest plausible odometry motion (m/s) between two messages (at least 0.05 s "
+        "apart for this test); a faster step is an odometry fault: dropped as a spike "
+        "('teleport') if the next messages contradict it, else a new trajectory segment "
+        "starts at it (not chained through it). .inf disables.",
+        positive=True, allow_inf=True,
+    )
+    max_angular_speed: float = _param(
+        10.0,
+        "Fastest plausible odometry rotation (rad/s) between two messages, as "
+        "max_linear_speed. .inf disables.",
+        positive=True, allow_inf=True,
+    )
+    max_step_mahalanobis: float = _param(
+        200.0,
+        "Largest plausible odometry step, in standard deviations of the message's own "
+        "covariance (a lower bound of the Mahalanobis distance: translation length over "
+        "the square root of the translational variances' sum, rotation angle likewise); "
+        "a larger step is held as max_linear_speed's are, so a jump at a low odometry "
+        "rate is caught where the speed limits are not. Keep it well above a normal "
+        "step's (about 50 in 2D and 8 in 3D for make_bag's 10 Hz streams). Messages "
+        "without a covariance are not tested. .inf disables.",
+        positive=True, allow_inf=True,
+    )
+    segment_link_stddev: list[float] = _param(
+        [100.0, 100.0, 100.0, 3.0, 3.0, 3.0],
+        "Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) of the very weak "
+        "link that holds a new trajectory segment's first keyframe at the last trusted "
+        "pose; loop closures between segments override it.",
+        length=6, positive=True,
     )
     closure_queue_size: int = _param(
         100,
@@ -213,6 +275,16 @@ class BackendConfig:
         "estimate. 0 disables the gate.",
         minimum=0.0, allow_inf=True,
     )
+    loop_closure_group_window: int = _param(
+        10,
+        "Aliasing guard: a new loop closure that claims the same wrong place as a closure "
+        "the consistency gate rejected within this many keyframes before it (its claimed "
+        "pose within loop_closure_max_error of the rejected one's, and nearer to it than to "
+        "any accepted closure of that window) is rejected as 'aliased' before the solve, so "
+        "a group of mutually consistent wrong closures cannot win by number. Short: the "
+        "odometry that carries a claim across the window must add little drift. 0 disables.",
+        minimum=0,
+    )
     loop_closure_verify: bool = _param(
         False,
         "Consistency gate: before removing a closure, test it again at full weight "
@@ -270,7 +342,14 @@ class BackendConfig:
     autosave_period: float = _param(
         0.0,
         "Node: seconds between automatic saves to graph_file (also saved at shutdown); "
-        "0 disables autosave. Replay ignores it.",
+        "0 disables autosave, else at least 1 s (a save rewrites the whole graph). Replay "
+        "ignores it.",
+        minimum=0.0,
+    )
+    odometry_timeout: float = _param(
+        5.0,
+        "Node: warn (throttled) when no odometry message arrived for this many seconds "
+        "after the first one (steady clock); 0 disables the warning.",
         minimum=0.0,
     )
 
@@ -292,6 +371,13 @@ class BackendConfig:
             raise ConfigError(
                 f"map_frame, odom_frame, base_frame: must be distinct (got {frames})"
             )
+        if 0.0 < self.autosave_period < MIN_AUTOSAVE_PERIOD:
+            raise ConfigError(
+                f"autosave_period: must be 0 (off) or at least {MIN_AUTOSAVE_PERIOD} s "
+                f"(got {self.autosave_period})"
+            )
+        if self.odometry_history_size == 1:
+            raise ConfigError("odometry_history_size: must be 0 (unbounded) or >= 2 (got 1)")
         if self.min_variance >= self.max_variance:
             raise ConfigError(
                 f"min_variance: must be below max_variance "

@@ -38,7 +38,6 @@ warned once).
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -57,6 +56,21 @@ from graph_slam_backend.backend.measurements import (
 )
 from graph_slam_backend.backend.outcomes import OdometryOutcome
 from graph_slam_backend.backend.parts import BackendPart, SharedState
+from graph_slam_backend.backend.relative_floats import REFERENCE, RELATIVE, Reference
+from graph_slam_backend.backend.segments import (
+    FaultLimits,
+    HeldMessage,
+    HeldRun,
+    SegmentCause,
+    StampOrder,
+    classify_stamp,
+    cut_history,
+    is_plausible_step,
+    is_step_outlier,
+    segment_link_information,
+    step_sigmas,
+    step_size,
+)
 from graph_slam_backend.geometry import group
 from graph_slam_backend.noise.information import InvalidCovarianceError
 from graph_slam_backend.noise.propagation import parent_to_body_covariance, stddev_covariance
@@ -64,49 +78,6 @@ from graph_slam_backend.validation.pose import check_pose7, stamp_reason
 from graph_slam_backend.validation.reasons import Reason
 
 __all__ = ["OdometryIntake"]
-
-Reference = tuple[float, ...]
-
-
-# ------------------------------------------------------- between(O_keyframe, O) in floats
-def _reference_2d(p: list[float]) -> Reference:
-    return (math.cos(p[2]), math.sin(p[2]), p[0], p[1], p[2])
-
-
-def _reference_3d(p: list[float]) -> Reference:
-    return (p[0], p[1], p[2], -p[3], -p[4], -p[5], p[6])
-
-
-def _relative_2d(p: list[float], r: Reference) -> np.ndarray:
-    c, s, x0, y0, th0 = r
-    dx, dy = p[0] - x0, p[1] - y0
-    dth = (p[2] - th0 + math.pi) % (2.0 * math.pi) - math.pi
-    return np.array([c * dx + s * dy, -s * dx + c * dy, dth])
-
-
-def _relative_3d(p: list[float], r: Reference) -> np.ndarray:
-    x0, y0, z0, ax, ay, az, aw = r  # (ax, ay, az, aw) = conjugate of the keyframe's q
-    vx, vy, vz = p[0] - x0, p[1] - y0, p[2] - z0
-    # rotate v by the conjugate quaternion: v + 2w (u x v) + 2 u x (u x v)
-    cx, cy, cz = ay * vz - az * vy, az * vx - ax * vz, ax * vy - ay * vx
-    tx = vx + 2.0 * (aw * cx + ay * cz - az * cy)
-    ty = vy + 2.0 * (aw * cy + az * cx - ax * cz)
-    tz = vz + 2.0 * (aw * cz + ax * cy - ay * cx)
-    bx, by, bz, bw = p[3], p[4], p[5], p[6]
-    return np.array([
-        tx, ty, tz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ])
-
-
-#: Plain-float form of a keyframe's odometry pose (from ``pose.tolist()``), by dimension.
-_REFERENCE = {2: _reference_2d, 3: _reference_3d}
-#: ``between(O_keyframe, O)`` from that form and ``O.tolist()``, by dimension.
-_RELATIVE = {2: _relative_2d, 3: _relative_3d}
-
 
 class OdometryIntake(BackendPart):
     """Checks odometry messages and turns them into keyframes (see the module docstring).
@@ -133,8 +104,8 @@ class OdometryIntake(BackendPart):
             config.relative_covariance_floor,
         )
         self._internal_pose = INTERNAL_POSE[self.dim]
-        self._reference = _REFERENCE[self.dim]
-        self._relative = _RELATIVE[self.dim]
+        self._reference = REFERENCE[self.dim]
+        self._relative = RELATIVE[self.dim]
         self._warn_once = WarnOnce()
         self.last_stamp: int | None = None
         self.last_pose: np.ndarray | None = None
@@ -142,6 +113,12 @@ class OdometryIntake(BackendPart):
         self.rel = np.zeros(group(self.dim).POSE_SIZE)
         self._kf_ref: Reference = ()
         self._restart_pending = False
+        self._faults = FaultLimits.from_config(config)
+        self._link_info = segment_link_information(config, shared.limits)
+        self._held: HeldRun | None = None
+        self._last_ref: Reference = ()
+        self._step_sigmas: float | None = None  # of the step last tested (_is_plausible)
+        self._last_sigmas: float | None = None  # of the step into the last taken message
 
     # ----------------------------------------------------------------- rejections
     def reject(self, reason: str, message: str, detail: str | None = None) -> OdometryOutcome:
@@ -177,10 +154,12 @@ class OdometryIntake(BackendPart):
         if stamp <= 0:
             return self.reject(stamp_reason(stamp), f"stamp {stamp} ns is not set")
         last = self.last_stamp
-        if last is not None and stamp <= last:
-            reason = Reason.DUPLICATE_STAMP if stamp == last else Reason.OUT_OF_ORDER
-            return self.reject(reason, f"stamp {stamp} ns is not after {last} ns")
+        stale = classify_stamp(stamp, last, self._faults.max_jump_ns) == StampOrder.STALE
+        if stale and stamp != last:
+            return self.reject(Reason.OUT_OF_ORDER, f"stamp {stamp} ns is not after {last} ns")
         raw, detail, problem = check_pose7(pose7, cfg.max_translation)
+        if stale:
+            return self._duplicate(stamp, raw)
         if raw is None:
             return self.reject(Reason.INVALID_POSE, f"pose ({detail}): {problem}", detail)
         pose = self._internal_pose(raw)
@@ -189,18 +168,187 @@ class OdometryIntake(BackendPart):
             block, outcome = self._covariance(cov6)
             if outcome is not None:
                 return outcome
-        counts["odometry_accepted"] += 1
+        message = HeldMessage(stamp, pose, block)
+        if self._held is not None:
+            return self._with_held(self._held, message)
+        return self._consider(message)
+
+    def _take(self, m: HeldMessage, segment: SegmentCause | None = None) -> OdometryOutcome:
+        """Chain a message in (or start a segment at it): the accepted path."""
+        self._counts["odometry_accepted"] += 1
+        stamp, pose, block = m.stamp, m.pose, m.block
         keyframe = None
         newest = self._store.newest_stamp
         if newest is None:
             keyframe = self._first_keyframe(stamp, pose, block)
         elif self._restart_pending:
             self._restart(pose, block)
+        elif segment is not None:
+            keyframe = self._start_segment(m, segment)
         else:
             keyframe = self._advance(stamp - newest, stamp, pose, block)
         self._history.append(stamp, pose)
         self.last_stamp, self.last_pose, self.last_cov_block = stamp, pose, block
+        self._last_ref = self._reference(pose.tolist())
+        self._last_sigmas, self._step_sigmas = self._step_sigmas, None
         return OdometryOutcome(True, None, keyframe)
+
+    # ----------------------------------------------------------------- faults
+    def _duplicate(self, stamp: int, raw: np.ndarray | None) -> OdometryOutcome:
+        """Reject a message with the latest stamp: a repeat, or a conflict (the first wins)."""
+        pose = None if raw is None else self._internal_pose(raw)
+        if pose is None or np.allclose(pose, self.last_pose, rtol=0.0, atol=1e-9):
+            return self.reject(Reason.DUPLICATE_STAMP, f"stamp {stamp} ns is not after {stamp} ns")
+        self._counters.count(f"odometry_{Reason.DUPLICATE_STAMP_CONFLICT}")
+        return self.reject(
+            Reason.DUPLICATE_STAMP,
+            f"stamp {stamp} ns repeats the previous message with another pose (conflict); the "
+            "first message is kept", Reason.DUPLICATE_STAMP_CONFLICT,
+        )
+
+    def _is_plausible(
+        self, m: HeldMessage, reference: Reference, stamp: int, previous: float | None
+    ) -> bool:
+        """Whether the step from the message at ``stamp`` (``reference``) to ``m`` is plausible.
+
+        ``previous``: how many sigmas the step before it was (see :func:`is_step_outlier`).
+        """
+        distance, angle = motion_magnitude(self._relative(m.pose.tolist(), reference), self.dim)
+        self._step_sigmas = None if m.block is None else step_sigmas(
+            distance, angle, m.block, self.dim
+        )
+        if is_step_outlier(self._step_sigmas, previous, self._faults):
+            return False
+        return is_plausible_step(distance, angle, m.stamp - stamp, self._faults)
+
+    def _consider(self, m: HeldMessage, stamp_confirmed: bool = False) -> OdometryOutcome:
+        """Take a message with no fault held, or hold it if it is a jump or a teleport."""
+        last = self.last_stamp
+        order = classify_stamp(m.stamp, last, self._faults.max_jump_ns)
+        if order == StampOrder.STALE:  # a held message overtaken by the ones taken before it
+            return self.reject(Reason.OUT_OF_ORDER, f"stamp {m.stamp} ns is not after {last} ns")
+        if order == StampOrder.JUMP and not stamp_confirmed:
+            LOG.warning(
+                "odometry stamp jumps by %.3f s (stamp %d ns after %d ns): held until later "
+                "messages confirm it", (m.stamp - last) * 1e-9, m.stamp, last,
+            )
+            return self._hold(HeldRun(Reason.STAMP_JUMP), m)
+        if last is not None and not self._restart_pending and not self._is_plausible(
+            m, self._last_ref, last, self._last_sigmas
+        ):
+            distance, angle = motion_magnitude(
+                self._relative(m.pose.tolist(), self._last_ref), self.dim
+            )
+            LOG.warning(
+                "odometry step of %s in %.3f s at stamp %d ns is implausible (max_linear_speed "
+                "%g m/s, max_angular_speed %g rad/s, max_step_mahalanobis %g): held",
+                step_size(distance, angle), (m.stamp - last) * 1e-9, m.stamp,
+                self._faults.max_linear_speed, self._faults.max_angular_speed,
+                self._faults.max_step_mahalanobis,
+            )
+            return self._hold(HeldRun(Reason.TELEPORT), m)
+        return self._take(m)
+
+    def _hold(self, run: HeldRun, m: HeldMessage) -> OdometryOutcome:
+        run.messages.append(m)
+        self._held = run
+        self._note_held_reset(run)
+        self._counters.count("odometry_held")
+        return OdometryOutcome(False, Reason.HELD)
+
+    def _with_held(self, run: HeldRun, m: HeldMessage) -> OdometryOutcome:
+        """Handle a message while a fault is held: it contradicts, supports or replaces it."""
+        jump = self._faults.max_jump_ns
+        after_last = classify_stamp(m.stamp, self.last_stamp, jump) == StampOrder.IN_ORDER
+        after_held = classify_stamp(m.stamp, run.last.stamp, jump) == StampOrder.IN_ORDER
+        if run.reason == Reason.STAMP_JUMP:
+            supports = after_held and not after_last
+        else:  # the interval from the last taken message grows: follows the held one first
+            supports = after_held and self._follows_held(run, m)
+        if supports:
+            run.messages.append(m)
+            self._note_held_reset(run)
+            if run.is_confirmed(self._faults.confirmations):
+                return self._confirm(run)
+            self._counters.count("odometry_held")
+            return OdometryOutcome(False, Reason.HELD)
+        self._drop(run)
+        return self._consider(m)
+
+    def _note_held_reset(self, run: HeldRun | None) -> None:
+        """Tell the history the stamps of a held clock reset (closures may wait for it)."""
+        held = None
+        if run is not None and run.reason == Reason.STAMP_JUMP and self.last_stamp is not None \
+                and run.messages[0].stamp < self.last_stamp:
+            held = (run.messages[0].stamp, run.last.stamp)
+        self._history.held_reset = held
+
+    def _follows_held(self, run: HeldRun, m: HeldMessage) -> bool:
+        """Whether ``m`` follows on from a held teleport (the speed limits, and the covariance).
+
+        A step from the held message that is far outside its covariance does not support
+        the teleport if ``m`` is plausible from the last taken message (a spike and its
+        return); if it is not plausible from there either, the covariance test says nothing
+        (a front-end whose covariance is tight for its motion) and the speed limits decide.
+        """
+        if not self._is_plausible(m, self._reference(run.last.pose.tolist()), run.last.stamp,
+                                  None):
+            return False
+        if not is_step_outlier(self._step_sigmas, self._last_sigmas, self._faults):
+            return True
+        return not self._is_plausible(m, self._last_ref, self.last_stamp, self._last_sigmas)
+
+    def _drop(self, run: HeldRun) -> None:
+        """Reject the held messages: the fault was contradicted."""
+        self._held = None
+        self._note_held_reset(None)
+        first, count = run.messages[0], len(run.messages)
+        self._counters.count(f"odometry_rejected_{run.reason}", count)
+        LOG.warning(
+            "odometry rejected (%s): %d held message(s) from stamp %d ns contradicted by the "
+            "next one", run.reason, count, first.stamp,
+        )
+
+    def _confirm(self, run: HeldRun) -> OdometryOutcome:
+        """Take a confirmed fault's messages: a gap, or a new segment at the first one."""
+        self._held = None
+        self._note_held_reset(None)
+        first, rest = run.messages[0], run.messages[1:]
+        if run.reason == Reason.TELEPORT:
+            outcome = self._take(first, SegmentCause.TELEPORT)
+        elif first.stamp > self.last_stamp:
+            LOG.warning("odometry stamp jump to %d ns confirmed: taken as a gap", first.stamp)
+            outcome = self._consider(first, stamp_confirmed=True)
+        else:
+            self._counters.count("odometry_clock_resets")
+            if self._restart_pending:  # resumed with 'restart': the restart links it already
+                cut_history(self._history, clock_reset=True)
+                self._store.begin_epoch()
+                outcome = self._take(first)
+            else:
+                outcome = self._take(first, SegmentCause.CLOCK_RESET)
+        keyframe = outcome.keyframe
+        for m in rest:
+            outcome = self._with_held(self._held, m) if self._held else self._consider(m)
+            keyframe = outcome.keyframe if outcome.keyframe is not None else keyframe
+        outcome.keyframe = keyframe
+        return outcome
+
+    def _start_segment(self, m: HeldMessage, cause: SegmentCause) -> int:
+        """Start a new segment at ``m``: a keyframe at the last trusted pose, weakly linked."""
+        cut_history(self._history, clock_reset=cause == SegmentCause.CLOCK_RESET)
+        if cause == SegmentCause.CLOCK_RESET:
+            self._store.begin_epoch()
+        index = self._store.add_segment_start(m.stamp, m.pose, self.rel.copy(), self._link_info)
+        self._start_interval(m.pose, m.block)
+        self._counters.count("keyframes")
+        self._counters.count("odometry_segments")
+        self._counters.count(f"odometry_segments_{cause}")
+        LOG.warning(
+            "odometry %s confirmed at stamp %d ns: new trajectory segment from keyframe %d, "
+            "weakly linked to keyframe %d", cause, m.stamp, index, index - 1,
+        )
+        return index
 
     def _covariance(self, cov6: Any) -> tuple[np.ndarray | None, OdometryOutcome | None]:
         """Validate a message's covariance: its block (None = unknown) or a rejection."""
@@ -295,7 +443,9 @@ class OdometryIntake(BackendPart):
         self.last_pose = np.asarray(last["pose"], dtype=float)
         block = last["covariance_block"]
         self.last_cov_block = None if block is None else np.asarray(block, dtype=float)
+        self._last_ref = self._reference(self.last_pose.tolist())
         self._kf_ref = self._reference(self._store.odometry.view()[-1].tolist())
+        self._history.continue_epochs(self._store.epoch_count)
         if self.config.resume_odometry == "continue":
             self.rel = np.asarray(relative, dtype=float)
             self.interval.restore(interval)

@@ -15,6 +15,21 @@ optimization, outputs, saving, :attr:`Backend.graph`) calls it; nothing else tou
 graph while keyframes are pending.  Keyframe ``m`` enters the graph at
 ``X_base * between(O_base, O_m)``, ``base`` being the last keyframe already in it: the
 latest estimate composed with the odometry since.
+
+Trajectory segments and clock epochs
+------------------------------------
+A *segment* is a piece of trajectory with no trusted odometry link to the one before (see
+:mod:`graph_slam_backend.backend.segments`).  Its first keyframe ``b`` is linked to keyframe
+``b - 1`` by a very weak ``SEGMENT_LINK`` edge instead of an odometry edge, and nothing is
+ever chained through ``between(O_{b-1}, O_b)`` (the two odometry poses may belong to
+different odometry frames): keyframe ``b`` starts at ``X_{b-1} * Z_link`` and the keyframes
+after it are chained from it.  A *clock epoch* starts wherever a keyframe stamp is not after
+the previous one (a clock reset); stamps increase within an epoch, and a stamp is looked up
+in the newest epoch whose stamps span it (else the newest that began before it).  Both are
+recovered from the graph's edge kinds and the stamps on :meth:`KeyframeStore.restore`:
+nothing extra is saved.  The intake also says when a clock reset starts an epoch
+(:meth:`KeyframeStore.begin_epoch`), and a loop closure's stamps are looked up in the epoch
+:mod:`graph_slam_backend.backend.clock_epochs` resolves them to.
 """
 
 from __future__ import annotations
@@ -58,6 +73,10 @@ class KeyframeStore:
         self._graph = PoseGraph(dim)
         self._measurements: list[np.ndarray] = []  # pending keyframes' odometry edges
         self._information: list[np.ndarray] = []
+        self._kinds: list[int] = []
+        self._links: dict[int, np.ndarray] = {}  # segment start -> its link's measurement
+        self._epochs: list[int] = [0]  # first keyframe of each clock epoch
+        self._epoch_pending = False
         self.stamps = GrowableArray((), np.int64, 64)
         self.odometry = GrowableArray((group(dim).POSE_SIZE,), float, 64)
         self.edge_into = GrowableArray((), np.int64, 64)
@@ -78,6 +97,11 @@ class KeyframeStore:
         """Whether the graph has (or will have, once flushed) an edge."""
         return self._graph.num_edges > 0 or bool(self._measurements)
 
+    @property
+    def segment_starts(self) -> list[int]:
+        """First keyframes of the segments after the first, increasing (a copy)."""
+        return sorted(self._links)
+
     def add_first(self, stamp: int, pose: np.ndarray) -> int:
         """Add the first keyframe: the fixed origin of the graph, at its odometry pose."""
         index = self._graph.add_pose(pose, fixed=True)
@@ -89,9 +113,32 @@ class KeyframeStore:
         self, stamp: int, pose: np.ndarray, measurement: np.ndarray, information: np.ndarray
     ) -> int:
         """Add a pending keyframe linked to the previous one by an odometry edge."""
+        return self._add_pending(stamp, pose, measurement, information, EdgeKind.ODOMETRY)
+
+    def add_segment_start(
+        self, stamp: int, pose: np.ndarray, link: np.ndarray, information: np.ndarray
+    ) -> int:
+        """Add a pending keyframe that starts a new segment (see the module docstring).
+
+        ``link`` is the measurement of its weak ``SEGMENT_LINK`` edge from the previous
+        keyframe (where the new keyframe starts relative to it), ``information`` that
+        edge's information; ``pose`` is its odometry pose (possibly in a new odom frame).
+        """
+        index = self._add_pending(stamp, pose, link, information, EdgeKind.SEGMENT_LINK)
+        self._links[index] = np.array(link, dtype=float)
+        return index
+
+    def _add_pending(
+        self, stamp: int, pose: np.ndarray, measurement: np.ndarray, information: np.ndarray,
+        kind: EdgeKind,
+    ) -> int:
         index = self.stamps.size
+        if self._epoch_pending or (self.newest_stamp is not None and stamp <= self.newest_stamp):
+            self._epochs.append(index)
+            self._epoch_pending = False
         self._measurements.append(measurement)
         self._information.append(information)
+        self._kinds.append(int(kind))
         self._append(stamp, pose)
         return index
 
@@ -101,6 +148,30 @@ class KeyframeStore:
         self.newest_stamp = stamp
         self.version += 1
 
+    def begin_epoch(self) -> None:
+        """Start a new clock epoch at the next keyframe (the clock was reset).
+
+        Also inferred when a keyframe's stamp is not after the previous one; this covers a
+        reset to a stamp still after the last keyframe's (which :meth:`restore` cannot see).
+        """
+        self._epoch_pending = True
+
+    @property
+    def epoch_count(self) -> int:
+        """Number of clock epochs with keyframes."""
+        return len(self._epochs) if self.size else 0
+
+    def epoch_spans(self) -> list[tuple[int, int]]:
+        """``(first, last)`` keyframe stamp of each clock epoch, oldest first."""
+        stamps = self.stamps.view()
+        bounds = [*self._epochs, stamps.shape[0]]
+        return [(int(stamps[a]), int(stamps[b - 1]))
+                for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+    def epoch_of(self, keyframe: int) -> int:
+        """Clock epoch of a keyframe."""
+        return int(np.searchsorted(self._epochs, keyframe, side="right")) - 1
+
     def move_last_odometry(self, pose: np.ndarray) -> None:
         """Give the last keyframe a new odometry pose (the odometry frame restarted)."""
         self.odometry.view()[-1] = pose
@@ -108,11 +179,21 @@ class KeyframeStore:
     def chained(self, anchor: np.ndarray, start: int, stop: int | None = None) -> np.ndarray:
         """Poses of keyframes ``start + 1 .. stop - 1`` hung off keyframe ``start`` at ``anchor``.
 
-        ``anchor * between(O_start, O_m)``: the odometry since ``start`` on top of an estimate.
+        ``anchor * between(O_start, O_m)``: the odometry since ``start`` on top of an estimate,
+        restarted at each segment start ``b`` in between from ``X_{b-1} * Z_link`` (one
+        vectorised composition per segment, never through ``between(O_{b-1}, O_b)``).
         """
         odom = self.odometry.view()
+        stop = odom.shape[0] if stop is None else stop
         g = group(self.dim)
-        return g.compose(anchor, g.between(odom[start], odom[start + 1: stop]))
+        pieces = []
+        for b in [b for b in self.segment_starts if start < b < stop] + [stop]:
+            pieces.append(g.compose(anchor, g.between(odom[start], odom[start + 1: b])))
+            if b < stop:
+                previous = pieces[-1][-1] if b - start > 1 else anchor
+                anchor, start = g.compose(previous, self._links[b]), b
+                pieces.append(anchor[None])
+        return np.concatenate(pieces)
 
     # ----------------------------------------------------------------- the graph
     def flush(self) -> PoseGraph:
@@ -131,11 +212,12 @@ class KeyframeStore:
             indices,
             np.asarray(self._measurements),
             np.asarray(self._information),
-            EdgeKind.ODOMETRY,
+            np.asarray(self._kinds, dtype=np.int8),
         )
         self.edge_into.append(edges)
         self._measurements.clear()
         self._information.clear()
+        self._kinds.clear()
         return graph
 
     def add_loop_closure(self, k: int, l_: int, z: np.ndarray, information: np.ndarray) -> int:
@@ -177,31 +259,73 @@ class KeyframeStore:
         self._graph = graph
         self._measurements.clear()
         self._information.clear()
+        self._kinds.clear()
         self.stamps.replace(stamps)
         self.odometry.replace(odometry)
         edge_into = np.full(stamps.shape[0], -1, dtype=np.int64)
-        odometry_edges = np.flatnonzero(
-            (graph.edge_kind == EdgeKind.ODOMETRY) & (graph.edge_j == graph.edge_i + 1)
-        )
+        chain = np.isin(graph.edge_kind, (EdgeKind.ODOMETRY, EdgeKind.SEGMENT_LINK))
+        odometry_edges = np.flatnonzero(chain & (graph.edge_j == graph.edge_i + 1))
         edge_into[graph.edge_j[odometry_edges]] = odometry_edges
         self.edge_into.replace(edge_into)
+        links = np.flatnonzero(graph.edge_kind == EdgeKind.SEGMENT_LINK)
+        self._links = {
+            int(graph.edge_j[e]): graph.measurements[e].copy() for e in links.tolist()
+        }
+        self._epochs = [0, *(np.flatnonzero(np.diff(stamps) <= 0) + 1).tolist()]
+        self._epoch_pending = False
         self.newest_stamp = int(stamps[-1]) if stamps.size else None
         self.version = 1
 
     # ----------------------------------------------------------------- stamps
-    def nearest(self, stamp: int) -> int:
-        """Index of the keyframe whose stamp is nearest (ties: the older one)."""
+    def _epoch(self, stamp: int, epoch: int | None = None) -> tuple[int, int]:
+        """Keyframe range ``[first, stop)`` of the clock epoch to look ``stamp`` up in.
+
+        ``epoch`` if given (clamped to the last one); else the newest epoch whose stamps
+        span it; else the newest one begun before it; else the first.  One step per clock
+        reset, not per keyframe.
+        """
         stamps = self.stamps.view()
+        bounds = [*self._epochs, stamps.shape[0]]
+        ranges = list(zip(bounds[:-1], bounds[1:], strict=True))
+        if epoch is not None:
+            return ranges[min(max(int(epoch), 0), len(ranges) - 1)]
+        ranges.reverse()
+        for first, stop in ranges:
+            if stamps[first] <= stamp <= stamps[stop - 1]:
+                return first, stop
+        for first, stop in ranges:
+            if stamps[first] <= stamp:
+                return first, stop
+        return ranges[-1]
+
+    def nearest(self, stamp: int, epoch: int | None = None) -> int:
+        """Index of the keyframe whose stamp is nearest (ties: the older one).
+
+        Within the clock epoch ``epoch`` (default: the one :meth:`_epoch` finds for
+        ``stamp``); an epoch with no keyframe yet (the odometry restarted at a resume before
+        its clock was reset) is the last keyframe's, whose odometry pose was moved into it.
+        A stamp before a segment's first keyframe goes to the keyframe before it (the older
+        segment), never across the segment start.
+        """
+        if epoch is not None and epoch >= len(self._epochs):
+            return self.size - 1
+        first, stop = self._epoch(stamp, epoch)
+        stamps = self.stamps.view()[first:stop]
         k = int(np.searchsorted(stamps, stamp))
         if k == 0:
-            return 0
+            return first
         if k == stamps.shape[0]:
-            return k - 1
-        return k - 1 if stamp - stamps[k - 1] <= stamps[k] - stamp else k
+            return first + k - 1
+        if first + k in self._links:
+            return first + k - 1
+        return first + (k - 1 if stamp - stamps[k - 1] <= stamps[k] - stamp else k)
 
-    def is_keyframe_stamp(self, stamp: int) -> bool:
-        """Whether a keyframe has exactly this stamp."""
-        stamps = self.stamps.view()
+    def is_keyframe_stamp(self, stamp: int, epoch: int | None = None) -> bool:
+        """Whether a keyframe has exactly this stamp (in its clock epoch, or ``epoch``)."""
+        if epoch is not None and epoch >= len(self._epochs):
+            return False
+        first, stop = self._epoch(stamp, epoch)
+        stamps = self.stamps.view()[first:stop]
         k = int(np.searchsorted(stamps, stamp))
         return k < stamps.shape[0] and int(stamps[k]) == stamp
 

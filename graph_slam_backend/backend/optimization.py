@@ -27,6 +27,11 @@ import math
 
 import numpy as np
 
+from graph_slam_backend.backend.aliasing_guard import (
+    RejectedClaims,
+    aliased_closures,
+    anchored_rejections,
+)
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.counters import LOG
 from graph_slam_backend.backend.outcomes import (
@@ -37,6 +42,7 @@ from graph_slam_backend.backend.outcomes import (
 )
 from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.geometry import group
+from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
@@ -191,6 +197,7 @@ class OptimizationCycle(BackendPart):
         self.generation = generation
         self._optimized_version = 0  # the graph version the last applied result covers
         self._applied_version = 0  # snapshot version of the last applied result
+        self._rejected_claims = RejectedClaims(group(self.dim).POSE_SIZE)
 
     @property
     def needs_optimization(self) -> bool:
@@ -213,6 +220,8 @@ class OptimizationCycle(BackendPart):
     def prepare(self) -> OptimizationSnapshot:
         """Copy what the solver needs (flushes pending keyframes; O(graph size) copy)."""
         graph = self._store.flush()
+        self._screen_aliased(graph)
+        graph = self._store.flush()
         return OptimizationSnapshot(
             graph=graph.copy(),
             solver_config=self.solver_config(),
@@ -223,6 +232,18 @@ class OptimizationCycle(BackendPart):
             max_error=self.config.loop_closure_max_error,
             verify=self.config.loop_closure_verify,
         )
+
+    def _screen_aliased(self, graph: PoseGraph) -> None:
+        """Remove the new closures that repeat a rejected claim (:mod:`.aliasing_guard`)."""
+        cfg = self.config
+        window, max_error = cfg.loop_closure_group_window, cfg.loop_closure_max_error
+        if not (window > 0 and 0.0 < max_error < math.inf and self._closures.unverified):
+            return
+        candidates = np.array(sorted(self._closures.unverified), dtype=np.int64)
+        edges, distances = aliased_closures(graph, candidates, self._rejected_claims, window,
+                                            max_error)
+        if edges.size:
+            self._gate_out(edges, distances, max_error, accounted=False, reason=Reason.ALIASED)
 
     def _is_stale(self, snapshot: OptimizationSnapshot) -> bool:
         """From before a reset, older than a result already applied, or than a removal."""
@@ -258,7 +279,8 @@ class OptimizationCycle(BackendPart):
         if not late.size:  # every new closure went through the gate
             self._closures.unverified.difference_update(snapshot.new_closures.tolist())
         if rejected.size:
-            self._gate_out(rejected, distances, snapshot, accounted=not late.size)
+            self._gate_out(rejected, distances, snapshot.max_error, accounted=not late.size,
+                           version=snapshot.version)
             summary.closures_rejected = int(rejected.size)
         if late.size:
             summary.status = OptimizationStatus.INCONSISTENT
@@ -285,30 +307,38 @@ class OptimizationCycle(BackendPart):
         self,
         edges: np.ndarray,
         distances: np.ndarray,
-        snapshot: OptimizationSnapshot,
+        max_error: float,
         accounted: bool,
+        version: int | None = None,
+        reason: Reason = Reason.INCONSISTENT,
     ) -> None:
-        """Remove closures the consistency gate rejected; count and log each.
+        """Remove closures the consistency gate (or the aliasing guard) rejected; count, log.
 
-        ``accounted``: the result being applied was computed without them, so their
-        removal needs no new optimization.
+        ``accounted``: the result being applied (computed on graph ``version``) was computed
+        without them, so their removal needs no new optimization.  The removed closures'
+        claims are remembered for the aliasing guard.
         """
         order = np.argsort(edges)
         edges, distances = edges[order], distances[order]
         graph = self._store.flush()
+        why = ("repeats a rejected closure's claim to {:.3g} standard deviations"
+               if reason == Reason.ALIASED else
+               "is {:.3g} standard deviations off after optimization")
         for edge, d in zip(edges.tolist(), distances.tolist(), strict=True):
             ti, tj = self._closures.edge_stamps.get(edge, (-1, -1))
             k, l_ = int(graph.edge_i[edge]), int(graph.edge_j[edge])
-            self._closures.rejected.append((k, l_, Reason.INCONSISTENT))
-            self._counters.count("closures_rejected_inconsistent")
+            self._closures.rejected.append((k, l_, reason))
+            self._counters.count(f"closures_rejected_{reason}")
             self._counters.values["closures_accepted"] -= 1
             LOG.warning(
-                "loop closure rejected (inconsistent): %d ns -> %d ns (keyframes %d -> %d) "
-                "is %.3g standard deviations off after optimization "
+                "loop closure rejected (%s): %d ns -> %d ns (keyframes %d -> %d) %s "
                 "(loop_closure_max_error %.3g)",
-                ti, tj, k, l_, d, snapshot.max_error,
+                reason, ti, tj, k, l_, why.format(d), max_error,
             )
-        unchanged = self._store.version == snapshot.version
+        group_starts = reason == Reason.ALIASED or anchored_rejections(
+            graph, edges, self.config.loop_closure_group_window, max_error)
+        self._rejected_claims.add(graph, edges[np.broadcast_to(group_starts, edges.shape)])
+        unchanged = self._store.version == version
         self.remove_edges(edges)
         if accounted and unchanged:
             self._optimized_version = self._store.version

@@ -16,7 +16,11 @@ what each event triggers:
 * a tick of the optimization timer (:meth:`Session.tick`): an optimization if the graph
   changed (:meth:`Session.prepare_optimization` / :meth:`Session.apply_optimization` for a
   solve off the caller's lock, :meth:`Session.optimize_now` synchronously).  Callers
-  without a timer (replay) emulate it on their clock with :meth:`Session.timer_ticks`.
+  without a timer (replay) emulate it on their clock with :meth:`Session.timer_ticks`;
+* messages lost before they reached the session: reported by the middleware
+  (:meth:`Session.messages_lost`: ``<odometry|closures>_lost_middleware``) or estimated
+  from gaps in the odometry stamps (``odometry_stamp_gaps``,
+  ``odometry_missing_estimate``; :mod:`~graph_slam_backend.backend.stamp_gaps`).
 
 Outputs triggered by messages are coalesced: at most one publication per
 :attr:`SessionConfig.publish_min_interval_s` and, with a measured publication time, at
@@ -43,6 +47,7 @@ from graph_slam_backend.backend.facade import (
     OptimizationSnapshot,
     OptimizationSummary,
 )
+from graph_slam_backend.backend.stamp_gaps import StampGapCounter
 from graph_slam_backend.validation.reasons import Reason
 
 __all__ = [
@@ -177,6 +182,9 @@ class Session:
         self._parse_stamp = parse_frame_id_stamp
         self._interval_ns = int(round(self.config.publish_min_interval_s * _NS))
         self._messages = {ODOMETRY: 0, LOOP_CLOSURE: 0}
+        self._lost = {ODOMETRY: 0, LOOP_CLOSURE: 0}  # reported by the middleware
+        self._stamp_gaps = StampGapCounter()  # over the accepted odometry stamps
+        self._odometry_refused = 0  # odometry refused since the last accepted one
         self._graph = self._pose = self._now = False
         self._optimize = False
         self._news = False
@@ -203,6 +211,8 @@ class Session:
             self.replace_backend(backend)
         else:
             self.backend.reset()
+        self._stamp_gaps.restart()
+        self._odometry_refused = 0
         self.request_outputs(now=True)
 
     # ----------------------------------------------------------------- inputs
@@ -211,6 +221,11 @@ class Session:
         """One odometry message (arguments as :meth:`Backend.add_odometry`)."""
         self._messages[ODOMETRY] += 1
         outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
+        if outcome.accepted:  # the messages refused since the last one arrived: no gap
+            self._stamp_gaps.add(stamp_ns, arrived_between=self._odometry_refused)
+            self._odometry_refused = 0
+        else:
+            self._odometry_refused += 1
         if outcome.accepted and self.config.outputs_on_input:
             graph = outcome.keyframe is not None or outcome.closures_added > 0
             self._mark(graph=graph, pose=True)
@@ -245,11 +260,22 @@ class Session:
         """
         if role == ODOMETRY:
             self._messages[ODOMETRY] += 1
+            self._odometry_refused += 1
             return self.backend.count_rejected_odometry(reason, message, detail)
         if role == LOOP_CLOSURE:
             self._messages[LOOP_CLOSURE] += 1
             return self.backend.count_rejected_closure(reason, message, detail)
         raise ValueError(f"role must be {ODOMETRY!r} or {LOOP_CLOSURE!r}, got {role!r}")
+
+    def messages_lost(self, role: str, count: int) -> None:
+        """Count ``count`` messages of ``role`` that the middleware reports lost.
+
+        They never reached the session (a queue that overflowed, a dropped sample); they
+        count as ``odometry_lost_middleware`` / ``closures_lost_middleware``.
+        """
+        if role not in self._lost:
+            raise ValueError(f"role must be {ODOMETRY!r} or {LOOP_CLOSURE!r}, got {role!r}")
+        self._lost[role] += int(count)
 
     def reject_error(
         self, role: str, exc: BaseException, undecodable: bool = False
@@ -389,11 +415,18 @@ class Session:
 
         ``odometry_messages`` / ``loop_closure_messages`` count every message offered
         (equal to the back-end's ``odometry_received`` / ``closures_received``); faults
-        are ``odometry_rejected_<reason>`` / ``closures_rejected_<reason>``.
+        are ``odometry_rejected_<reason>`` / ``closures_rejected_<reason>``; messages that
+        never arrived are ``odometry_lost_middleware`` / ``closures_lost_middleware``
+        (reported by the middleware) and ``odometry_stamp_gaps`` /
+        ``odometry_missing_estimate`` (from the stamps).
         """
         out = self.backend.counters
         out["odometry_messages"] = self._messages[ODOMETRY]
         out["loop_closure_messages"] = self._messages[LOOP_CLOSURE]
+        out["odometry_lost_middleware"] = self._lost[ODOMETRY]
+        out["closures_lost_middleware"] = self._lost[LOOP_CLOSURE]
+        out["odometry_stamp_gaps"] = self._stamp_gaps.gaps
+        out["odometry_missing_estimate"] = self._stamp_gaps.missing
         return out
 
     def stats(self) -> dict[str, Any]:

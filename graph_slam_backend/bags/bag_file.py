@@ -20,7 +20,8 @@ class BagFile:
     Parameters
     ----------
     handle
-        The not yet opened ``rosbags.rosbag2.Reader`` or ``Writer``.
+        The not yet opened ``rosbags.rosbag2.Reader`` or ``Writer`` (or ``None`` when
+        :meth:`_open_handle` makes it).
     """
 
     def __init__(self, handle: Any) -> None:
@@ -30,7 +31,7 @@ class BagFile:
     def open(self) -> Self:
         """Open the bag (also done by ``with``); nothing happens if it is open already."""
         if not self._open:
-            self._handle.open()
+            self._open_handle()
             self._open = True
             self._opened()
         return self
@@ -40,6 +41,10 @@ class BagFile:
         if self._open:
             self._handle.close()
             self._open = False
+
+    def _open_handle(self) -> None:
+        """Open the handle (subclass hook: a reader picks its handle here)."""
+        self._handle.open()
 
     def _opened(self) -> None:
         """Run once the handle is open (subclass hook)."""

@@ -5,7 +5,9 @@ re-exported here, so ``from graph_slam_backend.bags.bag_io import ...`` is the i
 
 * :mod:`~graph_slam_backend.bags.bag_reader`: :class:`BagReader` (a rosbag2 folder, a folder
   with one ``.mcap``, or a bare ``.mcap``; raw CDR messages in recorded order),
-  :class:`RawMessage`, :class:`TopicInfo`;
+  :class:`RawMessage`, :class:`TopicInfo`; a damaged bag is read as far as it is readable
+  (:mod:`~graph_slam_backend.bags.bag_open`, :mod:`~graph_slam_backend.bags.mcap_salvage`:
+  :class:`SalvageReport`);
 * :mod:`~graph_slam_backend.bags.bag_writer`: :class:`BagWriter` (a version 9 MCAP bag folder
   with the ``metadata.yaml`` rosbag2 Jazzy's reader requires);
 * :mod:`~graph_slam_backend.bags.bag_file`: the open/close/``with`` lifetime both share;
@@ -26,6 +28,7 @@ from graph_slam_backend.bags.cdr_codec import (
     decode_pose_with_covariance,
     encode_path,
 )
+from graph_slam_backend.bags.mcap_salvage import SalvageReport
 from graph_slam_backend.bags.qos import DEFAULT_QOS, LATCHED_QOS, make_qos, qos_to_dict
 from graph_slam_backend.bags.typestore import jazzy_typestore
 
@@ -36,6 +39,7 @@ __all__ = [
     "BagReader",
     "BagWriter",
     "RawMessage",
+    "SalvageReport",
     "TopicInfo",
     "decode_pose_with_covariance",
     "encode_path",

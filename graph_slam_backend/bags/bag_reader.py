@@ -3,20 +3,28 @@
 :class:`BagReader` opens a rosbag2 folder (``metadata.yaml`` + ``.mcap``/``.db3`` files), a
 folder holding a single ``.mcap`` without ``metadata.yaml``, or a bare ``.mcap`` file, and
 iterates the raw CDR messages of chosen topics in recorded order (log time; ties keep the
-order in which they were written).
+order in which they were written).  A damaged bag is read as far as it is readable
+(:mod:`~graph_slam_backend.bags.bag_open`: a missing or damaged ``metadata.yaml``, an MCAP
+file cut short or with a damaged record); :attr:`BagReader.warnings` and
+:attr:`BagReader.damage` say how, and the warnings are logged when the bag opens.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 from graph_slam_backend.bags.bag_file import BagFile
+from graph_slam_backend.bags.bag_open import mcap_file_of, open_bag_handle, salvage_mcap
+from graph_slam_backend.bags.mcap_salvage import SalvagedMcap, SalvageReport
 from graph_slam_backend.bags.typestore import definition_types, jazzy_typestore, with_types
 
 __all__ = ["BagReader", "RawMessage", "TopicInfo"]
+
+LOG = logging.getLogger(__name__)
 
 
 class RawMessage(NamedTuple):
@@ -48,20 +56,6 @@ class TopicInfo:
     qos: tuple[Any, ...] = field(default_factory=tuple)
 
 
-def _resolve_bag_path(path: Path) -> Path:
-    """Resolve the path rosbags' Reader should open (folder with metadata, or one storage file)."""
-    if not path.exists():
-        raise FileNotFoundError(f"bag {path} does not exist")
-    if path.is_dir() and not (path / "metadata.yaml").exists():
-        files = sorted(path.glob("*.mcap"))
-        if len(files) != 1:
-            raise ValueError(
-                f"{path} has no metadata.yaml and {len(files)} .mcap files (expected one)"
-            )
-        return files[0]
-    return path
-
-
 class BagReader(BagFile):
     """Read a rosbag2 bag (folder or bare ``.mcap``) with ``rosbags``.
 
@@ -79,14 +73,35 @@ class BagReader(BagFile):
         ``rosbags`` typestore (default: Jazzy).  Message types of the bag that it does not
         know are registered from the definitions stored in the bag (into a private copy
         of the shared Jazzy store).
+
+    Attributes
+    ----------
+    warnings
+        How a damaged bag was read (set when it opens; empty for an intact bag).
+    damage
+        What of a damaged ``.mcap`` was read and what was lost, or ``None``.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``path`` does not exist.
     """
 
     def __init__(self, path: str | Path, typestore: Any = None) -> None:
-        from rosbags.rosbag2 import Reader
-
         self.path = Path(path)
-        super().__init__(Reader(_resolve_bag_path(self.path)))
+        if not self.path.exists():
+            raise FileNotFoundError(f"bag {self.path} does not exist")
+        super().__init__(None)
         self._typestore = typestore
+        self.warnings: list[str] = []
+        self.damage: SalvageReport | None = None
+
+    def _open_handle(self) -> None:
+        """Open the bag, with the fallbacks of :func:`~.bag_open.open_bag_handle`."""
+        opened = open_bag_handle(self.path)
+        self._handle, self.warnings, self.damage = opened.handle, opened.warnings, opened.damage
+        for warning in self.warnings:
+            LOG.warning("%s", warning)
 
     @property
     def typestore(self) -> Any:
@@ -126,8 +141,14 @@ class BagReader(BagFile):
 
     @property
     def custom_data(self) -> dict[str, str]:
-        """``metadata.yaml``'s ``custom_data`` (empty for a bare ``.mcap``)."""
+        """``metadata.yaml``'s ``custom_data`` (empty for a bare ``.mcap``).
+
+        A damaged ``.mcap`` has that of its ``rosbag2`` metadata record if it was read, else
+        that of the folder's ``metadata.yaml`` if it parses.
+        """
         self._check()
+        if isinstance(self._handle, SalvagedMcap):
+            return dict(self._handle.custom_data)
         meta = getattr(self._handle.storage, "metadata", None)
         return dict(getattr(meta, "custom", None) or {})
 
@@ -159,17 +180,62 @@ class BagReader(BagFile):
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
         """Yield the raw messages of ``topics`` in recorded order.
 
-        ``None`` means all topics; unknown names are ignored.
+        ``None`` means all topics; unknown names are ignored.  A damaged chunk found on the
+        way (an MCAP file whose index reads, a chunk that does not: checksum, size) ends
+        the bag there, with a warning: the reader goes on with the readable part
+        (:class:`~.mcap_salvage.SalvagedMcap`) after the messages already given.
         """
+        from rosbags.rosbag2 import ReaderError
+
         self._check()
         wanted = None if topics is None else set(topics)
-        conns = [
-            c for c in self._handle.connections if wanted is None or c.topic in wanted
-        ]
-        if not conns:
+        conns = self._wanted(wanted)
+        if not conns:  # (rosbags reads every topic for no connection)
             return
-        for conn, stamp, data in self._handle.messages(connections=conns):
-            yield RawMessage(conn.topic, conn.msgtype, stamp, data)
+        given, digest = 0, 0
+        try:
+            for conn, stamp, data in self._handle.messages(connections=conns):
+                yield RawMessage(conn.topic, conn.msgtype, stamp, data)
+                given, digest = given + 1, hash((digest, conn.topic, stamp))
+        except ReaderError as exc:
+            file = mcap_file_of(self._handle)
+            if file is None:
+                raise
+            self._switch_to_salvage(file, exc)
+            yield from self._messages_after(wanted, given, digest, exc)
+
+    def _wanted(self, wanted: set[str] | None) -> list[Any]:
+        """Return the connections of the ``wanted`` topics (``None``: all)."""
+        return [c for c in self._handle.connections if wanted is None or c.topic in wanted]
+
+    def _switch_to_salvage(self, file: Path, error: Exception) -> None:
+        """Go on with the readable part of ``file`` after ``error`` (logged as a warning)."""
+        opened = salvage_mcap(file, [], error, self.custom_data)
+        self._handle.close()
+        self._handle, self.damage = opened.handle, opened.damage
+        self.warnings.extend(opened.warnings)
+        for warning in opened.warnings:
+            LOG.warning("%s", warning)
+
+    def _messages_after(self, wanted: set[str] | None, given: int, digest: int,
+                        error: Exception) -> Iterator[RawMessage]:
+        """Yield the salvaged messages after the first ``given`` (those already given).
+
+        Raises ``error`` if the salvaged order does not start with the messages given
+        (``digest`` of their topics and log times): the reader cannot go on then.
+        """
+        check, seen = 0, 0
+        conns = self._wanted(wanted)
+        for conn, stamp, data in self._handle.messages(connections=conns) if conns else ():
+            if seen == given and check != digest:
+                raise error
+            if seen >= given:
+                yield RawMessage(conn.topic, conn.msgtype, stamp, data)
+            else:
+                check = hash((check, conn.topic, stamp))
+            seen += 1
+        if seen <= given and check != digest:
+            raise error
 
     def deserialize(self, data: bytes | memoryview, msgtype: str) -> Any:
         """Deserialize CDR bytes into a ``rosbags`` message."""

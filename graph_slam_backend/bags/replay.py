@@ -67,14 +67,16 @@ from graph_slam_backend.backend.session import (
 )
 from graph_slam_backend.bags.replay_cli import build_parser, main
 from graph_slam_backend.bags.replay_files import prepare_out_dir, write_files, write_tum
+from graph_slam_backend.bags.replay_inputs import NoInputMessagesError, input_topics
 from graph_slam_backend.bags.replay_outputs import _Outputs, open_output_bag
 from graph_slam_backend.bags.replay_params import ReplayTopics, load_parameters
 from graph_slam_backend.bags.replay_summary import RunRecord, build_summary
-from graph_slam_backend.bags.replay_truth import GROUND_TRUTH_TYPES, accuracy, read_ground_truth
+from graph_slam_backend.bags.replay_truth import accuracy, read_ground_truth
 from graph_slam_backend.validation.reasons import Reason
 
 __all__ = [
     "PUBLISH_MIN_INTERVAL_S",
+    "NoInputMessagesError",
     "ReplayOptions",
     "ReplayResult",
     "ReplayTopics",
@@ -88,7 +90,6 @@ __all__ = [
 LOG = logging.getLogger(__name__)
 NS = 1_000_000_000
 PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
-ODOMETRY_TYPES = (PWC, "nav_msgs/msg/Odometry")
 _PROGRESS_MIN_MESSAGES = 20000
 _PROGRESS_STEP = 4096
 
@@ -287,10 +288,12 @@ def replay(
     wall_start = time.perf_counter()
     out_dir = None if opts.out_dir is None else Path(opts.out_dir)
     with BagReader(bag) as reader:
-        if out_dir is not None:  # only once the bag opened: no empty folder on a bad path
+        names = input_topics(reader, topics, config)
+        if out_dir is not None:  # only once the bag opened: no empty folder on a bad input
             prepare_out_dir(out_dir, opts.overwrite)
-        names = _input_topics(reader, topics, config)
-        run = _Run(config, opts, RunRecord(bag, params_path, topics, names))
+        run = _Run(config, opts, RunRecord(bag, params_path, topics, names,
+                                           bag_warnings=list(reader.warnings),
+                                           damage=reader.damage))
         writer, replaced = None, set()
         if out_dir is not None and opts.write_bag:
             writer, replaced = open_output_bag(out_dir / "output_bag", reader, bag, topics)
@@ -311,7 +314,7 @@ def replay(
         if writer is not None:
             writer.close()
         run.timing["outputs"] += time.perf_counter() - t_close
-        ground_truth = read_ground_truth(run.gt_messages, reader.typestore)
+        ground_truth = _ground_truth(run.gt_messages, reader.typestore)
         bag_duration_s = max(0, reader.end_time_ns - reader.start_time_ns) / NS
     wall_s = time.perf_counter() - wall_start
     optimize_s, output_s = run.timing["optimize"], run.timing["outputs"]
@@ -322,28 +325,13 @@ def replay(
     return _result(run, ground_truth, out_dir)
 
 
-def _input_topics(reader: Any, topics: ReplayTopics, config: BackendConfig) -> dict:
-    """Find the bag's input topics by role (``None``: absent); refuse wrong types."""
-    infos = reader.topics
-    names = {"odometry": topics.find(topics.odometry, infos),
-             "loop_closure": topics.find(topics.loop_closure, infos),
-             "ground_truth": topics.find(topics.ground_truth, infos)}
-    for role, allowed in (("odometry", ODOMETRY_TYPES), ("loop_closure", (PWC,)),
-                          ("ground_truth", GROUND_TRUTH_TYPES)):
-        name = names[role]
-        if name is not None and infos[name].msgtype not in allowed:
-            raise ValueError(
-                f"{role.replace('_', ' ')} topic {name!r} has type {infos[name].msgtype}, "
-                f"expected one of {', '.join(allowed)}"
-            )
-    recorded_mode = reader.custom_data.get("mode")
-    if recorded_mode in ("2d", "3d") and recorded_mode != config.mode:
-        LOG.warning("the bag was made for mode %r but the parameters say mode %r",
-                    recorded_mode, config.mode)
-    if names["odometry"] is None:
-        LOG.warning("bag has no odometry topic %r (topics: %s)", topics.odometry,
-                    ", ".join(sorted(infos)) or "none")
-    return names
+def _ground_truth(messages: list[tuple[str, bytes]], store: Any) -> Any:
+    """:func:`read_ground_truth`, or ``None`` with a warning if a message does not decode."""
+    try:
+        return read_ground_truth(messages, store)
+    except Exception as exc:  # a damaged ground-truth payload: no accuracy, the replay stands
+        LOG.warning("ground truth not read (no accuracy computed): %s", exc)
+        return None
 
 
 def _progress_bar(opts: ReplayOptions, total: int) -> Any:

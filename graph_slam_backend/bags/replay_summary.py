@@ -8,6 +8,7 @@ from typing import Any
 
 from graph_slam_backend.backend.facade import OptimizationSummary
 from graph_slam_backend.backend.session import Session
+from graph_slam_backend.bags.mcap_salvage import SalvageReport
 from graph_slam_backend.bags.replay_files import reasons
 from graph_slam_backend.bags.replay_params import ReplayTopics
 
@@ -37,6 +38,8 @@ class RunRecord:
         ``wall_s``, ``optimize_s``, ``outputs_s``, ``ingest_s``, ``bag_duration_s``.
     accuracy
         :func:`~graph_slam_backend.bags.replay_truth.accuracy` (empty without ground truth).
+    bag_warnings, damage
+        How a damaged bag was read (:attr:`BagReader.warnings`, :attr:`BagReader.damage`).
     """
 
     bag: str | Path
@@ -50,6 +53,8 @@ class RunRecord:
     paths: int = 0
     timing: dict[str, float] = field(default_factory=dict)
     accuracy: dict[str, Any] = field(default_factory=dict)
+    bag_warnings: list[str] = field(default_factory=list)
+    damage: SalvageReport | None = None
 
 
 def build_summary(session: Session, run: RunRecord) -> dict:
@@ -69,6 +74,8 @@ def build_summary(session: Session, run: RunRecord) -> dict:
     odometry_rejected = reasons(c, "odometry_rejected_")
     return {
         "bag": str(run.bag),
+        "bag_read": {"warnings": list(run.bag_warnings),
+                     "damage": None if run.damage is None else run.damage.as_dict()},
         "params": None if run.params_path is None else str(run.params_path),
         "mode": config.mode,
         "topics": {**names, "optimized_path": topics.optimized_path,
@@ -130,6 +137,11 @@ def print_summary(summary: dict, out_dir: Path) -> None:
         + (f", final chi2 {summary['final']['chi2_final']:.6g} ({summary['final']['status']})"
            if summary["final"] else ""),
     ]
+    damage = (summary.get("bag_read") or {}).get("damage")
+    if damage:
+        lines.insert(0, f"damaged bag: read {damage['messages']} messages, "
+                     f"{damage['skipped_bytes']} of {damage['file_bytes']} bytes lost"
+                     + (" (index only, no message lost)" if damage["data_complete"] else ""))
     acc = summary.get("accuracy") or {}
     if "ate_rmse_m" in acc:
         ate = acc["ate_rmse_m"]

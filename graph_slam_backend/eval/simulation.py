@@ -108,6 +108,15 @@ def _closure_pairs(positions: np.ndarray, cfg: SimulationConfig) -> np.ndarray:
     return np.stack([older[keep], newer[keep]], 1)
 
 
+def simulation_sigmas(dim: int, translation_sigma: float, rotation_sigma: float) -> np.ndarray:
+    """Return the per-axis noise standard deviations, ``(3,)`` in 2D or ``(6,)`` in 3D.
+
+    In 3D the rotation sigma is that of the rotation vector.
+    """
+    rotations = 1 if dim == 2 else 3
+    return np.array([translation_sigma] * dim + [rotation_sigma] * rotations)
+
+
 def _noise_and_information(dim: int, count: int, cfg: SimulationConfig,
                            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Return noise tangent vectors ``(count, d)`` and the matching information ``(count, d, d)``.
@@ -115,10 +124,7 @@ def _noise_and_information(dim: int, count: int, cfg: SimulationConfig,
     In 3D the rotation noise is drawn on the rotation vector (sigma ``rotation_sigma``); the
     information is expressed over the quaternion vector part, whose sigma is half of it.
     """
-    if dim == 2:
-        sigma = np.array([cfg.translation_sigma] * 2 + [cfg.rotation_sigma])
-    else:
-        sigma = np.array([cfg.translation_sigma] * 3 + [cfg.rotation_sigma] * 3)
+    sigma = simulation_sigmas(dim, cfg.translation_sigma, cfg.rotation_sigma)
     noise = rng.normal(size=(count, sigma.shape[0])) * sigma
     param_sigma = sigma.copy()
     if dim == 3:
@@ -127,7 +133,8 @@ def _noise_and_information(dim: int, count: int, cfg: SimulationConfig,
     return noise, info.copy()
 
 
-def _perturb(dim: int, relative: np.ndarray, noise: np.ndarray) -> np.ndarray:
+def perturb_measurements(dim: int, relative: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Return relative poses ``(K, pose_size)`` perturbed on the right by tangent ``noise``."""
     if dim == 2:
         return se2.compose(relative, noise)
     step = np.concatenate([noise[:, :3], se3.from_rotation_vector(noise[:, 3:])], 1)
@@ -158,7 +165,7 @@ def simulate(config: SimulationConfig | None = None) -> SimulatedGraph:
     kind = np.concatenate([np.full(n - 1, EdgeKind.ODOMETRY), np.full(len(pairs),
                                                                       EdgeKind.LOOP_CLOSURE)])
     noise, info = _noise_and_information(dim, i.shape[0], cfg, rng)
-    meas = _perturb(dim, lie.between(truth[i], truth[j]), noise)
+    meas = perturb_measurements(dim, lie.between(truth[i], truth[j]), noise)
     initial = np.empty_like(truth)
     initial[0] = truth[0]
     for k in range(1, n):  # composing odometry is sequential by nature (setup, not a hot path)

@@ -20,6 +20,10 @@ class EdgeKind(enum.IntEnum):
 
     ODOMETRY = 0
     LOOP_CLOSURE = 1
+    #: The very weak link from the last trusted keyframe to the first keyframe of a new
+    #: trajectory segment (odometry fault or clock reset): never gated, robust kernels as
+    #: for odometry (see :mod:`graph_slam_backend.backend.segments`).
+    SEGMENT_LINK = 2
 
 
 class GraphError(ValueError):

@@ -26,6 +26,8 @@ _VERTEX_TAGS = {"VERTEX_SE2": 2, "VERTEX_SE3:QUAT": 3}
 _EDGE_TAGS = {"EDGE_SE2": 2, "EDGE_SE3:QUAT": 3}
 _POSE_FIELDS = {2: 3, 3: 7}
 _TRIANGLE_FIELDS = {2: 6, 3: 21}
+#: Vertex ids are stored as int64.
+MAX_VERTEX_ID = np.iinfo(np.int64).max
 
 
 class G2oParseError(ValueError):
@@ -67,6 +69,9 @@ def _vertex_id(token: str, line_number: int, tag: str) -> int:
         raise G2oParseError(f"{tag}: vertex id {token!r} is not an integer", line_number) from None
     if value < 0:
         raise G2oParseError(f"{tag}: vertex id {value} is negative", line_number)
+    if value > MAX_VERTEX_ID:
+        raise G2oParseError(f"{tag}: vertex id {value} is larger than {MAX_VERTEX_ID} "
+                            "(ids are 64-bit signed integers)", line_number)
     return value
 
 
@@ -140,7 +145,10 @@ def parse_g2o(text: str, indefinite: str = "repair") -> tuple[PoseGraph, G2oRepo
             report.unknown_tags[tag] = report.unknown_tags.get(tag, 0) + 1
     if report.unknown_tags:
         LOG.warning("g2o: skipped unknown tags %s", report.unknown_tags)
-    if dim is None:
+    if not v_ids:
+        if e_lines:
+            raise G2oParseError(f"edge refers to unknown vertex {e_ids[0][0]} (the file has "
+                                "no VERTEX_SE2 or VERTEX_SE3:QUAT)", e_lines[0])
         if fixed_ids:
             raise G2oParseError("FIX names a vertex that does not exist", fixed_ids[0][1])
         raise G2oParseError("no VERTEX_SE2 or VERTEX_SE3:QUAT found")

@@ -1,17 +1,29 @@
-"""The node's ``graph_file``: resume at start-up, ``~/save_graph``, autosave (rclpy-free)."""
+"""The node's ``graph_file``: resume at start-up, ``~/save_graph``, autosave (rclpy-free).
+
+At start-up the temporary files that a killed save left are removed, and the newest
+complete saved pair is resumed (:mod:`graph_slam_backend.backend.persistence`).  A failing
+autosave (a full or read-only disk) is logged at most once per
+:data:`AUTOSAVE_ERROR_LOG_PERIOD_S` with the number of failures since the last log line,
+and once more when saving works again; ``~/save_graph`` always answers with the error.
+"""
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend.persistence import remove_stray_temporaries, saved_files
 from graph_slam_backend.backend.session import Session
 
-__all__ = ["GraphFile", "StartupError", "initial_backend"]
+__all__ = ["AUTOSAVE_ERROR_LOG_PERIOD_S", "GraphFile", "StartupError", "initial_backend"]
+
+#: A failing autosave is logged at most once per this many seconds.
+AUTOSAVE_ERROR_LOG_PERIOD_S = 60.0
 
 
 class StartupError(RuntimeError):
@@ -27,7 +39,11 @@ def initial_backend(config: BackendConfig, graph_file: str, logger: Any) -> Back
         The file exists but cannot be resumed from (it is never overwritten then).
     """
     path = os.path.expanduser(graph_file) if graph_file else ""
-    if not path or not os.path.exists(path):
+    if not path:
+        return Backend(config)
+    for stray in remove_stray_temporaries(path):
+        logger.info(f"removed {stray}, left by an interrupted save")
+    if not saved_files(path):
         return Backend(config)
     try:
         backend = Backend.load(path, config)
@@ -54,15 +70,22 @@ class GraphFile:
         The current ``graph_file`` parameter (read at every save).
     logger
         The node's logger.
+    clock
+        Seconds on a monotonic clock (the autosave error throttle).
     """
 
     def __init__(self, session: Session, lock: threading.Lock, path: Callable[[], str],
-                 logger: Any) -> None:
+                 logger: Any, clock: Callable[[], float] = time.monotonic) -> None:
         self._session = session
         self._lock = lock
         self._path = path
         self._logger = logger
+        self._clock = clock
         self._saved_key: tuple | None = None
+        self._failures_unlogged = 0
+        self._failing_since_log: float | None = None  # clock() of the last error logged
+        #: ``saves``, ``saves_failed``: counts for ``~/stats``.
+        self.counts = {"saves": 0, "saves_failed": 0}
 
     def _state_key(self) -> tuple:
         """Return a key that changes whenever the saved state would (caller holds the lock)."""
@@ -88,8 +111,28 @@ class GraphFile:
                 self._saved_key = key
                 size = (backend.num_keyframes, backend.graph.num_edges)
         except Exception as exc:
-            self._logger.error(f"{why}: saving to {path} failed: {exc}")
+            self._failed(why, f"saving to {path} failed: {exc}")
             return False, f"saving to {path} failed: {exc}"
+        self.counts["saves"] += 1
         message = f"saved {size[0]} keyframes, {size[1]} edges to {path} (resume data {sidecar})"
+        if self._failing_since_log is not None:
+            failed, self._failing_since_log, self._failures_unlogged = (
+                self._failures_unlogged, None, 0)
+            message += f"; saving works again ({failed} more failed attempts not logged)"
         self._logger.info(f"{why}: {message}")
         return True, message
+
+    def _failed(self, why: str, message: str) -> None:
+        """Count a failed save; log it (an autosave's at most once per throttle period)."""
+        self.counts["saves_failed"] += 1
+        now = self._clock()
+        last = self._failing_since_log
+        if why == "autosave" and last is not None and now - last < AUTOSAVE_ERROR_LOG_PERIOD_S:
+            self._failures_unlogged += 1
+            return
+        unlogged, self._failures_unlogged = self._failures_unlogged, 0
+        self._failing_since_log = now
+        more = f" ({unlogged} more failed autosaves since the last message)" if unlogged else ""
+        self._logger.error(f"{why}: {message}{more}; the newest complete save is kept; "
+                           f"autosave errors are logged at most every "
+                           f"{AUTOSAVE_ERROR_LOG_PERIOD_S:g} s")

@@ -18,7 +18,7 @@ from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session
 from graph_slam_backend.validation.reasons import Reason
 from msg_adapters import PoseLimits, pose_with_covariance_to_arrays
 
-__all__ = ["QueueDrain", "feed_message", "pose_limits"]
+__all__ = ["QueueDrain", "feed_batch", "feed_message", "pose_limits"]
 
 _NO_LOCK = contextlib.nullcontext()
 
@@ -94,12 +94,16 @@ class QueueDrain:
         The node's logger.
     running
         False once ROS shuts down.
+    topic
+        Named in the warning.
     """
 
-    def __init__(self, subscription: Any, logger: Any, running: Callable[[], bool]) -> None:
+    def __init__(self, subscription: Any, logger: Any, running: Callable[[], bool],
+                 topic: str = "odometry") -> None:
         self._sub = subscription
         self._logger = logger
         self._running = running
+        self._topic = topic
         self.enabled = True
 
     def take(self) -> Any:
@@ -114,8 +118,19 @@ class QueueDrain:
             if self._running():
                 self.enabled = False
                 self._logger.warning(
-                    f"odometry: taking queued messages in the callback failed ({exc!r}); "
+                    f"{self._topic}: taking queued messages in the callback failed ({exc!r}); "
                     "one message per executor wake-up from now on"
                 )
             return None
         return None if taken is None else taken[0]
+
+
+def feed_batch(first: Any, drain: QueueDrain, take: Callable[[Any], None], limit: int) -> int:
+    """``take(first)``, then up to ``limit`` messages already queued; return how many in all."""
+    take(first)
+    for count in range(1, limit + 1):
+        msg = drain.take()
+        if msg is None:
+            return count
+        take(msg)
+    return limit + 1

@@ -11,11 +11,16 @@ the solver runs on :mod:`graph_slam_backend.ros.worker`'s thread, :func:`main` i
 
 Interface (node name ``graph_slam_backend``; all names relative, so remappable)
 ---------------------------------------------------------------------------------
-Subscriptions (``geometry_msgs/PoseWithCovarianceStamped``, reliable, keep last 1000):
+Subscriptions (``geometry_msgs/PoseWithCovarianceStamped``, reliable; QoS, drains and
+lost-message counting in :mod:`graph_slam_backend.ros.inputs` and
+:mod:`graph_slam_backend.ros.input_health`):
 
-* ``odometry``: pose of ``base_frame`` in ``odom_frame`` at ``header.stamp``.
-* ``loop_closure``: pose of the robot at ``header.stamp`` (``t_j``) in the robot frame at
-  ``t_i``; ``header.frame_id`` holds ``t_i`` as seconds with nine decimals.
+* ``odometry`` (keep last 10000): pose of ``base_frame`` in ``odom_frame`` at
+  ``header.stamp``.  Lost messages are counted (``~/stats``, a throttled warning), and a
+  silence longer than ``odometry_timeout`` is warned about.
+* ``loop_closure`` (keep all: none is ever overwritten): pose of the robot at
+  ``header.stamp`` (``t_j``) in the robot frame at ``t_i``; ``header.frame_id`` holds
+  ``t_i`` as seconds with nine decimals.
 
 Publications (all in ``map_frame``):
 
@@ -34,7 +39,7 @@ summary), ``~/reset``, ``~/save_graph`` (g2o + resume data at ``graph_file``),
 Threads
 -------
 One :class:`~rclpy.executors.SingleThreadedExecutor` runs every ROS callback, in order, so
-odometry is never reordered; the odometry callback also takes the messages already queued
+odometry is never reordered; each input callback also takes the messages already queued
 on its subscription (``take_message``, up to :data:`ODOMETRY_DRAIN_BATCH`), which raised
 the intake from 2-5 kHz to about 20 kHz on 2 cores.  The solver and the outputs run on
 the :class:`~graph_slam_backend.ros.worker.Worker` thread; the back-end lock is held only to
@@ -67,7 +72,6 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.task import Future
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -77,7 +81,9 @@ from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session
 from graph_slam_backend.ros import log_bridge
 from graph_slam_backend.ros.graph_file import GraphFile, StartupError, initial_backend
-from graph_slam_backend.ros.intake import QueueDrain, feed_message, pose_limits
+from graph_slam_backend.ros.input_health import InputHealth
+from graph_slam_backend.ros.inputs import create_inputs
+from graph_slam_backend.ros.intake import feed_batch, feed_message, pose_limits
 from graph_slam_backend.ros.outputs import OutputPublisher, Publishers
 from graph_slam_backend.ros.parameters import NodeParameters
 from graph_slam_backend.ros.worker import Worker, describe
@@ -91,9 +97,7 @@ except ImportError:  # pragma: no cover - depends on the installation
 __all__ = ["NODE_NAME", "BackendNode", "StartupError", "main"]
 
 NODE_NAME = "graph_slam_backend"
-#: Subscription depth: 1 s of odometry at 1 kHz (overridable through ``qos_overrides``).
-INPUT_QUEUE_DEPTH = 1000
-#: After the message the executor hands over, the odometry callback takes up to this many
+#: After the message the executor hands over, an input callback takes up to this many
 #: more already-queued messages itself (bounded so services and timers still get turns).
 ODOMETRY_DRAIN_BATCH = 200
 
@@ -147,23 +151,14 @@ class BackendNode(Node):
         self.add_post_set_parameters_callback(self._on_parameters_set)
         log_bridge.install(self._log_handler)
 
-        inputs = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=INPUT_QUEUE_DEPTH,
-            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-        )
+        self._health = InputHealth(self._session, self._lock, self.get_logger(),
+                                   lambda: self._config.odometry_timeout,
+                                   lambda: self._odometry_timing[1])
+        self._inputs = create_inputs(self, self._on_odometry, self._on_loop_closure,
+                                     self._health)
         latched = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
-        overrides = QoSOverridingOptions.with_default_policies()
-        self._odometry_sub = self.create_subscription(
-            PoseWithCovarianceStamped, "odometry", self._on_odometry, inputs,
-            qos_overriding_options=overrides,
-        )
-        self._drain = QueueDrain(self._odometry_sub, self.get_logger(), lambda: self.context.ok())
-        self.create_subscription(
-            PoseWithCovarianceStamped, "loop_closure", self._on_loop_closure, inputs,
-            qos_overriding_options=overrides,
         )
         publishers = Publishers(
             path=self.create_publisher(Path, "optimized_path", latched),
@@ -190,6 +185,7 @@ class BackendNode(Node):
             wakeup.trigger, self.get_logger(), lambda: self.context.ok(),
         )
         self._make_timers()
+        self.create_timer(1.0, self._health.check, clock=self._steady)
         self._worker.start()
         self._wake(self._session.request_outputs)
         cfg = self._config
@@ -252,18 +248,15 @@ class BackendNode(Node):
         """Take one odometry message, then drain the ones already queued (see module doc)."""
         start = time.perf_counter()
         try:
-            self._take(ODOMETRY, msg)
-            for _ in range(ODOMETRY_DRAIN_BATCH):
-                msg = self._drain.take()
-                if msg is None:
-                    break
-                self._take(ODOMETRY, msg)
+            feed_batch(msg, self._inputs.odometry_drain, lambda m: self._take(ODOMETRY, m),
+                       ODOMETRY_DRAIN_BATCH)
         finally:
             self._odometry_timing[0] += time.perf_counter() - start
             self._odometry_timing[1] = time.monotonic()
 
     def _on_loop_closure(self, msg: PoseWithCovarianceStamped) -> None:
-        self._take(LOOP_CLOSURE, msg)
+        feed_batch(msg, self._inputs.closure_drain, lambda m: self._take(LOOP_CLOSURE, m),
+                   ODOMETRY_DRAIN_BATCH)
 
     def _take(self, role: str, msg: PoseWithCovarianceStamped) -> None:
         if feed_message(self._session, role, msg, self._limits, self._lock):
@@ -309,7 +302,7 @@ class BackendNode(Node):
         return response
 
     def stats(self) -> dict[str, Any]:
-        """:meth:`Session.stats` (counters, graph size) and intake timing.
+        """:meth:`Session.stats`, input health, ``graph_file`` save counts and intake timing.
 
         ``odometry_callback_seconds`` (time spent in odometry callbacks, in total) and
         ``last_odometry_callback_monotonic`` (``time.monotonic()`` at the end of the
@@ -317,8 +310,11 @@ class BackendNode(Node):
         """
         with self._lock:
             out = self._session.stats()
+            out["last_odometry_stamp"] = self._session.backend.last_odometry_stamp
         out["odometry_callback_seconds"], out["last_odometry_callback_monotonic"] = (
             self._odometry_timing)
+        out.update(self._health.stats(), **self._graph_file.counts,
+                   message_lost_events=self._inputs.message_lost)
         return out
 
     # ------------------------------------------------------------- shutdown

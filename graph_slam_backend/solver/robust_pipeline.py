@@ -7,6 +7,17 @@ with tight information, where ``phi = 10`` does and ``phi = 1`` alone does not; 
 ``phi = 10`` warm-started works on all of them. DCS also down-weights good closures a little,
 which costs accuracy, so the last step drops the loop closures that are inconsistent at the
 robust estimate (chi2 above a high quantile) and solves plain least squares over the rest.
+
+That test alone drops correct closures: at the DCS estimate a closure that DCS down-weighted
+has a large residual even when the plain optimum satisfies it (the clean intel.g2o lost 134
+of its 256 closures, all of which are below the threshold at the plain optimum).  So the
+refit is repeated: every closure consistent (same threshold) at the last refit's estimate
+is re-admitted and least squares is solved again from there, until no closure is added (at
+most ``_MAX_READMISSION_ROUNDS`` refits).  The inlier set only grows; a wrong closure stays
+out, since it is off at every estimate that follows the others.  Last, if closures are still
+out, least squares over *all* edges is solved from that estimate: if every closure passes the
+test at its optimum, there is no outlier and that optimum is the result (on clean graphs the
+refit over a subset can sit in another basin than the whole graph's).
 """
 
 from __future__ import annotations
@@ -21,6 +32,9 @@ from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels, RobustPipelineConfig
 from graph_slam_backend.solver.optimizer import OptimizationResult, Optimizer, SolverConfig
 from graph_slam_backend.solver.residuals import edge_errors, weighted_squares
+
+# Refits over the inliers, each re-admitting the closures consistent at the previous refit.
+_MAX_READMISSION_ROUNDS = 6
 
 
 @dataclass
@@ -80,9 +94,39 @@ def optimize_robust(graph: PoseGraph, config: SolverConfig | None = None,
         stage_config = replace(config, kernels=kernels,
                                initialization=config.initialization if stage == 0 else "none")
         work.set_poses(optimizer.optimize(work, config=stage_config).poses)
-    squares = weighted_squares(edge_errors(work), work.information)
     threshold = chi2_distribution.ppf(pipeline.inlier_probability, graph.tangent_size)
-    inliers = (graph.edge_kind != EdgeKind.LOOP_CLOSURE) | (squares <= threshold)
-    final = optimizer.optimize(work, inliers.astype(float),
-                               replace(config, kernels=RobustKernels(), initialization="none"))
+    plain = replace(config, kernels=RobustKernels(), initialization="none")
+    inliers = np.zeros(graph.num_edges, dtype=bool)
+    for _ in range(_MAX_READMISSION_ROUNDS):
+        grown = inliers | _inliers_at(work, threshold)
+        if inliers.any() and not (grown & ~inliers).any():
+            break
+        inliers = grown
+        final = optimizer.optimize(work, inliers.astype(float), plain)
+        work.set_poses(final.poses)
+    if not inliers.all():
+        final, inliers = _all_in_check(optimizer, work, plain, threshold, final, inliers)
     return RobustResult(final.poses, inliers, final, time.perf_counter() - start)
+
+
+def _all_in_check(optimizer: Optimizer, work: PoseGraph, plain: SolverConfig, threshold: float,
+                  final: OptimizationResult, inliers: np.ndarray
+                  ) -> tuple[OptimizationResult, np.ndarray]:
+    """Solve least squares over every edge from the estimate; keep it if no closure is off.
+
+    When all loop closures pass the inlier test at that optimum, none is an outlier and the
+    graph is solved as a whole (a clean graph reaches the plain optimum).
+    """
+    candidate = optimizer.optimize(work, None, plain)
+    probe = work.copy()
+    probe.set_poses(candidate.poses)
+    if candidate.status != "failed" and np.isfinite(candidate.poses).all() \
+            and _inliers_at(probe, threshold).all():
+        return candidate, np.ones_like(inliers)
+    return final, inliers
+
+
+def _inliers_at(graph: PoseGraph, threshold: float) -> np.ndarray:
+    """Odometry edges and the loop closures whose chi2 at the graph's poses is ``<= threshold``."""
+    squares = weighted_squares(edge_errors(graph), graph.information)
+    return (graph.edge_kind != EdgeKind.LOOP_CLOSURE) | (squares <= threshold)

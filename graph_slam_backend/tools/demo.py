@@ -7,8 +7,8 @@
    between stamps next to the graph nodes, recorded 0.5 s late, and ground truth.
 2. :mod:`graph_slam_backend.bags.replay` feeds it through the back-end with the node's parameters
    (``config/backend.yaml``: keyframes every 0.5 m / 0.35 rad, so keyframes are *not* the
-   simulated nodes and every closure is re-anchored through the odometry; the odometry
-   history is made unbounded so old closures can be re-anchored).
+   simulated nodes and every closure is re-anchored through the odometry history, which
+   keeps the whole run, so closures to any place visited before are re-anchored).
 3. The summary is printed: keyframes, closures, ATE of the raw odometry and of the
    optimized trajectory, and where the PNG and the output bag are.
 
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import shutil
 import sys
 import time
@@ -63,9 +62,7 @@ def run_demo(out: Path, scenario: str = "manhattan", duration_s: float = 400.0,
         wrong_closure_fraction=wrong_closure_fraction, seed=seed), truth,
         source=f"demo:{scenario}")
     config, topics = load_parameters(_parameters_file())
-    config = config.replace(mode="2d" if graph.dim == 2 else "3d",
-                            odometry_history_seconds=math.inf,
-                            odometry_history_size=made.odometry_messages + 16)
+    config = config.replace(mode="2d" if graph.dim == 2 else "3d")
     params = out / "params.yaml"
     params.write_text(parameters_yaml(config))
     result = replay(made.path, config, topics, ReplayOptions(out_dir=out / "replay", quiet=False),

@@ -16,7 +16,7 @@ import json
 import logging
 import sys
 
-from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport, read_g2o, write_g2o
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     report = G2oReport()
     try:
         graph = read_g2o(args.input, report, indefinite=args.indefinite_information)
-    except (OSError, G2oParseError) as exc:
+    except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, never a traceback
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
     config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,

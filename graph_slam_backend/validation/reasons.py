@@ -20,11 +20,18 @@ class Reason(StrEnum):
     NEGATIVE_STAMP = "negative_stamp"
     DUPLICATE_STAMP = "duplicate_stamp"
     OUT_OF_ORDER = "out_of_order"
+    # detail of DUPLICATE_STAMP (and counter odometry_duplicate_stamp_conflict): same stamp,
+    # another pose; the first message wins
+    DUPLICATE_STAMP_CONFLICT = "duplicate_stamp_conflict"
+    STAMP_JUMP = "stamp_jump"  # a held jump in the stamps that later messages contradicted
+    HELD = "held"  # not a rejection: waits for later messages to confirm a jump (see intake)
+    CLOCK_RESET = "clock_reset"  # a queued closure's clock epoch ended before it was covered
     STAMP_ORDER = "stamp_order"
     UNKNOWN_STAMP = "unknown_stamp"
     TOO_OLD = "too_old"
     TOO_NEW = "too_new"
     FUTURE_STAMP = "future_stamp"
+    IN_GAP = "in_gap"  # a closure stamp between odometry messages too far apart to interpolate
     # frames and messages
     BAD_FRAME = "bad_frame"
     BAD_FRAME_ID_STAMP = "bad_frame_id_stamp"
@@ -38,6 +45,8 @@ class Reason(StrEnum):
     TRANSLATION_TOO_LARGE = "translation_too_large"
     ZERO_QUATERNION = "zero_quaternion"
     NON_UNIT_QUATERNION = "non_unit_quaternion"
+    # odometry steps
+    TELEPORT = "teleport"  # an implausible step that the next messages contradicted (a spike)
     # covariances
     NOT_SYMMETRIC = "not_symmetric"
     NEGATIVE_VARIANCE = "negative_variance"
@@ -49,3 +58,4 @@ class Reason(StrEnum):
     QUEUE_FULL = "queue_full"
     SELF_LOOP = "self_loop"
     INCONSISTENT = "inconsistent"
+    ALIASED = "aliased"  # matches a group of closures the gate already rejected

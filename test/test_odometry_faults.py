@@ -1,0 +1,189 @@
+"""Clock and odometry faults: stamp jumps, teleports, spikes, conflicts, trajectory segments."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.geometry import group
+from graph_slam_backend.graph.pose_graph import EdgeKind
+
+T0 = 1_000_000_000_000  # 1000 s
+DT = 100_000_000  # 0.1 s
+HOURS_3 = 3 * 3600 * 10**9
+STEP = 0.3  # m per message: 3 m/s, a keyframe every other message
+
+
+def pose7(x: float, y: float = 0.0, dim: int = 2) -> np.ndarray:
+    """A pose7 at ``(x, y)``, heading along x."""
+    return np.array([x, y, 0.0, 0.0, 0.0, 0.0, 1.0])
+
+
+def cov6() -> np.ndarray:
+    """A small delta covariance."""
+    return np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-5])
+
+
+def backend(dim: int = 2) -> Backend:
+    """A back-end with defaults."""
+    return Backend(BackendConfig(mode=f"{dim}d"))
+
+
+def drive(b: Backend, ks, offset=(0.0, 0.0), stamp0: int = T0):
+    """Send messages ``k`` at ``stamp0 + k DT``, position ``k STEP`` plus ``offset``."""
+    return [b.add_odometry(stamp0 + k * DT, pose7(k * STEP + offset[0], offset[1]), cov6())
+            for k in ks]
+
+
+def kinds(b: Backend) -> list[int]:
+    """The edge kinds of the graph."""
+    return b.graph.edge_kind.tolist()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_one_future_stamp_is_held_then_dropped(dim):
+    b = backend(dim)
+    drive(b, range(20))
+    poses = b.keyframe_poses()
+    out = b.add_odometry(T0 + 20 * DT + HOURS_3, pose7(20 * STEP), cov6())
+    assert not out.accepted and out.reason == "held"
+    assert b.last_odometry_stamp == T0 + 19 * DT
+    np.testing.assert_array_equal(b.keyframe_poses(), poses)
+    outs = drive(b, range(20, 40))
+    assert all(o.accepted for o in outs)
+    c = b.counters
+    assert c["odometry_rejected_stamp_jump"] == 1
+    assert c.get("odometry_rejected_out_of_order", 0) == 0
+    assert c.get("odometry_segments", 0) == 0
+    assert b.last_odometry_stamp == T0 + 39 * DT
+    assert EdgeKind.SEGMENT_LINK not in kinds(b)
+
+
+def test_confirmed_forward_jump_is_a_gap_not_a_segment():
+    b = backend()
+    drive(b, range(10))
+    outs = drive(b, range(10, 20), stamp0=T0 + HOURS_3)
+    assert [o.reason for o in outs[:3]] == ["held"] * 3
+    assert all(o.accepted for o in outs[3:])
+    assert b.last_odometry_stamp == T0 + HOURS_3 + 19 * DT
+    assert b.counters.get("odometry_segments", 0) == 0
+    assert b.counters.get("odometry_rejected_stamp_jump", 0) == 0
+    assert set(kinds(b)) == {EdgeKind.ODOMETRY}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_clock_reset_starts_a_segment_in_a_new_epoch(dim, tmp_path):
+    b = backend(dim)
+    drive(b, range(30))
+    n_before = b.num_keyframes
+    before = b.keyframe_poses()
+    outs = drive(b, range(30, 60), stamp0=10**9 - 30 * DT)  # the clock starts again at 1 s
+    assert [o.reason for o in outs[:3]] == ["held"] * 3
+    assert outs[3].accepted and all(o.accepted for o in outs[4:])
+    c = b.counters
+    assert c["odometry_segments"] == c["odometry_segments_clock_reset"] == 1
+    assert c.get("odometry_rejected_out_of_order", 0) == 0
+    graph = b.graph
+    link = np.flatnonzero(graph.edge_kind == EdgeKind.SEGMENT_LINK)
+    assert link.size == 1 and graph.edge_j[link[0]] == n_before
+    np.testing.assert_allclose(b.keyframe_poses()[:n_before], before)
+    # the path continues: the segment starts at the last trusted pose, then odometry
+    x = b.keyframe_poses()[:, 0]
+    assert np.all(np.diff(x) > 0)
+    last_keyframe = round(b._keyframes.odometry.view()[-1, 0] / STEP)
+    np.testing.assert_allclose(x[-1], (last_keyframe - 1) * STEP, atol=1e-6)  # one step lost
+    assert b.optimize_now().status in ("converged", "max_iterations")
+    np.testing.assert_allclose(b.keyframe_poses()[:, 0][-1], (last_keyframe - 1) * STEP,
+                               atol=1e-3)
+    # stamps are looked up in their epoch
+    stamps = b.keyframe_stamps()
+    assert b._keyframes.nearest(int(stamps[-1])) == b.num_keyframes - 1
+    assert b._keyframes.nearest(int(stamps[n_before - 1])) == n_before - 1
+    # save / load keeps the segment and the epoch; the odometry goes on
+    b.save(tmp_path / "g.g2o")
+    r = Backend.load(tmp_path / "g.g2o", BackendConfig(mode=f"{dim}d"))
+    assert kinds(r) == kinds(b)
+    assert r._keyframes.segment_starts == [n_before]
+    assert r._keyframes.nearest(int(stamps[-1])) == r.num_keyframes - 1
+    assert all(o.accepted for o in drive(r, range(60, 70), stamp0=10**9 - 30 * DT))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("jump", [5.0, 50.0])
+def test_persistent_teleport_starts_a_segment_not_chained_through(dim, jump):
+    b = backend(dim)
+    drive(b, range(30))
+    n_before = b.num_keyframes
+    outs = drive(b, range(30, 60), offset=(jump, 0.0))
+    assert [o.reason for o in outs[:3]] == ["held"] * 3
+    assert all(o.accepted for o in outs[3:])
+    assert b.counters["odometry_segments_teleport"] == 1
+    assert b.counters.get("odometry_rejected_teleport", 0) == 0
+    graph = b.graph
+    link = np.flatnonzero(graph.edge_kind == EdgeKind.SEGMENT_LINK)
+    assert link.size == 1 and graph.edge_j[link[0]] == n_before
+    # the jump is not in the map: the segment starts at the last trusted pose
+    x = b.keyframe_poses()[:, 0]
+    assert np.all(np.diff(x) < 1.0)
+    last_keyframe = round(b._keyframes.odometry.view()[-1, 0] / STEP - jump / STEP)
+    np.testing.assert_allclose(x[-1], (last_keyframe - 1) * STEP, atol=1e-6)  # one step lost
+    b.optimize_now()
+    assert np.all(np.diff(b.keyframe_poses()[:, 0]) < 1.0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_single_spike_is_dropped_and_counted(dim):
+    b = backend(dim)
+    drive(b, range(30))
+    before = b.keyframe_poses()
+    out = b.add_odometry(T0 + 30 * DT, pose7(30 * STEP + 1e5), cov6())
+    assert not out.accepted and out.reason == "held"
+    np.testing.assert_array_equal(b.keyframe_poses(), before)
+    outs = drive(b, range(31, 60))
+    assert all(o.accepted for o in outs)
+    c = b.counters
+    assert c["odometry_rejected_teleport"] == 1
+    assert c.get("odometry_segments", 0) == 0
+    assert set(kinds(b)) == {EdgeKind.ODOMETRY}
+    np.testing.assert_allclose(b.keyframe_poses()[-1, 0], b._keyframes.odometry.view()[-1, 0])
+
+
+def test_duplicate_stamp_conflict_keeps_the_first():
+    b = backend()
+    drive(b, range(10))
+    same = b.add_odometry(T0 + 9 * DT, pose7(9 * STEP), cov6())
+    other = b.add_odometry(T0 + 9 * DT, pose7(9 * STEP + 0.2), cov6())
+    assert same.reason == "duplicate_stamp" and same.detail is None
+    assert other.reason == "duplicate_stamp" and other.detail == "duplicate_stamp_conflict"
+    c = b.counters
+    assert c["odometry_rejected_duplicate_stamp"] == 2
+    assert c["odometry_duplicate_stamp_conflict"] == 1
+    np.testing.assert_allclose(b._intake.last_pose[0], 9 * STEP)
+
+
+def test_small_step_back_is_still_out_of_order():
+    b = backend()
+    drive(b, range(10))
+    out = b.add_odometry(T0 + 5 * DT, pose7(5 * STEP), cov6())
+    assert out.reason == "out_of_order"
+
+
+def test_closure_between_segments_aligns_them():
+    """A loop closure across a teleport segment moves the new segment, the link gives way."""
+    b = Backend(BackendConfig(mode="2d", keyframe_distance=0.0))
+    drive(b, range(20))
+    drive(b, range(20, 40), offset=(5.0, 0.0))  # segment, but the robot really went on
+    assert b.counters["odometry_segments_teleport"] == 1
+    g = group(2)
+    # truth: message k at k * STEP; closure 5 -> 35 says x differs by 30 steps
+    z = np.array([30 * STEP, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    out = b.add_loop_closure(T0 + 5 * DT, T0 + 35 * DT, z, cov6() * 1e-2)
+    assert out.accepted
+    b.optimize_now()
+    stamps = b.keyframe_stamps()
+    k35 = int(np.flatnonzero(stamps == T0 + 35 * DT)[0])
+    k5 = int(np.flatnonzero(stamps == T0 + 5 * DT)[0])
+    rel = g.between(b.keyframe_poses()[k5], b.keyframe_poses()[k35])
+    np.testing.assert_allclose(rel[0], 30 * STEP, atol=1e-3)
