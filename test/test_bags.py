@@ -49,9 +49,13 @@ def _poses(rng: np.random.Generator, n: int) -> np.ndarray:
     return np.concatenate([rng.normal(size=(n, 3)) * 10, _unit_quat(rng, n)], 1)
 
 
-@pytest.fixture(scope="module")
-def sample_bag(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """A bag with pose-with-covariance, path and transform messages, and what was written."""
+@pytest.fixture(scope="module", params=[None, "zstd"], ids=["uncompressed", "zstd"])
+def sample_bag(request, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A bag with pose-with-covariance, path and transform messages, and what was written.
+
+    Written uncompressed and with zstd chunks (what replay's output bag uses): every reader
+    below must read both alike.
+    """
     rng = np.random.default_rng(3)
     types = RosbagsTypes(jazzy_typestore())
     path = tmp_path_factory.mktemp("bags") / "sample"
@@ -59,7 +63,7 @@ def sample_bag(tmp_path_factory: pytest.TempPathFactory) -> dict:
     covs = rng.normal(size=(20, 36))
     stamps = 1_000_000_000_000 + np.arange(20, dtype=np.int64) * 50_000_000 + 7
     written = []
-    with BagWriter(path, custom_data={"purpose": "test"}) as writer:
+    with BagWriter(path, custom_data={"purpose": "test"}, compression=request.param) as writer:
         writer.add_topic("odometry", PWC)
         writer.add_topic("optimized_path", PATH, LATCHED_QOS)
         writer.add_topic("map_to_odom", TF, make_qos(reliability="best_effort", depth=5))
@@ -75,7 +79,8 @@ def sample_bag(tmp_path_factory: pytest.TempPathFactory) -> dict:
                 t = make_transform_stamped(types, int(stamps[k]), "map", "odom", poses[k])
                 writer.write("map_to_odom", int(stamps[k]), t)
                 written.append(("map_to_odom", int(stamps[k]), t))
-    return {"path": path, "written": written, "poses": poses, "covs": covs, "stamps": stamps}
+    return {"path": path, "written": written, "poses": poses, "covs": covs, "stamps": stamps,
+            "compression": request.param}
 
 
 def _pose7(p) -> list[float]:
@@ -127,6 +132,7 @@ def test_mcap_channels_carry_ros2_profile_and_qos(sample_bag):
         header = reader.get_header()
         summary = reader.get_summary()
     assert header.profile == "ros2"
+    assert {c.compression for c in summary.chunk_indexes} == {sample_bag["compression"] or ""}
     channels = {c.topic: c for c in summary.channels.values()}
     assert {c.message_encoding for c in channels.values()} == {"cdr"}
     assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}

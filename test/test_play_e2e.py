@@ -118,6 +118,49 @@ def test_play_publishes_the_bag(small_bag, installed_prefix, rclpy_context):
     assert clocks[-1] == last_log
 
 
+def test_play_publishes_nav_msgs_odometry_as_recorded(installed_prefix, rclpy_context,
+                                                     tmp_path):
+    """A ``nav_msgs/Odometry`` odometry topic is played with its type and bytes."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from graph_slam_backend.bags.bag_io import BagWriter, jazzy_typestore
+    from msg_adapters import RosbagsTypes, make_odometry
+
+    types = RosbagsTypes(jazzy_typestore())
+    with BagWriter(tmp_path / "odom_bag") as writer:
+        writer.add_topic("odometry", "nav_msgs/msg/Odometry")
+        for k in range(25):
+            t = 2_000_000_000 + k * 20_000_000
+            writer.write("odometry", t, make_odometry(types, t, "odom", "base_link",
+                                                      [0.1 * k, 0, 0, 0, 0, 0, 1], np.eye(6)))
+    node = rclpy.create_node("play_odometry_listener", context=rclpy_context)
+    received: list = []
+    lock = threading.Lock()
+
+    def keep(msg):
+        with lock:
+            received.append(msg)
+
+    node.create_subscription(Odometry, "odometry", keep, QoSProfile(
+        depth=1000, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+    with spinning(node):
+        done = _run([str(installed_prefix.ros2_run("play")), str(tmp_path / "odom_bag"),
+                     "--rate", "4"], installed_prefix.env, timeout=120)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            with lock:
+                if len(received) >= 25:
+                    break
+            time.sleep(0.05)
+    node.destroy_node()
+    assert done.returncode == 0, done.stderr
+    with BagReader(tmp_path / "odom_bag") as bag:
+        expected = [bytes(m.data) for m in bag.messages(["odometry"])]
+    assert [bytes(m) for m in received] == expected
+
+
 @pytest.mark.skipif(not NODE_MODULE.is_file(),
                     reason="graph_slam_backend/node.py (the live node) is not written yet")
 def test_node_over_dds_equals_replay(small_bag, installed_prefix, rclpy_context, tmp_path):

@@ -113,20 +113,22 @@ def test_outputs_and_summary(manhattan_bag, tmp_path):
         inputs = [(m.topic, m.log_time_ns, bytes(m.data)) for m in src.messages()]
     with BagReader(out / "output_bag") as bag:
         topics = bag.topics
-        assert topics["optimized_path"].qos[0].durability.name == "TRANSIENT_LOCAL"
-        assert topics["map_to_odom"].qos[0].durability.name == "TRANSIENT_LOCAL"
-        assert topics["optimized_path"].count == s["optimization"]["paths_published"]
-        assert topics["map_to_odom"].count == s["optimization"]["published"]
+        assert topics["/optimized_path"].qos[0].durability.name == "TRANSIENT_LOCAL"
+        assert topics["/map_to_odom"].qos[0].durability.name == "TRANSIENT_LOCAL"
+        # paths: after optimizations only (within the byte budget), the final one always
+        assert topics["/optimized_path"].count == s["optimization"]["paths_recorded"]
+        assert 1 <= s["optimization"]["paths_recorded"] <= s["optimization"]["runs"]
+        assert s["optimization"]["paths_published"] > s["optimization"]["runs"]
+        assert topics["/map_to_odom"].count == s["optimization"]["published"]
         # the node publishes on keyframes / odometry too, at most every 50 ms (bag time)
         published = s["optimization"]["published"]
-        assert published - manhattan_bag.closure_messages <= topics["corrected_pose"].count
-        assert topics["corrected_pose"].count <= published
+        assert published - manhattan_bag.closure_messages <= topics["/corrected_pose"].count
+        assert topics["/corrected_pose"].count <= published
         assert s["optimization"]["published"] > s["keyframes"]
-        assert topics["optimized_path"].count > s["optimization"]["runs"]
-        copied = [(m.topic, m.log_time_ns, bytes(m.data)) for m in bag.messages(
-            ["odometry", "loop_closure", "ground_truth"])]
-        paths = list(bag.decoded(["optimized_path"]))
-        tf = list(bag.decoded(["map_to_odom"]))[-1][2]
+        copied = [(m.topic.lstrip("/"), m.log_time_ns, bytes(m.data)) for m in bag.messages(
+            ["/odometry", "/loop_closure", "/ground_truth"])]
+        paths = list(bag.decoded(["/optimized_path"]))
+        tf = list(bag.decoded(["/map_to_odom"]))[-1][2]
     assert copied == inputs
     stamps, poses7 = path_to_arrays(paths[-1][2])
     assert np.array_equal(stamps, result.keyframe_stamps_ns)
@@ -140,9 +142,10 @@ def test_outputs_and_summary(manhattan_bag, tmp_path):
                    options=ReplayOptions(out_dir=tmp_path / "again", write_png=False))
     assert np.array_equal(again.optimized, result.optimized)
     with BagReader(tmp_path / "again" / "output_bag") as bag:
-        assert bag.topics["optimized_path"].count == \
-            again.summary["optimization"]["paths_published"]
-        assert bag.topics["odometry"].count == manhattan_bag.odometry_messages
+        assert bag.topics["/optimized_path"].count == \
+            again.summary["optimization"]["paths_recorded"]
+        assert bag.topics["/tf"].count == again.summary["optimization"]["published"]
+        assert bag.topics["/odometry"].count == manhattan_bag.odometry_messages
 
 
 def test_deterministic_and_fast_decode_equals_rosbags(manhattan_bag):

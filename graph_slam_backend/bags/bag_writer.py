@@ -41,6 +41,11 @@ class BagWriter(BagFile):
         ``rosbags`` typestore for serialization and message definitions (default: Jazzy).
     custom_data
         String key/values for ``metadata.yaml``'s ``custom_data``.
+    compression
+        ``'zstd'``: MCAP chunk compression (rosbag2's ``storage`` compression: the bag's
+        metadata says none, the ``.mcap`` chunks are zstd, which rosbags, the ``mcap``
+        readers, ``ros2 bag`` and Foxglove read); ``None``: uncompressed, as
+        ``ros2 bag record`` writes by default.
     """
 
     def __init__(
@@ -48,11 +53,18 @@ class BagWriter(BagFile):
         path: str | Path,
         typestore: Any = None,
         custom_data: Mapping[str, str] | None = None,
+        compression: str | None = None,
     ) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
+        if compression not in (None, "zstd"):
+            raise ValueError(f"compression must be None or 'zstd', got {compression!r}")
         self.path = Path(path)
-        super().__init__(Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP))
+        handle = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compression == "zstd":
+            handle.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        super().__init__(handle)
+        self.compression = compression
         self.typestore = typestore or jazzy_typestore()
         self._custom = dict(custom_data or {})
         self._connections: dict[str, Any] = {}

@@ -26,17 +26,24 @@ worker does.  ``--outputs optimizations`` records them after optimizations only.
 * ``corrected_pose`` (``geometry_msgs/PoseWithCovarianceStamped``): the latest odometry pose
   in the map frame with its covariance (:meth:`Backend.corrected_pose`);
 * ``map_to_odom`` (``geometry_msgs/TransformStamped`` map -> odom, stamped with the latest
-  odometry stamp), transient local.
+  odometry stamp), transient local, and the same transform on ``/tf``;
+* ``graph_markers`` (``visualization_msgs/MarkerArray``) with every ``optimized_path``.
+
+The path and the markers hold every keyframe: they are recorded after optimizations, within
+a byte budget (``--path-budget``, default 1: at most about as many bytes as the input), so
+that the output bag grows linearly with the duration; ``--path-on-keyframes`` records them
+whenever the node publishes them (see :mod:`~graph_slam_backend.bags.replay_outputs`).
 
 After the last message one final optimization runs (always, as the node's ``~/optimize``
 service does, if the graph has edges) and the outputs are published once more.
 
 Outputs in ``OUT_DIR`` (default ``replay_output/<bag name>``):
 
-* ``output_bag/``: rosbag2 (MCAP) bag with every input topic (raw copies, same record times
-  and QoS) plus the three outputs;
+* ``output_bag/``: rosbag2 (MCAP, zstd chunks) bag with every input topic (raw copies,
+  same record times and QoS, names made absolute) plus the outputs;
 * ``graph.g2o``: the final graph; ``trajectory.tum``: the optimized keyframes
   (``stamp_s x y z qx qy qz qw``, map frame); ``odometry.tum``: their raw odometry poses;
+  ``ground_truth.tum``: the ground truth at the keyframe stamps (when the bag has it);
 * ``trajectory.png``: before/after optimization with the loop closures;
 * ``summary.json``: messages read, keyframes, closures accepted / rejected with the
   back-end's reasons, optimization runs, final chi2, timing, and ATE / RPE against ground
@@ -68,7 +75,7 @@ from graph_slam_backend.backend.session import (
 from graph_slam_backend.bags.replay_cli import build_parser, main
 from graph_slam_backend.bags.replay_files import prepare_out_dir, write_files, write_tum
 from graph_slam_backend.bags.replay_inputs import NoInputMessagesError, input_topics
-from graph_slam_backend.bags.replay_outputs import _Outputs, open_output_bag
+from graph_slam_backend.bags.replay_outputs import GraphRecording, _Outputs, open_output_bag
 from graph_slam_backend.bags.replay_params import ReplayTopics, load_parameters
 from graph_slam_backend.bags.replay_summary import RunRecord, build_summary
 from graph_slam_backend.bags.replay_truth import accuracy, read_ground_truth
@@ -117,6 +124,13 @@ class ReplayOptions:
         ``'node'``: record the outputs when the node publishes them (after every
         optimization, and after new keyframes / closures / odometry, coalesced to one per
         50 ms of bag time); ``'optimizations'``: only after optimizations (smaller bags).
+    path_on_keyframes, path_budget
+        When ``optimized_path`` and ``graph_markers`` are recorded
+        (:class:`~graph_slam_backend.bags.replay_outputs.GraphRecording`): by default after
+        optimizations, within ``path_budget`` times the input bytes; ``path_on_keyframes``:
+        whenever the node publishes them (the bag grows with the square of the duration).
+    compression
+        Chunk compression of the output bag (``'zstd'``, or ``None``).
     fast_decode
         Decode odometry / closures with
         :func:`~graph_slam_backend.bags.bag_io.decode_pose_with_covariance` (else ``rosbags``'
@@ -132,10 +146,14 @@ class ReplayOptions:
     final_optimization: bool = True
     fast_decode: bool = True
     outputs: str = "node"
+    path_on_keyframes: bool = False
+    path_budget: float = 1.0
+    compression: str | None = "zstd"
 
     def __post_init__(self) -> None:
         if self.outputs not in ("node", "optimizations"):
             raise ValueError(f"outputs must be 'node' or 'optimizations', got {self.outputs!r}")
+        self.recording = GraphRecording(self.path_on_keyframes, self.path_budget)
 
 
 @dataclass
@@ -152,6 +170,9 @@ class ReplayResult:
         Keyframe stamps ``(N,)``, optimized poses and raw odometry poses ``(N, 3|7)``.
     ground_truth
         ``(stamps (K,), poses (K, 3|7))`` from the bag, or ``None``.
+    ground_truth_at_keyframes
+        ``(stamps (M,), poses7 (M, 7))``: the ground truth interpolated at the keyframe
+        stamps inside its time range (what the ATE compares), or ``None``.
     optimizations
         Every optimization (timer ticks and the final one), in order.
     final_path
@@ -169,6 +190,7 @@ class ReplayResult:
     optimizations: list[OptimizationSummary] = field(default_factory=list)
     final_path: tuple[np.ndarray, np.ndarray] | None = None
     outputs: dict[str, Path] = field(default_factory=dict)
+    ground_truth_at_keyframes: tuple[np.ndarray, np.ndarray] | None = None
 
 
 # ----------------------------------------------------------------------------- replay
@@ -187,11 +209,11 @@ class _Run:
         self.timing = {"optimize": 0.0, "outputs": 0.0}
         self.last_log: int | None = None
 
-    def publish(self, now_ns: int) -> None:
+    def publish(self, now_ns: int, optimized: bool = False, final: bool = False) -> None:
         """Record the pending outputs at ``now_ns`` (bag time), as the node publishes them."""
         t0 = time.perf_counter()
         due = self.session.take_outputs()
-        self.outputs.publish(now_ns, due.graph, due.pose)
+        self.outputs.publish(now_ns, due.graph, due.pose, optimized, final)
         self.session.published(now_ns)
         self.timing["outputs"] += time.perf_counter() - t0
 
@@ -202,9 +224,9 @@ class _Run:
         self.timing["optimize"] += time.perf_counter() - t0
         if summary is not None:
             self.record.optimizations.append(summary)
-            self.publish(now_ns)
+            self.publish(now_ns, optimized=True, final=force)
 
-    def feed(self, reader: Any, wanted: list[str] | None, writer: Any, replaced: set[str],
+    def feed(self, reader: Any, wanted: list[str] | None, writer: Any, copied: dict[str, str],
              bar: Any) -> None:
         """Every message of the bag, in log-time order, through the session."""
         session, names, counts = self.session, self.record.names, self.record.counts
@@ -221,8 +243,9 @@ class _Run:
                 self.optimize(tick)
             self.last_log = log_time
             counts[topic] = counts.get(topic, 0) + 1
-            if writer is not None and topic not in replaced:
-                writer.write_raw(topic, log_time, data)
+            self.outputs.input_bytes += len(data)
+            if writer is not None and topic in copied:
+                writer.write_raw(copied[topic], log_time, data)
             if topic == odo_name or topic == loop_name:
                 role = ODOMETRY if topic == odo_name else LOOP_CLOSURE
                 try:
@@ -294,14 +317,15 @@ def replay(
         run = _Run(config, opts, RunRecord(bag, params_path, topics, names,
                                            bag_warnings=list(reader.warnings),
                                            damage=reader.damage))
-        writer, replaced = None, set()
+        writer, copied = None, {}
         if out_dir is not None and opts.write_bag:
-            writer, replaced = open_output_bag(out_dir / "output_bag", reader, bag, topics)
-        run.outputs = _Outputs(run.session.backend, topics, writer)
+            writer, copied = open_output_bag(out_dir / "output_bag", reader, bag, topics, config,
+                                             opts.compression)
+        run.outputs = _Outputs(run.session.backend, topics, writer, opts.recording)
         wanted = None if writer is not None else [n for n in names.values() if n is not None]
         bar = _progress_bar(opts, reader.count(wanted))
         try:
-            run.feed(reader, wanted, writer, replaced, bar)
+            run.feed(reader, wanted, writer, copied, bar)
             run.finish()
         except BaseException:
             if writer is not None:
@@ -358,10 +382,11 @@ def _result(run: _Run, ground_truth: Any, out_dir: Path | None) -> ReplayResult:
         optimizations=run.record.optimizations, final_path=run.outputs.final_path(),
     )
     if ground_truth is not None and stamps.size:
-        run.record.accuracy, _ = accuracy(stamps, optimized, odometry, ground_truth,
-                                          backend.dim)
+        run.record.accuracy, result.ground_truth_at_keyframes = accuracy(
+            stamps, optimized, odometry, ground_truth, backend.dim)
     run.record.ticks = run.session.timer_ticks_seen
     run.record.published, run.record.paths = run.outputs.published, run.outputs.paths
+    run.record.paths_recorded = run.outputs.paths_recorded
     result.summary = build_summary(run.session, run.record)
     if out_dir is not None:
         result.outputs = write_files(out_dir, result, run.opts)

@@ -7,7 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
-from graph_slam_backend.bags.replay_params import load_parameters
+from graph_slam_backend.bags.replay_params import DEFAULT_NODE_NAME, load_parameters
 from graph_slam_backend.bags.replay_summary import print_summary
 
 __all__ = ["build_parser", "main"]
@@ -24,8 +24,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("bag", help="rosbag2 folder or .mcap file")
     parser.add_argument("--params", metavar="YAML",
                         help="ROS 2 parameters file of the node (default: built-in defaults)")
-    parser.add_argument("--node-name", metavar="NAME",
-                        help="node entry of the parameters file to use")
+    parser.add_argument("--node-name", metavar="NAME", default=DEFAULT_NODE_NAME,
+                        help="read the parameters file as this node would (its own and the "
+                             "wildcard entries; a bare name matches in any namespace, "
+                             "/ns/name that node only; default %(default)s)")
     parser.add_argument("--odometry-topic", metavar="TOPIC",
                         help="override the odometry topic (default: from the parameters, "
                              "else 'odometry')")
@@ -41,12 +43,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--outputs", choices=("node", "optimizations"), default="node",
                         help="record the outputs when the node publishes them (default) or "
                              "only after optimizations (smaller output bag)")
+    parser.add_argument("--path-on-keyframes", action="store_true",
+                        help="record optimized_path and graph_markers whenever the node "
+                             "publishes them, also on new keyframes (the bag grows with the "
+                             "square of the duration)")
+    parser.add_argument("--path-budget", type=float, default=1.0, metavar="RATIO",
+                        help="record optimized_path and graph_markers after an optimization "
+                             "while their bytes stay within RATIO x the input bytes read so "
+                             "far (default 1; inf: after every optimization); the final "
+                             "path is always recorded")
+    parser.add_argument("--no-compression", action="store_true",
+                        help="write the output bag's MCAP chunks uncompressed (default zstd)")
     parser.add_argument("--no-png", action="store_true", help="do not write the PNG")
     parser.add_argument("--slow-decode", action="store_true",
                         help="decode with rosbags' deserialize_cdr (reference path)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     return parser
-
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,7 +82,10 @@ def main(argv: list[str] | None = None) -> int:
             bag, config, topics,
             ReplayOptions(out_dir=out_dir, write_bag=not args.no_bag, write_png=not args.no_png,
                           overwrite=args.overwrite, quiet=args.quiet,
-                          fast_decode=not args.slow_decode, outputs=args.outputs),
+                          fast_decode=not args.slow_decode, outputs=args.outputs,
+                          path_on_keyframes=args.path_on_keyframes,
+                          path_budget=args.path_budget,
+                          compression=None if args.no_compression else "zstd"),
             params_path=args.params,
         )
     except (OSError, ValueError, ReaderError, WriterError) as exc:

@@ -14,7 +14,7 @@ from graph_slam_backend.graph.pose_graph import EdgeKind
 if TYPE_CHECKING:
     from graph_slam_backend.bags.replay import ReplayOptions, ReplayResult
 
-__all__ = ["prepare_out_dir", "reasons", "write_files", "write_tum"]
+__all__ = ["plot_title", "prepare_out_dir", "reasons", "write_files", "write_tum"]
 
 NS = 1_000_000_000
 
@@ -36,8 +36,8 @@ def write_tum(path: str | Path, stamps_ns: np.ndarray, poses7: np.ndarray) -> Pa
 
 def prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    ours = ("output_bag", "graph.g2o", "trajectory.tum", "odometry.tum", "trajectory.png",
-            "summary.json")
+    ours = ("output_bag", "graph.g2o", "trajectory.tum", "odometry.tum", "ground_truth.tum",
+            "trajectory.png", "summary.json")
     existing = [name for name in ours if (out_dir / name).exists()]
     if existing and not overwrite:
         raise FileExistsError(
@@ -65,6 +65,9 @@ def write_files(out_dir: Path, result: ReplayResult, opts: ReplayOptions) -> dic
                                         pose_to_pose7(result.optimized, b.dim))
     files["odometry_tum"] = write_tum(out_dir / "odometry.tum", result.keyframe_stamps_ns,
                                       pose_to_pose7(result.odometry, b.dim))
+    if result.ground_truth_at_keyframes is not None:
+        files["ground_truth_tum"] = write_tum(out_dir / "ground_truth.tum",
+                                              *result.ground_truth_at_keyframes)
     if opts.write_png:
         files["png"] = _plot(out_dir / "trajectory.png", result)
     return files
@@ -96,12 +99,30 @@ def _plot(path: Path, result: ReplayResult) -> Path:
                 optimized, a_opt)
             truth = gt[:, :2] if b.dim == 2 else gt[:, :3]
     k = 2 if b.dim == 2 else 3
-    counters = b.counters
-    rejected_count = sum(reasons(counters, "closures_rejected_").values())
-    title = (f"{b.num_keyframes} keyframes, {counters.get('closures_accepted', 0)} loop "
-             f"closures accepted, {rejected_count} rejected")
+    n = optimized.shape[0]
+    loops, rejected = _drawable(loops, n), _drawable(rejected, n)
     return plot_trajectory(path, odometry[:, :k], optimized[:, :k], loops, rejected, truth,
-                           title=title)
+                           title=plot_title(n, len(loops), len(rejected), result.summary))
+
+
+def _drawable(pairs: np.ndarray, n: int) -> np.ndarray:
+    """Keep the keyframe index pairs that can be drawn (both ends among ``n`` keyframes)."""
+    p = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    return p[((p >= 0) & (p < n)).all(axis=1)]
+
+
+def plot_title(keyframes: int, loops: int, rejected: int, summary: dict) -> str:
+    """Build the PNG's title: the counts drawn (as the legend), all rejected, the ATE."""
+    total = (summary.get("closures") or {}).get("rejected", rejected)
+    text = (f"{keyframes} keyframes, {loops} loop closures in the graph, {rejected} rejected "
+            f"drawn")
+    if total > rejected:
+        text += f" ({total} rejected in all; the recent ones between keyframes are drawn)"
+    ate = (summary.get("accuracy") or {}).get("ate_rmse_m")
+    if ate:
+        text += (f"\nATE RMSE (aligned): raw odometry {ate['raw_odometry']:.3f} m -> "
+                 f"optimized {ate['optimized']:.3f} m")
+    return text
 
 
 def reasons(counters: dict[str, int], prefix: str) -> dict[str, int]:

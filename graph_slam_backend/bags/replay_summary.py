@@ -32,8 +32,9 @@ class RunRecord:
         Every optimization run, in order.
     ticks
         Emulated timer ticks.
-    published, paths
-        Output publications, and those with an ``optimized_path``.
+    published, paths, paths_recorded
+        Output publications, those with an ``optimized_path``, and the paths recorded in
+        the output bag (:class:`~graph_slam_backend.bags.replay_outputs.GraphRecording`).
     timing
         ``wall_s``, ``optimize_s``, ``outputs_s``, ``ingest_s``, ``bag_duration_s``.
     accuracy
@@ -51,6 +52,7 @@ class RunRecord:
     ticks: int = 0
     published: int = 0
     paths: int = 0
+    paths_recorded: int = 0
     timing: dict[str, float] = field(default_factory=dict)
     accuracy: dict[str, Any] = field(default_factory=dict)
     bag_warnings: list[str] = field(default_factory=list)
@@ -108,6 +110,7 @@ def build_summary(session: Session, run: RunRecord) -> dict:
             "solver_time_s": sum(s.time_ms for s in optimizations) / 1e3,
             "published": run.published,
             "paths_published": run.paths,
+            "paths_recorded": run.paths_recorded,
         },
         "final": None if final is None else {
             "status": final.status,

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.geometry import pose7_to_pose
+from graph_slam_backend.geometry import pose7_to_pose, pose_to_pose7
 
 __all__ = ["GROUND_TRUTH_TYPES", "accuracy", "read_ground_truth"]
 
@@ -52,7 +52,16 @@ def accuracy(
     ground_truth: tuple[np.ndarray, np.ndarray],
     dim: int,
 ) -> tuple[dict, np.ndarray | None]:
-    """ATE / RPE of the raw odometry and of the optimized keyframes against ground truth."""
+    """ATE / RPE of the raw odometry and of the optimized keyframes against ground truth.
+
+    Returns
+    -------
+    accuracy : dict
+        The ``summary.json`` entry.
+    reference : tuple or None
+        ``(stamps (M,), poses7 (M, 7))``: the ground truth at the keyframe stamps inside its
+        time range (what the errors compare against), or ``None``.
+    """
     from graph_slam_backend.eval.trajectory_metrics import (
         absolute_trajectory_error,
         interpolate_reference,
@@ -74,5 +83,5 @@ def accuracy(
             "rpe": relative_pose_error(est, ref).to_dict(),
         }
     out["ate_rmse_m"] = {k: out[k]["ate"]["rmse_m"] for k in ("raw_odometry", "optimized")}
-    return out, ref
+    return out, (keyframe_stamps[mask], pose_to_pose7(ref, dim))
 

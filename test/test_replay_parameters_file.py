@@ -1,0 +1,96 @@
+"""Replay reads the node's parameters file as the node does (``ros2 param dump`` style too).
+
+Node-name sections (``/graph_slam_backend``, namespaced, nested), wildcards (``/**``,
+``/**/name``), ROS-level keys (``use_sim_time``, nested ``qos_overrides``) accepted and named
+once in the log, ``--node-name`` choosing the entry.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from graph_slam_backend.backend.config import ConfigError
+from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
+from graph_slam_backend.bags.replay_params import load_parameters, node_parameters
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: What ``ros2 param dump /graph_slam_backend`` writes (abridged), plus another node.
+DUMP = {
+    "/graph_slam_backend": {"ros__parameters": {
+        "optimization_period": 2.5,
+        "odometry_topic": "/robot/odom",
+        "use_sim_time": True,
+        "start_type_description_service": True,
+        "qos_overrides": {"/parameter_events": {"publisher": {
+            "depth": 1000, "durability": "volatile", "history": "keep_last",
+            "reliability": "reliable"}}},
+    }},
+    "/other_node": {"ros__parameters": {"optimization_period": 99.0}},
+    "/**": {"ros__parameters": {"optimization_period": 7.0, "map_frame": "world"}},
+}
+
+
+def _write(tmp_path: Path, data: dict) -> Path:
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def test_param_dump_file_resolves_as_the_node(tmp_path, caplog):
+    path = _write(tmp_path, DUMP)
+    with caplog.at_level(logging.WARNING, logger="graph_slam_backend.bags.replay"):
+        config, topics = load_parameters(path)  # default node name: graph_slam_backend
+    assert config.optimization_period == 2.5  # its own entry beats the wildcard
+    assert config.map_frame == "world"  # the wildcard applies too
+    assert topics.odometry == "/robot/odom"
+    notes = [r.getMessage() for r in caplog.records]
+    assert len(notes) == 1
+    assert "qos_overrides" in notes[0] and "use_sim_time" in notes[0]
+    other, _ = load_parameters(path, "other_node")
+    assert other.optimization_period == 99.0 and other.map_frame == "world"
+    nobody, _ = load_parameters(path, "somebody_else")
+    assert nobody.optimization_period == 7.0
+
+
+def test_namespaces_wildcards_and_errors():
+    nested = {"robot": {"graph_slam_backend": {"ros__parameters": {"optimization_period": 3.0}}},
+              "/**/graph_slam_backend": {"ros__parameters": {"max_iterations": 5}}}
+    assert node_parameters(nested) == {"max_iterations": 5, "optimization_period": 3.0}
+    assert node_parameters(nested, "/robot/graph_slam_backend")["optimization_period"] == 3.0
+    assert "optimization_period" not in node_parameters(nested, "/other/graph_slam_backend")
+    with pytest.raises(ConfigError, match="no entry applies to node 'graph_slam_backend'"):
+        node_parameters({"my_slam": {"ros__parameters": {}}})
+
+
+def test_unknown_keys_are_still_refused(tmp_path):
+    path = _write(tmp_path, {"/**": {"ros__parameters": {"no_such_parameter": 1}}})
+    with pytest.raises(ConfigError, match="unknown parameter"):
+        load_parameters(path)
+
+
+def test_cli_node_name_with_a_dump_file(tmp_path):
+    graph, truth = simulate_source("manhattan", 30, seed=2)
+    made = write_bag(graph, tmp_path / "bag", MakeBagConfig(rate_hz=5.0), truth)
+    dump = {"/ns/my_backend": {"ros__parameters": {
+        **made.backend_config().__dict__, "use_sim_time": True,
+        "qos_overrides": {"/odometry": {"subscription": {"depth": 50}}}}}}
+    path = _write(tmp_path, dump)
+    base = [sys.executable, "-m", "graph_slam_backend.replay", str(made.path), "--params",
+            str(path), "--no-png", "--no-bag"]
+    refused = subprocess.run(base + ["--out", str(tmp_path / "a")], capture_output=True,
+                             text=True, cwd=REPO)
+    assert refused.returncode == 2 and "--node-name" in refused.stderr
+    done = subprocess.run(base + ["--out", str(tmp_path / "b"), "--node-name", "my_backend"],
+                          capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr.count("do not apply offline") == 1
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["keyframes"] == 30
