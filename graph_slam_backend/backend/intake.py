@@ -64,7 +64,6 @@ from graph_slam_backend.backend.segments import (
     SegmentCause,
     StampOrder,
     classify_stamp,
-    cut_history,
     is_plausible_step,
     is_step_outlier,
     segment_link_information,
@@ -322,7 +321,7 @@ class OdometryIntake(BackendPart):
         else:
             self._counters.count("odometry_clock_resets")
             if self._restart_pending:  # resumed with 'restart': the restart links it already
-                cut_history(self._history, clock_reset=True)
+                self._history.mark_break(clock_reset=True)
                 self._store.begin_epoch()
                 outcome = self._take(first)
             else:
@@ -336,7 +335,7 @@ class OdometryIntake(BackendPart):
 
     def _start_segment(self, m: HeldMessage, cause: SegmentCause) -> int:
         """Start a new segment at ``m``: a keyframe at the last trusted pose, weakly linked."""
-        cut_history(self._history, clock_reset=cause == SegmentCause.CLOCK_RESET)
+        self._history.mark_break(clock_reset=cause == SegmentCause.CLOCK_RESET)
         if cause == SegmentCause.CLOCK_RESET:
             self._store.begin_epoch()
         index = self._store.add_segment_start(m.stamp, m.pose, self.rel.copy(), self._link_info)

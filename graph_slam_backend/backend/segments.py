@@ -46,7 +46,7 @@ weak information of ``segment_link_stddev``: the problem stays well posed and th
 continues, and loop closures between segments align them (the link gives way).  The link is
 never a consistency-gate candidate nor counted as a loop closure; robust kernels treat it as
 odometry (none by default; a kernel on the odometry would only weaken it further).  The
-odometry history is cut at a segment start (:func:`cut_history`) so that no closure is
+odometry history is cut at a segment start (``OdometryHistory.mark_break``) so that no closure is
 re-anchored by interpolating across it.  Counters: ``odometry_segments`` and
 ``odometry_segments_<cause>`` (``teleport``, ``clock_reset``), ``odometry_held``.
 """
@@ -61,7 +61,6 @@ import numpy as np
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.measurements import edge_information
-from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.noise.information import CovarianceLimits
 from graph_slam_backend.noise.propagation import stddev_covariance
 from graph_slam_backend.validation.reasons import Reason
@@ -75,7 +74,6 @@ __all__ = [
     "SegmentCause",
     "StampOrder",
     "classify_stamp",
-    "cut_history",
     "is_plausible_step",
     "is_step_outlier",
     "segment_link_information",
@@ -213,21 +211,6 @@ def segment_link_information(
     """Information of a segment link, from ``segment_link_stddev``."""
     cov = stddev_covariance(config.segment_link_stddev, config.dim)
     return edge_information(cov, config.dim, limits, "segment_link_stddev")
-
-
-def cut_history(history: OdometryHistory, clock_reset: bool) -> None:
-    """Cut the odometry history at a segment start: no interpolation across it.
-
-    ``OdometryHistory.mark_break(clock_reset)`` (a clock reset also starts a new clock
-    epoch; the older messages are kept, in their epoch); a stand-in for a history without
-    it clears the history (closures older than the segment then resolve only at keyframe
-    stamps).
-    """
-    mark_break = getattr(history, "mark_break", None)
-    if mark_break is None:
-        history.clear()
-    else:
-        mark_break(clock_reset=clock_reset)
 
 
 def step_size(distance: float, angle: float) -> str:
