@@ -20,15 +20,14 @@ as one ``time.perf_counter()`` interval:
    ``--period`` s of bag time, the node's outputs recorded when the node would publish
    them (``--outputs``), g2o / TUM / PNG / summary.
 
-The back-end parameters are ``config/backend.yaml`` with an unbounded odometry history
-(so closures to old places can be re-anchored).  Prints a markdown report on stdout.
+The back-end parameters are ``config/backend.yaml`` (its odometry history is unbounded, so
+closures to old places are re-anchored).  Prints a markdown report on stdout.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import sys
 import tempfile
@@ -138,9 +137,7 @@ def main(argv: list[str] | None = None) -> int:
          f"written in {t2 - t1:.1f} s")
 
     config, topics = load_parameters(REPO / "config" / "backend.yaml")
-    config = config.replace(mode="2d" if graph.dim == 2 else "3d",
-                            odometry_history_seconds=math.inf,
-                            odometry_history_size=made.odometry_messages + 16)
+    config = config.replace(mode="2d" if graph.dim == 2 else "3d")
 
     _log("reading ...")
     report["read"] = bench_read(bag)

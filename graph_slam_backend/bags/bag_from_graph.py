@@ -100,8 +100,6 @@ class MakeBagResult:
             "keyframe_angle": 4.0,
             "keyframe_time": self.node_period_ns / NS,
             "odometry_covariance": self.config.odometry_covariance,
-            "odometry_history_seconds": math.inf,
-            "odometry_history_size": max(20000, self.odometry_messages + 16),
             "closure_queue_size": max(100, self.closure_messages + 1),
             "min_variance": float(min(1e-9, 0.01 * diag.min())),
             "max_variance": float(max(1e6, 100.0 * diag.max())),
