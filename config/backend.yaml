@@ -17,6 +17,13 @@
     # '2d': poses (x, y, theta), only the (x, y, yaw) part of inputs is used; '3d': full SE(3)
     # poses. One of: 2d, 3d.
     mode: "2d"
+    # mode '2d': warn once (and count odometry_out_of_plane) when an odometry pose is farther
+    # than this (m) along z from the first one: the input is 3D and is being flattened (use
+    # mode '3d'). .inf disables.
+    planar_z_tolerance: 0.2
+    # mode '2d': the same when an odometry orientation is tilted (roll / pitch) by more than
+    # this (rad) against the first one. .inf disables.
+    planar_tilt_tolerance: 0.15
 
     # --- Keyframes ------------------------------------------------------------------------
     # A new keyframe once the robot has moved at least this far (m) since the last keyframe. 0
@@ -186,3 +193,24 @@
     # Node: warn (throttled) when no odometry message arrived for this many seconds after the
     # first one (steady clock); 0 disables the warning.
     odometry_timeout: 5.0
+    # Node: message type of the odometry topic: 'pose_with_covariance'
+    # (geometry_msgs/PoseWithCovarianceStamped), 'odometry' (nav_msgs/Odometry: pose, pose
+    # covariance, child_frame_id checked against base_frame), or 'auto' (the type of the
+    # publishers on the topic, re-checked every second while none is matched). One of: auto,
+    # pose_with_covariance, odometry.
+    odometry_message_type: "auto"
+    # Node: reliability of the odometry subscription: 'reliable', 'best_effort' (matches
+    # reliable and best-effort publishers, but drops what arrives before it has matched a new
+    # publisher), or 'auto' (reliable until a best-effort publisher, e.g. with sensor-data
+    # QoS, is on the topic, best effort from then on). One of: auto, reliable, best_effort.
+    odometry_reliability: "auto"
+    # Node: corrected_pose is published for every accepted odometry message, decimated to at
+    # most this rate (Hz, on the message stamps); .inf: every message.
+    corrected_pose_max_rate: 200.0
+    # Node: map_to_odom (and /tf) is republished this often (s, steady clock), also when
+    # odometry stops; 0 disables the periodic republication (then only on changes).
+    tf_publish_period: 0.05
+    # Node: map_to_odom is stamped this far (s) after the latest odometry stamp (plus the time
+    # since that message arrived), as slam_toolbox post-dates it, so that tf lookups at the
+    # current time succeed.
+    transform_timeout: 0.2

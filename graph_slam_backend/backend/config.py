@@ -45,6 +45,7 @@ UNKNOWN_ODOMETRY_POLICIES = ("default", "reject")
 UNKNOWN_LOOP_POLICIES = ("reject", "default")
 SOLVER_ALGORITHMS = ("auto", "gn", "lm")
 RESUME_ODOMETRY_MODES = ("continue", "restart")
+ODOMETRY_MESSAGE_TYPES = ("auto", "pose_with_covariance", "odometry")
 #: The shortest autosave period (seconds; 0 is off): a save rewrites the whole graph.
 MIN_AUTOSAVE_PERIOD = 1.0
 #: Robust kernels of :mod:`graph_slam_backend.solver.kernels` (kept here: this module stays light).
@@ -90,6 +91,19 @@ class BackendConfig:
         "'2d': poses (x, y, theta), only the (x, y, yaw) part of inputs is used; "
         "'3d': full SE(3) poses.",
         choices=MODES, section="Problem",
+    )
+    planar_z_tolerance: float = _param(
+        0.2,
+        "mode '2d': warn once (and count odometry_out_of_plane) when an odometry pose is "
+        "farther than this (m) along z from the first one: the input is 3D and is being "
+        "flattened (use mode '3d'). .inf disables.",
+        positive=True, allow_inf=True,
+    )
+    planar_tilt_tolerance: float = _param(
+        0.15,
+        "mode '2d': the same when an odometry orientation is tilted (roll / pitch) by more "
+        "than this (rad) against the first one. .inf disables.",
+        positive=True, allow_inf=True,
     )
     keyframe_distance: float = _param(
         0.5,
@@ -350,6 +364,41 @@ class BackendConfig:
         5.0,
         "Node: warn (throttled) when no odometry message arrived for this many seconds "
         "after the first one (steady clock); 0 disables the warning.",
+        minimum=0.0,
+    )
+    odometry_message_type: str = _param(
+        "auto",
+        "Node: message type of the odometry topic: 'pose_with_covariance' "
+        "(geometry_msgs/PoseWithCovarianceStamped), 'odometry' (nav_msgs/Odometry: pose, pose "
+        "covariance, child_frame_id checked against base_frame), or 'auto' (the type of the "
+        "publishers on the topic, re-checked every second while none is matched).",
+        choices=ODOMETRY_MESSAGE_TYPES,
+    )
+    odometry_reliability: str = _param(
+        "auto",
+        "Node: reliability of the odometry subscription: 'reliable', 'best_effort' (matches "
+        "reliable and best-effort publishers, but drops what arrives before it has matched "
+        "a new publisher), or 'auto' (reliable until a best-effort publisher, e.g. with "
+        "sensor-data QoS, is on the topic, best effort from then on).",
+        choices=("auto", "reliable", "best_effort"),
+    )
+    corrected_pose_max_rate: float = _param(
+        200.0,
+        "Node: corrected_pose is published for every accepted odometry message, decimated to "
+        "at most this rate (Hz, on the message stamps); .inf: every message.",
+        positive=True, allow_inf=True,
+    )
+    tf_publish_period: float = _param(
+        0.05,
+        "Node: map_to_odom (and /tf) is republished this often (s, steady clock), also when "
+        "odometry stops; 0 disables the periodic republication (then only on changes).",
+        minimum=0.0,
+    )
+    transform_timeout: float = _param(
+        0.2,
+        "Node: map_to_odom is stamped this far (s) after the latest odometry stamp (plus the "
+        "time since that message arrived), as slam_toolbox post-dates it, so that tf "
+        "lookups at the current time succeed.",
         minimum=0.0,
     )
 

@@ -47,6 +47,9 @@ from graph_slam_backend.backend.facade import (
     OptimizationSnapshot,
     OptimizationSummary,
 )
+from graph_slam_backend.backend.outcomes import CorrectedPose
+from graph_slam_backend.backend.planar_motion import PlanarMotionWatch
+from graph_slam_backend.backend.pose_stream import CorrectedPoseStream
 from graph_slam_backend.backend.stamp_gaps import StampGapCounter
 from graph_slam_backend.validation.reasons import Reason
 
@@ -92,11 +95,17 @@ class SessionConfig:
     outputs_on_input
         Messages make outputs due (the node); ``False``: only optimizations do (replay's
         ``--outputs optimizations``).
+    pose_per_message
+        ``corrected_pose`` is not coalesced: one per accepted odometry message (decimated to
+        ``corrected_pose_max_rate``), computed when the message is taken and handed out in
+        :attr:`Outputs.poses` (the node); ``False``: the latest pose with the coalesced
+        outputs (:attr:`Outputs.pose`).
     """
 
     publish_min_interval_s: float = PUBLISH_MIN_INTERVAL_S
     publish_max_duty: float = PUBLISH_MAX_DUTY
     outputs_on_input: bool = True
+    pose_per_message: bool = False
 
     def __post_init__(self) -> None:
         if not self.publish_min_interval_s >= 0.0:
@@ -115,14 +124,17 @@ class Outputs:
     graph
         ``optimized_path`` and ``graph_markers``.
     pose
-        ``corrected_pose``.  ``map_to_odom`` goes with either.
+        ``corrected_pose`` (the latest).  ``map_to_odom`` goes with either.
+    poses
+        Corrected poses, one per odometry message (:attr:`SessionConfig.pose_per_message`).
     """
 
     graph: bool = False
     pose: bool = False
+    poses: tuple[CorrectedPose, ...] = ()
 
     def __bool__(self) -> bool:
-        return self.graph or self.pose
+        return self.graph or self.pose or bool(self.poses)
 
 
 @dataclass(frozen=True)
@@ -191,7 +203,7 @@ class Session:
         self._next_publish: int | None = None  # pending outputs wait until then
         self._next_tick: int | None = None
         self.timer_ticks_seen = 0
-        self.backend = backend
+        self.replace_backend(backend)
 
     # ----------------------------------------------------------------- back-end
     def replace_backend(self, backend: Backend) -> None:
@@ -200,6 +212,10 @@ class Session:
         A running optimization's result is then refused (:class:`StaleOptimization`).
         """
         self.backend = backend
+        cfg = backend.config
+        self._planar = (PlanarMotionWatch(cfg.planar_z_tolerance, cfg.planar_tilt_tolerance)
+                        if backend.dim == 2 else None)
+        self._poses = CorrectedPoseStream(cfg.corrected_pose_max_rate)
 
     def reset(self, backend: Backend | None = None) -> None:
         """Handle ``~/reset``: drive ``backend`` (new parameters) or reset the current back-end.
@@ -212,6 +228,9 @@ class Session:
         else:
             self.backend.reset()
         self._stamp_gaps.restart()
+        self._poses.restart()
+        if self._planar is not None:
+            self._planar.restart()
         self._odometry_refused = 0
         self.request_outputs(now=True)
 
@@ -221,14 +240,20 @@ class Session:
         """One odometry message (arguments as :meth:`Backend.add_odometry`)."""
         self._messages[ODOMETRY] += 1
         outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
-        if outcome.accepted:  # the messages refused since the last one arrived: no gap
-            self._stamp_gaps.add(stamp_ns, arrived_between=self._odometry_refused)
-            self._odometry_refused = 0
-        else:
+        if not outcome.accepted:
             self._odometry_refused += 1
-        if outcome.accepted and self.config.outputs_on_input:
+            return outcome
+        # the messages refused since the last one arrived: no gap
+        self._stamp_gaps.add(stamp_ns, arrived_between=self._odometry_refused)
+        self._odometry_refused = 0
+        if self._planar is not None:
+            self._planar.add(stamp_ns, pose7)
+        if self.config.outputs_on_input:
             graph = outcome.keyframe is not None or outcome.closures_added > 0
-            self._mark(graph=graph, pose=True)
+            per_message = self.config.pose_per_message
+            self._mark(graph=graph, pose=not per_message)
+            if per_message and self._poses.offer(stamp_ns, self.backend.corrected_pose):
+                self._news = True
         return outcome
 
     def loop_closure(
@@ -367,7 +392,8 @@ class Session:
     def request_outputs(self, now: bool = True) -> None:
         """Make every output due (``now``: without waiting for the coalescing interval)."""
         if not (self._graph and self._pose and self._now >= now):
-            self._graph = self._pose = True
+            self._graph = True
+            self._pose = not self.config.pose_per_message
             self._now = self._now or now
             self._news = True
 
@@ -392,15 +418,23 @@ class Session:
 
         Due: a requested optimization, or pending outputs whose interval is over.
         """
-        if self._optimize or self.outputs_due(now_ns):
+        if self._optimize or self.outputs_due(now_ns) or len(self._poses):
             return 0
         if self._graph or self._pose:
             return max(1, self._next_publish - now_ns)
         return None
 
-    def take_outputs(self) -> Outputs:
-        """Take and clear the pending outputs: publish them, then call :meth:`published`."""
-        out = Outputs(self._graph, self._pose)
+    def take_outputs(self, now_ns: int | None = None) -> Outputs:
+        """Take and clear the pending outputs: publish them, then call :meth:`published`.
+
+        With ``now_ns``, the coalesced outputs only when due then (:meth:`outputs_due`);
+        the queued per-message poses always.  Call :meth:`published` only when
+        :attr:`Outputs.graph` or :attr:`Outputs.pose` was taken.
+        """
+        poses = self._poses.take()
+        if now_ns is not None and not self.outputs_due(now_ns):
+            return Outputs(poses=poses)
+        out = Outputs(self._graph, self._pose, poses)
         self._graph = self._pose = self._now = False
         return out
 
@@ -427,6 +461,9 @@ class Session:
         out["closures_lost_middleware"] = self._lost[LOOP_CLOSURE]
         out["odometry_stamp_gaps"] = self._stamp_gaps.gaps
         out["odometry_missing_estimate"] = self._stamp_gaps.missing
+        out["odometry_out_of_plane"] = self._planar.out_of_plane if self._planar else 0
+        if self.config.pose_per_message:
+            out["corrected_pose_dropped"] = self._poses.dropped
         return out
 
     def stats(self) -> dict[str, Any]:

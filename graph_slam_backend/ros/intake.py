@@ -1,10 +1,12 @@
 """Hand the node's input messages to the :class:`~graph_slam_backend.backend.session.Session`.
 
-rclpy-free: works on any ``geometry_msgs/PoseWithCovarianceStamped`` object (rclpy or
-rosbags), read by :mod:`msg_adapters`.  The node calls :func:`feed_message` from its
-subscription callbacks; the tests call it without DDS.  A message the reader refuses is
-counted by the session (``<odometry|closures>_rejected_<reason>``), as is one whose
-handling raised (``internal_error``: a bug must not take the subscription down).
+rclpy-free: works on any ``geometry_msgs/PoseWithCovarianceStamped`` or (odometry)
+``nav_msgs/Odometry`` object (rclpy or rosbags), read by :mod:`msg_adapters`; an
+``Odometry``'s ``child_frame_id`` is checked against ``base_frame`` by the back-end.  The
+node calls :func:`feed_message` from its subscription callbacks; the tests call it without
+DDS.  A message the reader refuses is counted by the session
+(``<odometry|closures>_rejected_<reason>``), as is one whose handling raised
+(``internal_error``: a bug must not take the subscription down).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session
 from graph_slam_backend.validation.reasons import Reason
-from msg_adapters import PoseLimits, pose_with_covariance_to_arrays
+from msg_adapters import PoseLimits, odometry_to_arrays, pose_with_covariance_to_arrays
 
 __all__ = ["QueueDrain", "feed_batch", "feed_message", "pose_limits"]
 
@@ -46,7 +48,8 @@ def feed_message(
         :data:`~graph_slam_backend.backend.session.ODOMETRY` or
         :data:`~graph_slam_backend.backend.session.LOOP_CLOSURE`.
     msg
-        A ``PoseWithCovarianceStamped``; for a loop closure ``header.frame_id`` holds
+        A ``PoseWithCovarianceStamped`` (or, for odometry, a ``nav_msgs/Odometry``, told
+        apart by its ``child_frame_id``); for a loop closure ``header.frame_id`` holds
         ``t_i`` as seconds with nine decimals.
     limits
         Pose acceptance limits (:func:`pose_limits`).
@@ -60,14 +63,18 @@ def feed_message(
     """
     try:
         try:
-            stamp, frame_id, pose7, cov6 = pose_with_covariance_to_arrays(msg, limits)
+            if role == ODOMETRY and hasattr(msg, "child_frame_id"):
+                stamp, frame_id, child, pose7, cov6 = odometry_to_arrays(msg, limits)
+            else:
+                child = None
+                stamp, frame_id, pose7, cov6 = pose_with_covariance_to_arrays(msg, limits)
         except (ValueError, TypeError) as exc:
             with lock:
                 session.reject_error(role, exc)
                 return session.take_news()
         with lock:
             if role == ODOMETRY:
-                session.odometry(stamp, pose7, cov6, frame_id=frame_id)
+                session.odometry(stamp, pose7, cov6, frame_id=frame_id, child_frame_id=child)
             elif role == LOOP_CLOSURE:
                 session.loop_closure(stamp, frame_id, pose7, cov6)
             else:

@@ -11,25 +11,28 @@ the solver runs on :mod:`graph_slam_backend.ros.worker`'s thread, :func:`main` i
 
 Interface (node name ``graph_slam_backend``; all names relative, so remappable)
 ---------------------------------------------------------------------------------
-Subscriptions (``geometry_msgs/PoseWithCovarianceStamped``, reliable; QoS, drains and
-lost-message counting in :mod:`graph_slam_backend.ros.inputs` and
+Subscriptions (types, QoS, drains, QoS and type warnings and lost-message counting in
+:mod:`graph_slam_backend.ros.inputs`, :mod:`graph_slam_backend.ros.topic_check` and
 :mod:`graph_slam_backend.ros.input_health`):
 
-* ``odometry`` (keep last 10000): pose of ``base_frame`` in ``odom_frame`` at
-  ``header.stamp``.  Lost messages are counted (``~/stats``, a throttled warning), and a
-  silence longer than ``odometry_timeout`` is warned about.
-* ``loop_closure`` (keep all: none is ever overwritten): pose of the robot at
-  ``header.stamp`` (``t_j``) in the robot frame at ``t_i``; ``header.frame_id`` holds
-  ``t_i`` as seconds with nine decimals.
+* ``odometry`` (``PoseWithCovarianceStamped`` or ``nav_msgs/Odometry``, see
+  ``odometry_message_type``; best effort, keep last 10000): pose of ``base_frame`` in
+  ``odom_frame`` at ``header.stamp``.  Lost messages are counted (``~/stats``, a throttled
+  warning), and a silence longer than ``odometry_timeout`` is warned about.
+* ``loop_closure`` (``PoseWithCovarianceStamped``; reliable, keep all: none is ever
+  overwritten): pose of the robot at ``header.stamp`` (``t_j``) in the robot frame at
+  ``t_i``; ``header.frame_id`` holds ``t_i`` as seconds with nine decimals.
 
 Publications (all in ``map_frame``):
 
 * ``optimized_path`` (``nav_msgs/Path``; reliable, transient local, depth 1): keyframe
   poses, after every optimization and on new keyframes.
-* ``corrected_pose`` (``PoseWithCovarianceStamped``): latest odometry pose in the map with
-  the marginal covariance of its keyframe carried forward.
-* ``map_to_odom`` (``geometry_msgs/TransformStamped``; transient local, depth 1), also
-  broadcast on ``/tf`` when ``tf2_ros`` is importable and ``publish_tf`` is true.
+* ``corrected_pose`` (``PoseWithCovarianceStamped``): one per odometry message (at most
+  ``corrected_pose_max_rate``), in the map with the marginal covariance of its keyframe
+  carried forward.
+* ``map_to_odom`` (``geometry_msgs/TransformStamped``; transient local, depth 1), every
+  ``tf_publish_period`` and on changes, also broadcast on ``/tf`` when ``tf2_ros`` is
+  importable and ``publish_tf`` is true.
 * ``graph_markers`` (``visualization_msgs/MarkerArray``; transient local, depth 1).
 
 Services (``std_srvs/Trigger``): ``~/optimize`` (responds after the run, with the
@@ -54,8 +57,9 @@ Every parameter comes from :func:`graph_slam_backend.backend.config.parameter_de
 Parameters are dynamically typed so that ``-p keyframe_distance:=1`` (an integer) is
 accepted; a bad value is refused with the configuration's message.  Changes at run time:
 ``optimization_period``, ``publish_tf``, ``graph_file`` and ``autosave_period`` apply at
-once; the other (back-end) parameters apply at the next ``~/reset``, or at once while the
-graph is empty.
+once (and ``odometry_timeout``, ``odometry_message_type``, ``tf_publish_period``,
+``transform_timeout``); the other (back-end) parameters apply at the next ``~/reset``, or at
+once while the graph is empty.
 """
 
 from __future__ import annotations
@@ -78,14 +82,15 @@ from visualization_msgs.msg import MarkerArray
 
 from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.facade import Backend
-from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session
+from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session, SessionConfig
 from graph_slam_backend.ros import log_bridge
 from graph_slam_backend.ros.graph_file import GraphFile, StartupError, initial_backend
 from graph_slam_backend.ros.input_health import InputHealth
-from graph_slam_backend.ros.inputs import create_inputs
+from graph_slam_backend.ros.inputs import Inputs
 from graph_slam_backend.ros.intake import feed_batch, feed_message, pose_limits
 from graph_slam_backend.ros.outputs import OutputPublisher, Publishers
 from graph_slam_backend.ros.parameters import NodeParameters
+from graph_slam_backend.ros.timers import NodeTimers
 from graph_slam_backend.ros.worker import Worker, describe
 from msg_adapters import RclpyTypes, parse_frame_id_stamp
 
@@ -124,8 +129,6 @@ class BackendNode(Node):
         self._lock = threading.Lock()  # guards the session and its back-end
         self._odometry_timing = [0.0, None]  # [s in odometry callbacks, monotonic() of last]
         self._pending_config: BackendConfig | None = None
-        self._timers: list[Any] = []
-        self._timer_periods: tuple[float, float] | None = None
         self._worker: Worker | None = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         try:
@@ -139,11 +142,12 @@ class BackendNode(Node):
     def _start(self) -> None:
         self._params = NodeParameters(self)
         try:
-            self._config = self._params.config()
+            self._config = cfg = self._params.config()
         except ConfigError as exc:
             raise StartupError(f"invalid parameter: {exc}") from None
         backend = initial_backend(self._config, self._config.graph_file, self.get_logger())
-        self._session = Session(backend, parse_frame_id_stamp)
+        self._session = Session(backend, parse_frame_id_stamp,
+                                SessionConfig(pose_per_message=True))
         self._limits = pose_limits(backend.config)
         self._graph_file = GraphFile(self._session, self._lock,
                                      lambda: self._config.graph_file, self.get_logger())
@@ -154,15 +158,15 @@ class BackendNode(Node):
         self._health = InputHealth(self._session, self._lock, self.get_logger(),
                                    lambda: self._config.odometry_timeout,
                                    lambda: self._odometry_timing[1])
-        self._inputs = create_inputs(self, self._on_odometry, self._on_loop_closure,
-                                     self._health)
+        self._inputs = Inputs(self, self._on_odometry, self._on_loop_closure, self._health,
+                              self._config.odometry_message_type, cfg.odometry_reliability)
         latched = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=1,
             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
         )
         publishers = Publishers(
             path=self.create_publisher(Path, "optimized_path", latched),
-            pose=self.create_publisher(PoseWithCovarianceStamped, "corrected_pose", 10),
+            pose=self.create_publisher(PoseWithCovarianceStamped, "corrected_pose", 100),
             map_to_odom=self.create_publisher(TransformStamped, "map_to_odom", latched),
             markers=self.create_publisher(MarkerArray, "graph_markers", latched),
             tf_broadcaster=tf2_ros.TransformBroadcaster(self) if tf2_ros else None,
@@ -178,36 +182,30 @@ class BackendNode(Node):
         wakeup = self.create_guard_condition(lambda: None, callback_group=ReentrantCallbackGroup())
         output = OutputPublisher(self._session, self._lock, publishers, RclpyTypes(),
                                  lambda: self.get_clock().now().nanoseconds,
-                                 lambda: self._config.publish_tf)
+                                 lambda: self._config.publish_tf,
+                                 lambda: self._config.transform_timeout,
+                                 lambda: self._odometry_timing[1])
         self._worker = Worker(
             self._session, self._lock, output.publish,
             lambda: self._graph_file.save("autosave", only_if_changed=True),
             wakeup.trigger, self.get_logger(), lambda: self.context.ok(),
         )
-        self._make_timers()
-        self.create_timer(1.0, self._health.check, clock=self._steady)
+        self._periodic = NodeTimers(self, self._steady, self._on_optimize_timer,
+                                  self._worker.request_save, output.publish_transform)
+        self._periodic.update(self._config)
+        self.create_timer(1.0, self._check_inputs, clock=self._steady)
         self._worker.start()
         self._wake(self._session.request_outputs)
-        cfg = self._config
         self.get_logger().info(
             f"ready: mode {cfg.mode}, {backend.num_keyframes} keyframes, "
             f"{backend.graph.num_edges} edges; optimizing every {cfg.optimization_period} s"
             f"{'' if tf2_ros else '; tf2_ros not available, map->odom only on map_to_odom'}"
         )
 
-    def _make_timers(self) -> None:
-        """(Re)create the optimization and autosave timers if their periods changed."""
-        periods = (self._config.optimization_period, self._config.autosave_period)
-        if periods == self._timer_periods:
-            return
-        self._timer_periods = periods
-        for timer in self._timers:
-            self.destroy_timer(timer)
-        self._timers = [self.create_timer(periods[0], self._on_optimize_timer,
-                                          clock=self._steady)]
-        if periods[1] > 0.0:
-            self._timers.append(self.create_timer(periods[1], self._worker.request_save,
-                                                  clock=self._steady))
+    def _check_inputs(self) -> None:
+        """Every second: lost messages, silent odometry, the publishers on the input topics."""
+        self._health.check()
+        self._inputs.check()
 
     def _wake(self, call: Any, *args: Any) -> None:
         """``call(*args)`` on the session under the lock; wake the worker if it has news."""
@@ -224,6 +222,9 @@ class BackendNode(Node):
         if not names:
             return
         self._config = self._params.config()
+        if {"odometry_message_type", "odometry_reliability"} & names:
+            self._inputs.configure(self._config.odometry_message_type,
+                                   self._config.odometry_reliability)
         if deferred:
             with self._lock:
                 if self._session.backend.num_keyframes == 0:
@@ -235,7 +236,7 @@ class BackendNode(Node):
             self.get_logger().info(
                 f"parameters {', '.join(deferred)} take effect at the next ~/reset"
             )
-        self._make_timers()
+        self._periodic.update(self._config)
 
     def _replace_backend(self, backend: Backend) -> None:
         """Drive a new back-end (caller holds the lock)."""
@@ -313,8 +314,7 @@ class BackendNode(Node):
             out["last_odometry_stamp"] = self._session.backend.last_odometry_stamp
         out["odometry_callback_seconds"], out["last_odometry_callback_monotonic"] = (
             self._odometry_timing)
-        out.update(self._health.stats(), **self._graph_file.counts,
-                   message_lost_events=self._inputs.message_lost)
+        out.update(self._health.stats(), **self._graph_file.counts, **self._inputs.stats())
         return out
 
     # ------------------------------------------------------------- shutdown

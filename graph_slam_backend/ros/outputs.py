@@ -2,12 +2,19 @@
 
 The outputs are copied from the back-end under the node's lock; the messages are built and
 published without it.  All in ``map_frame``; header stamps are the latest odometry stamp
-(the node clock's ``now`` before any odometry).
+(the node clock's ``now`` before any odometry), but for ``corrected_pose``, one per
+odometry message at that message's stamp (:attr:`Outputs.poses`), and ``map_to_odom``
+(also on ``/tf``), stamped by :class:`TransformStamps`: ``transform_timeout`` after the
+latest odometry stamp, as slam_toolbox does, plus the time since that message arrived, so
+that the periodic republication (:meth:`OutputPublisher.publish_transform`, every
+``tf_publish_period``) keeps advancing after odometry stops (tf2 ignores a transform whose
+stamp repeats, with a ``TF_REPEATED_DATA`` warning).
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -16,7 +23,7 @@ import msg_adapters
 from graph_slam_backend.backend.session import Outputs, Session
 from graph_slam_backend.geometry import pose_to_pose7
 
-__all__ = ["OutputPublisher", "Publishers"]
+__all__ = ["OutputPublisher", "Publishers", "TransformStamps"]
 
 
 @dataclass
@@ -38,6 +45,29 @@ class Publishers:
     tf_broadcaster: Any = None
 
 
+class TransformStamps:
+    """Stamps of ``map_to_odom``: strictly increasing while the odometry clock goes forward.
+
+    A stamp is ``latest odometry stamp + transform_timeout + time since it arrived``; one
+    not after the previous (same odometry clock) is moved 1 ns after it.  Thread-safe: the
+    worker and the periodic timer both publish.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._last: tuple[int, int] | None = None  # (odometry stamp, transform stamp)
+
+    def stamp(self, odometry_ns: int, since_arrival_s: float, timeout_s: float) -> int:
+        """Stamp of ``map_to_odom`` for the latest odometry stamp ``odometry_ns``."""
+        stamp = odometry_ns + int(round((timeout_s + max(0.0, since_arrival_s)) * 1e9))
+        with self._lock:
+            last = self._last
+            if last is not None and odometry_ns >= last[0] and stamp <= last[1]:
+                stamp = last[1] + 1
+            self._last = (odometry_ns, stamp)
+        return stamp
+
+
 class OutputPublisher:
     """Publishes what :meth:`Session.take_outputs` asked for.
 
@@ -53,11 +83,20 @@ class OutputPublisher:
         Stamp of the outputs before any odometry (the node clock's ``now``).
     publish_tf
         Whether to broadcast ``map_to_odom`` on ``/tf`` too (read at every publication).
+    transform_timeout
+        The ``transform_timeout`` parameter (s; read at every publication).
+    odometry_arrival
+        ``monotonic()`` when the latest odometry message was taken, ``None`` before.
+    monotonic
+        The clock of ``odometry_arrival`` (seconds).
     """
 
     def __init__(
         self, session: Session, lock: threading.Lock, publishers: Publishers, types: Any,
         clock_ns: Callable[[], int], publish_tf: Callable[[], bool],
+        transform_timeout: Callable[[], float] = lambda: 0.0,
+        odometry_arrival: Callable[[], float | None] = lambda: None,
+        monotonic: Callable[[], float] = time.monotonic,
     ) -> None:
         self._session = session
         self._lock = lock
@@ -65,10 +104,34 @@ class OutputPublisher:
         self._types = types
         self._clock_ns = clock_ns
         self._publish_tf = publish_tf
+        self._timeout = transform_timeout
+        self._arrival = odometry_arrival
+        self._monotonic = monotonic
+        self.stamps = TransformStamps()
 
     def publish(self, outputs: Outputs) -> None:
-        """Copy the outputs under the lock, build and publish the messages without it."""
+        """Copy the outputs under the lock, build and publish the messages without it.
+
+        ``map_to_odom`` goes with :attr:`Outputs.graph` and :attr:`Outputs.pose`; the
+        per-message :attr:`Outputs.poses` are published alone.
+        """
         graph, pose = outputs.graph, outputs.pose
+        for corrected in outputs.poses:
+            self._publish_pose(corrected)
+        if graph or pose:
+            self._publish_graph(graph, pose)
+
+    def publish_transform(self) -> None:
+        """Publish ``map_to_odom`` (and ``/tf``) alone: the periodic republication."""
+        self._publish_graph(False, False)
+
+    def _publish_pose(self, corrected: Any) -> None:
+        self._pubs.pose.publish(msg_adapters.make_pose_with_covariance_stamped(
+            self._types, corrected.stamp_ns, self._session.backend.config.map_frame,
+            corrected.pose, corrected.covariance,
+        ))
+
+    def _publish_graph(self, graph: bool, pose: bool) -> None:
         with self._lock:
             backend = self._session.backend
             cfg = backend.config
@@ -80,7 +143,11 @@ class OutputPublisher:
             corrected = backend.corrected_pose() if pose else None
             map_to_odom = backend.map_to_odom()
         if stamp is None:
-            stamp = self._clock_ns()
+            stamp = tf_stamp = self._clock_ns()
+        else:
+            arrival = self._arrival()
+            since = 0.0 if arrival is None else self._monotonic() - arrival
+            tf_stamp = self.stamps.stamp(stamp, since, self._timeout())
         types, pubs = self._types, self._pubs
         if graph:
             pubs.path.publish(
@@ -91,11 +158,9 @@ class OutputPublisher:
                 segments.loops, segments.rejected,
             ))
         if corrected is not None:
-            pubs.pose.publish(msg_adapters.make_pose_with_covariance_stamped(
-                types, corrected.stamp_ns, cfg.map_frame, corrected.pose, corrected.covariance
-            ))
+            self._publish_pose(corrected)
         transform = msg_adapters.make_transform_stamped(
-            types, stamp, cfg.map_frame, cfg.odom_frame, map_to_odom
+            types, tf_stamp, cfg.map_frame, cfg.odom_frame, map_to_odom
         )
         pubs.map_to_odom.publish(transform)
         if pubs.tf_broadcaster is not None and self._publish_tf():

@@ -16,7 +16,9 @@ __all__ = ["LIVE_CONFIG_FIELDS", "NodeParameters"]
 
 #: Configuration fields that the node applies at once when changed at run time.
 LIVE_CONFIG_FIELDS = frozenset(
-    {"optimization_period", "publish_tf", "graph_file", "autosave_period"}
+    {"optimization_period", "publish_tf", "graph_file", "autosave_period", "odometry_timeout",
+     "odometry_message_type", "odometry_reliability", "tf_publish_period",
+     "transform_timeout"}
 )
 
 

@@ -127,13 +127,14 @@ class Worker:
                 with self._lock:
                     if summary is not None:  # a run (even a failed one) publishes at once
                         self._session.request_outputs(now=True)
-                    outputs = self._session.take_outputs()
+                    outputs = self._session.take_outputs(self._clock_ns())
                 if outputs:
                     began = self._clock_ns()
                     self._publish(outputs)
                     took = self._clock_ns() - began
-                    with self._lock:
-                        self._session.published(began, took)
+                    if outputs.graph or outputs.pose:  # not the per-message poses alone
+                        with self._lock:
+                            self._session.published(began, took)
                 if save:
                     self._autosave()
             except Exception as exc:

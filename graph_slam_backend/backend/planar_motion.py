@@ -1,0 +1,79 @@
+"""Noticing 3D odometry fed to the 2D back-end (ROS-free, O(1) per message, no arrays).
+
+In ``mode: 2d`` only ``(x, y, yaw)`` of an odometry pose is used; a 3D bag or stream is
+flattened.  :class:`PlanarMotionWatch` compares every accepted pose with the first one: a
+pose farther than ``planar_z_tolerance`` along z, or whose tilt (the angle of its z axis
+from the vertical: roll and pitch) differs from the first one's by more than
+``planar_tilt_tolerance``, is counted (``odometry_out_of_plane``) and the first such pose
+is warned about once, naming the numbers and the parameters.  A constant mounting tilt
+or height is not motion and does not count.  The node and replay both warn, since both
+drive the back-end through the session.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from graph_slam_backend.backend.counters import LOG
+
+__all__ = ["PlanarMotionWatch", "tilt_between"]
+
+
+def tilt_between(q0: Sequence[float], q1: Sequence[float]) -> float:
+    """Change of tilt (rad) between two unit quaternions ``(qx, qy, qz, qw)``.
+
+    The tilt of an orientation is the angle of its z axis from the vertical (roll and pitch
+    together; yaw does not change it), so a constant mounting tilt is no change.
+    """
+    return abs(_tilt(q1) - _tilt(q0))
+
+
+def _tilt(q: Sequence[float]) -> float:
+    x, y = q[0], q[1]
+    return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y))))
+
+
+class PlanarMotionWatch:
+    """Counts odometry poses that leave the plane of the first one (see the module docstring).
+
+    Parameters
+    ----------
+    z_tolerance
+        Metres along z from the first pose (``planar_z_tolerance``).
+    tilt_tolerance
+        Radians of roll / pitch against the first orientation (``planar_tilt_tolerance``).
+    """
+
+    def __init__(self, z_tolerance: float, tilt_tolerance: float) -> None:
+        self.z_tolerance = float(z_tolerance)
+        self.tilt_tolerance = float(tilt_tolerance)
+        self.out_of_plane = 0
+        self._first: tuple[float, ...] | None = None
+        self._warned = False
+
+    def restart(self) -> None:
+        """Take the next pose as the new reference (after a reset); the count is kept."""
+        self._first = None
+
+    def add(self, stamp_ns: int, pose7: Sequence[float]) -> bool:
+        """Take an accepted pose ``(x, y, z, qx, qy, qz, qw)``; return whether it is off-plane."""
+        pose = tuple(float(v) for v in pose7)
+        if self._first is None:
+            self._first = pose
+            return False
+        dz = abs(pose[2] - self._first[2])
+        tilt = tilt_between(self._first[3:], pose[3:])
+        if not (dz > self.z_tolerance or tilt > self.tilt_tolerance):
+            return False
+        self.out_of_plane += 1
+        if not self._warned:
+            self._warned = True
+            LOG.warning(
+                "odometry at %.9f s leaves the plane in mode 2d: z %.3f m from the first pose "
+                "(planar_z_tolerance %g m), tilted %.3f rad (planar_tilt_tolerance %g rad); "
+                "z, roll and pitch are dropped. If the motion is 3D, use mode 3d "
+                "(warned once; counter odometry_out_of_plane)",
+                stamp_ns / 1e9, dz, self.z_tolerance, tilt, self.tilt_tolerance,
+            )
+        return True
