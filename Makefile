@@ -31,6 +31,7 @@ $(VPY):
 $(STAMP): $(VPY) $(REQUIREMENTS) setup.py setup.cfg
 	$(PIP) install $(addprefix -r ,$(REQUIREMENTS))
 	$(PIP) install --no-deps --no-build-isolation -e .
+	$(VPY) -m graph_slam_backend.solver.compiled_kernels --warm
 	@touch $@
 
 venv: $(STAMP)

@@ -63,8 +63,6 @@ from collections.abc import Callable  # noqa: E402
 from dataclasses import asdict, dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import numpy as np  # noqa: E402
-
 BENCH_DIR = Path(__file__).resolve().parent
 REPO_ROOT = BENCH_DIR.parent
 if str(REPO_ROOT) not in sys.path:
@@ -72,6 +70,12 @@ if str(REPO_ROOT) not in sys.path:
 if str(BENCH_DIR) not in sys.path:
     sys.path.insert(0, str(BENCH_DIR))
 
+from graph_slam_backend.solver.blas_threads import limit_blas_threads  # noqa: E402
+
+#: What limit_blas_threads did (before numpy loads; the header reports it).
+BLAS_THREADS = limit_blas_threads(1)
+
+import numpy as np  # noqa: E402
 import peers  # noqa: E402
 
 DEFAULT_DATASETS = REPO_ROOT.parent / "shared" / "datasets"
@@ -234,6 +238,7 @@ def environment() -> dict[str, object]:
         "openblas_env_unset": unset or "none",
         "openblas_env_kept": still_set or "none",
         "openblas_core": openblas_corenames(),
+        "blas_threads": BLAS_THREADS,
     }
 
 

@@ -13,7 +13,10 @@ as one ``time.perf_counter()`` interval:
    against :func:`~graph_slam_backend.bags.bag_io.decode_pose_with_covariance`;
 3. ``ingest``: the replay with only the final optimization and no output bag: reading,
    decoding and :meth:`Backend.add_odometry` / ``add_loop_closure`` for every message
-   (the "odometry messages per second" figure; target >= 20 000/s);
+   (the "odometry messages per second" figure; target >= 20 000/s), best of ``--repeat``,
+   with the odometry fed in runs (:meth:`Backend.add_odometry_batch`, what replay does) and
+   one message at a time (:meth:`Backend.add_odometry`, the node's path), printed side by
+   side;
 4. ``full``: the replay as ``replay BAG`` runs it, on the first ``--full-duration`` seconds
    (default 600; the whole hour takes ~20 minutes, dominated by the 3600 optimizations
    and the marginal covariance of every ``corrected_pose``): optimization timer every
@@ -93,6 +96,28 @@ def bench_read(bag: Path) -> dict:
             "read_decode_messages_per_s": n / (t2 - t1)}
 
 
+def best_ingest(bag: Path, config, topics, repeat: int, per_message: bool):
+    """The fastest of ``repeat`` ingest replays; ``per_message``: odometry one at a time.
+
+    One at a time is the replay loop with its odometry runs switched off (as when it writes
+    an output bag with ``--outputs node``).
+    """
+    from graph_slam_backend.bags import replay as replay_module
+
+    runs = replay_module.OdometryRun
+    best = None
+    try:
+        if per_message:
+            replay_module.OdometryRun = lambda: None
+        for _ in range(max(1, repeat)):
+            res = replay(bag, config, topics, ReplayOptions(quiet=True, final_optimization=False))
+            if best is None or res.summary["timing"]["wall_s"] < best.summary["timing"]["wall_s"]:
+                best = res
+    finally:
+        replay_module.OdometryRun = runs
+    return best
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=3600.0, metavar="S")
@@ -105,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--outputs", choices=("node", "optimizations"), default="node",
                         help="when the full replay records the node's outputs")
     parser.add_argument("--skip-full", action="store_true", help="skip the full replay")
+    parser.add_argument("--repeat", type=int, default=3, help="ingest runs (best is reported)")
     parser.add_argument("--keep", metavar="DIR", help="keep the bag and outputs in DIR")
     parser.add_argument("--json", metavar="FILE", help="also write the numbers as JSON")
     args = parser.parse_args(argv)
@@ -146,16 +172,17 @@ def main(argv: list[str] | None = None) -> int:
 
     _log("ingest (final optimization only, no output bag) ...")
     ingest_cfg = config.replace(optimization_period=10.0 * args.duration)
-    res = replay(bag, ingest_cfg, topics, ReplayOptions(quiet=True, final_optimization=False))
-    t = res.summary["timing"]
-    report["ingest"] = {
-        "odometry_messages": res.summary["messages_read"].get("odometry", 0),
-        "keyframes": res.summary["keyframes"],
-        "closures_accepted": res.summary["closures"]["accepted"],
-        "seconds": t["wall_s"],
-        "odometry_messages_per_s": t["odometry_messages_per_s"],
-    }
-    _log(f"  {t['odometry_messages_per_s']:.0f} odometry msg/s")
+    for label, per_message in (("ingest", False), ("ingest_per_message", True)):
+        res = best_ingest(bag, ingest_cfg, topics, args.repeat, per_message)
+        t = res.summary["timing"]
+        report[label] = {
+            "odometry_messages": res.summary["messages_read"].get("odometry", 0),
+            "keyframes": res.summary["keyframes"],
+            "closures_accepted": res.summary["closures"]["accepted"],
+            "seconds": t["wall_s"],
+            "odometry_messages_per_s": t["odometry_messages_per_s"],
+        }
+        _log(f"  {label}: {t['odometry_messages_per_s']:.0f} odometry msg/s")
     for label, fast in (("ingest_rosbags_decode", False),):
         r = replay(bag, ingest_cfg, topics,
                    ReplayOptions(quiet=True, final_optimization=False, fast_decode=fast))
@@ -225,10 +252,14 @@ def render(r: dict) -> str:
         f"| decode: rosbags deserialize_cdr | {d['rosbags_deserialize_cdr_us']:.1f} us/msg |",
         f"| decode: + msg_adapters reader | {d['msg_adapters_reader_us']:.1f} us/msg |",
         f"| decode: fast CDR decoder | {d['fast_decode_us']:.1f} us/msg |",
-        f"| ingest (read + decode + back-end), fast decoder | "
+        f"| ingest (read + decode + back-end), fast decoder, odometry in runs | "
         f"{ing['odometry_messages_per_s']:,.0f} odometry msg/s ({ing['seconds']:.1f} s, "
         f"{ing['keyframes']} keyframes) |",
     ]
+    if "ingest_per_message" in r:
+        x = r["ingest_per_message"]
+        lines.append(f"| ingest, odometry one message at a time | "
+                     f"{x['odometry_messages_per_s']:,.0f} odometry msg/s ({x['seconds']:.1f} s) |")
     if "ingest_rosbags_decode" in r:
         x = r["ingest_rosbags_decode"]
         lines.append(f"| ingest, rosbags decoder | {x['odometry_messages_per_s']:,.0f} "

@@ -6,16 +6,19 @@
   ros__parameters:
 
     # --- Frames (REP 105) -----------------------------------------------------------------
-    # Global frame of the optimized keyframe poses.
+    # Global frame of the optimized keyframe poses. Read-only: fixed when the node starts (-p,
+    # parameters file).
     map_frame: "map"
-    # Frame of the incoming odometry poses (header.frame_id).
+    # Frame of the incoming odometry poses (header.frame_id). Read-only: fixed when the node
+    # starts (-p, parameters file).
     odom_frame: "odom"
-    # Robot body frame (odometry child_frame_id, frame of loop closure measurements).
+    # Robot body frame (odometry child_frame_id, frame of loop closure measurements). Read-
+    # only: fixed when the node starts (-p, parameters file).
     base_frame: "base_link"
 
     # --- Problem --------------------------------------------------------------------------
     # '2d': poses (x, y, theta), only the (x, y, yaw) part of inputs is used; '3d': full SE(3)
-    # poses. One of: 2d, 3d.
+    # poses. One of: 2d, 3d. Read-only: fixed when the node starts (-p, parameters file).
     mode: "2d"
     # mode '2d': warn once (and count odometry_out_of_plane) when an odometry pose is farther
     # than this (m) along z from the first one: the input is 3D and is being flattened (use
@@ -41,7 +44,8 @@
     # previous message, in the body frame (compounded between keyframes); 'absolute' =
     # covariance of the accumulated pose in the odom frame (relative covariance derived from
     # the two keyframes' covariances); 'fixed' = ignored, odometry_stddev is used for every
-    # odometry edge. One of: delta, absolute, fixed.
+    # odometry edge. One of: delta, absolute, fixed. Read-only: fixed when the node starts
+    # (-p, parameters file).
     odometry_covariance: "delta"
     # Standard deviations (x, y, z [m], rot_x, rot_y, rot_z [rad]) of one odometry edge
     # (keyframe to keyframe, body frame) for odometry_covariance 'fixed' and for messages with
@@ -55,11 +59,13 @@
     relative_covariance_floor: 1.0e-06
     # Odometry kept for re-anchoring loop closures (s); .inf keeps the whole run (64 bytes a
     # message in 3D). A finite value is a memory cap: a closure whose older stamp is older
-    # than this is rejected ('too_old') unless it is a keyframe stamp.
+    # than this is rejected ('too_old') unless it is a keyframe stamp. Read-only: fixed when
+    # the node starts (-p, parameters file).
     odometry_history_seconds: .inf
     # Maximum number of odometry messages kept for re-anchoring loop closures; 0 keeps every
     # message (1 h of 50 Hz 3D odometry, 180000 messages, takes 16.8 MB). A positive value (>=
-    # 2) is a memory cap, as odometry_history_seconds.
+    # 2) is a memory cap, as odometry_history_seconds. Read-only: fixed when the node starts
+    # (-p, parameters file).
     odometry_history_size: 0
     # Longest time (s) between two consecutive odometry messages that a loop closure stamp is
     # interpolated across; a closure stamp inside a longer gap (messages lost, the front-end
@@ -170,12 +176,23 @@
     solver_algorithm: "auto"
     # Maximum solver iterations per (warm-started) optimization.
     max_iterations: 20
+    # Solver iterations per timer optimization while new keyframes or closures keep arriving
+    # (0: up to max_iterations). Not while the consistency gate has new closures to judge (it
+    # judges at a converged estimate). The estimate is refined to convergence (up to
+    # max_iterations) by the next timer optimization that finds nothing new, and by
+    # ~/optimize.
+    tick_max_iterations: 0
+    # Wall time (s) per timer optimization while new data keeps arriving: the solver stops
+    # after the iteration whose successor would end past it (at least one runs); not while the
+    # gate has new closures to judge; refined to convergence as for tick_max_iterations. .inf:
+    # no budget.
+    optimization_time_budget: .inf
 
     # --- Resume (Backend.load) ------------------------------------------------------------
     # After Backend.load: 'continue' = the odometry continues in the same odom frame as the
     # saved run (the next message links to the saved last odometry pose); 'restart' = the
     # odometry frame restarted, the first message is taken to be at the last saved keyframe.
-    # One of: continue, restart.
+    # One of: continue, restart. Read-only: fixed when the node starts (-p, parameters file).
     resume_odometry: "continue"
 
     # --- ROS node -------------------------------------------------------------------------
@@ -183,9 +200,9 @@
     optimization_period: 1.0
     # Node: broadcast the map -> odom transform.
     publish_tf: true
-    # Node: g2o file written by ~/save_graph (resume data next to it, <file>.json). If set and
-    # present at start-up, the node resumes from it. Empty: saving is disabled. Replay ignores
-    # it.
+    # Node: g2o file of ~/save_graph and autosave (resume data beside it); if set and present
+    # at start-up, the node resumes from it. Empty: no resume, saves go to
+    # $ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). Replay ignores it.
     graph_file: ""
     # Node: seconds between automatic saves to graph_file (also saved at shutdown); 0 disables
     # autosave, else at least 1 s (a save rewrites the whole graph). Replay ignores it.

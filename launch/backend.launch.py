@@ -14,6 +14,11 @@ use_sim_time
     ``true`` to run on ``/clock`` (e.g. with ``ros2 run graph_slam_backend play BAG --clock``).
 log_level
     Log level of the node (``debug``, ``info``, ``warn``, ``error``, ``fatal``).
+managed
+    ``true`` to start the managed (lifecycle) node (``node --managed``, as launch_ros's
+    ``LifecycleNode`` action): it starts unconfigured and waits for ``configure`` and
+    ``activate`` (``ros2 lifecycle set /graph_slam_backend configure``, or a lifecycle
+    manager such as nav2's ``lifecycle_manager`` with ``node_names: [graph_slam_backend]``).
 
 The ``launch`` / ``launch_ros`` imports are inside :func:`generate_launch_description`, so
 that :func:`default_params_file` can be used (and tested) where only the package is installed.
@@ -27,10 +32,13 @@ from typing import TYPE_CHECKING
 from ament_index_python.packages import get_package_share_directory
 
 if TYPE_CHECKING:
-    from launch import LaunchDescription
+    from launch import LaunchContext, LaunchDescription
+    from launch_ros.actions import Node as NodeAction
 
 PACKAGE = "graph_slam_backend"
 EXECUTABLE = "node"
+#: The executable's flag that starts the managed node (graph_slam_backend.ros.main).
+MANAGED_FLAG = "--managed"
 
 
 def default_params_file() -> str:
@@ -38,13 +46,40 @@ def default_params_file() -> str:
     return os.path.join(get_package_share_directory(PACKAGE), "config", "backend.yaml")
 
 
+def backend_node(context: LaunchContext) -> list[NodeAction]:
+    """Return the ``node`` action: launch_ros's ``LifecycleNode`` with ``managed:=true``."""
+    from launch.substitutions import LaunchConfiguration
+    from launch_ros import actions
+    from launch_ros.parameter_descriptions import ParameterValue
+
+    managed = LaunchConfiguration("managed").perform(context).lower() == "true"
+    # The same arguments for both actions (LifecycleNode is a Node that launch can also
+    # drive and watch through lifecycle events).
+    Node = actions.LifecycleNode if managed else actions.Node
+    return [Node(
+        package=PACKAGE,
+        executable=EXECUTABLE,
+        name=PACKAGE,
+        namespace=LaunchConfiguration("namespace"),
+        parameters=[
+            LaunchConfiguration("params_file"),
+            {"use_sim_time": ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)},
+        ],
+        remappings=[
+            ("odometry", LaunchConfiguration("odometry_topic")),
+            ("loop_closure", LaunchConfiguration("loop_closure_topic")),
+        ],
+        arguments=[*([MANAGED_FLAG] if managed else []),
+                   "--ros-args", "--log-level", LaunchConfiguration("log_level")],
+        output="screen",
+        emulate_tty=True,
+    )]
+
+
 def generate_launch_description() -> LaunchDescription:
     """Return the launch description: the arguments above and the ``node`` executable."""
     from launch import LaunchDescription
-    from launch.actions import DeclareLaunchArgument
-    from launch.substitutions import LaunchConfiguration
-    from launch_ros.actions import Node
-    from launch_ros.parameter_descriptions import ParameterValue
+    from launch.actions import DeclareLaunchArgument, OpaqueFunction
 
     arguments = [
         DeclareLaunchArgument(
@@ -71,22 +106,9 @@ def generate_launch_description() -> LaunchDescription:
             choices=["debug", "info", "warn", "error", "fatal"],
             description="Log level of the node",
         ),
+        DeclareLaunchArgument(
+            "managed", default_value="false", choices=["true", "false"],
+            description="Start the managed (lifecycle) node; it waits for configure/activate",
+        ),
     ]
-    node = Node(
-        package=PACKAGE,
-        executable=EXECUTABLE,
-        name=PACKAGE,
-        namespace=LaunchConfiguration("namespace"),
-        parameters=[
-            LaunchConfiguration("params_file"),
-            {"use_sim_time": ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)},
-        ],
-        remappings=[
-            ("odometry", LaunchConfiguration("odometry_topic")),
-            ("loop_closure", LaunchConfiguration("loop_closure_topic")),
-        ],
-        arguments=["--ros-args", "--log-level", LaunchConfiguration("log_level")],
-        output="screen",
-        emulate_tty=True,
-    )
-    return LaunchDescription([*arguments, node])
+    return LaunchDescription([*arguments, OpaqueFunction(function=backend_node)])

@@ -155,3 +155,27 @@ def test_the_node_module_is_thin_and_the_root_small():
     assert node.read_text(encoding="utf-8").count("\n") <= 350
     root_modules = sorted(p.name for p in PACKAGE.glob("*.py"))
     assert len(root_modules) <= 8, root_modules
+
+
+#: Third-party packages each ROS-free tier may import. The solver's optional accelerators
+#: (imported inside ``try``, never required) are named here one by one: cvxopt (CHOLMOD),
+#: threadpoolctl (BLAS pools) and numba (the compiled kernels).
+THIRD_PARTY = {
+    "geometry": {"numpy"}, "validation": {"numpy"}, "noise": {"numpy"}, "graph": {"numpy"},
+    "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl", "numba"},
+    "io": {"numpy"}, "eval": {"numpy", "matplotlib"}, "backend": {"numpy", "yaml"},
+}
+
+
+def test_ros_free_tiers_import_only_their_third_party_packages():
+    stdlib = set(sys.stdlib_module_names) | {"__future__", ""}
+    extra = []
+    for module, path in _modules():
+        tier = _tier(module)
+        if tier not in THIRD_PARTY:
+            continue
+        for target in _imports(module, path):
+            top = target.split(".")[0]
+            if _tier(target) is None and top not in stdlib and top not in THIRD_PARTY[tier]:
+                extra.append(f"{module} ({tier}) imports {target}")
+    assert not extra, "third-party imports outside the tier's list:\n" + "\n".join(extra)

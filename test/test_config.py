@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError, parameter_descriptors
+from graph_slam_backend.backend.config import BackendConfig, ConfigError
+from graph_slam_backend.backend.parameter_table import parameter_descriptors
 from graph_slam_backend.backend.parameters_file import (
     config_from_yaml_dict,
     load_config,

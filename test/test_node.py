@@ -277,11 +277,11 @@ def test_invalid_parameter_change_refused(client: Client, node_2d: NodeProcess) 
     params = AsyncParameterClient(client.node, NODE)
     client.spin_until(lambda: params.services_are_ready(), DISCOVERY_S,
                       "the parameter services", node_2d)
-    future = params.set_parameters([Parameter("mode", value="4d")])
+    future = params.set_parameters([Parameter("keyframe_distance", value=-1.0)])
     client.spin_until(future.done, 10.0, "set_parameters", node_2d)
     result = future.result().results[0]
     assert not result.successful
-    assert "mode" in result.reason and "4d" in result.reason, result.reason
+    assert "keyframe_distance" in result.reason and "-1" in result.reason, result.reason
 
 
 def test_malformed_messages_do_not_crash(client: Client, node_2d: NodeProcess,

@@ -74,7 +74,9 @@ def test_round_trip_intel(intel_bag):
     assert np.array_equal(result.keyframe_stamps_ns, intel_bag.node_stamps_ns)
     reference = optimize(intel_bag.graph, SolverConfig(max_iterations=200))
     assert reference.status == "converged"
-    assert pose_difference(result.optimized, reference.poses) < 1e-6
+    # intel has a soft mode: chi2 equal to 1e-12 relative leaves ~1e-5 rad along it, and
+    # the warm-started ticks stop (relative_tolerance 1e-9) at another point of it
+    assert pose_difference(result.optimized, reference.poses) < 5e-5
     assert s["final"]["chi2_final"] == pytest.approx(reference.chi2_final, rel=1e-9)
 
 

@@ -143,7 +143,8 @@ def test_rejected_messages_are_counted_by_the_backend() -> None:
     assert {k: stats[k] for k in c if k != "keyframes"} == {k: c[k] for k in c
                                                            if k != "keyframes"}
     assert stats["keyframes"] == s.backend.num_keyframes
-    assert set(stats) - set(c) == {"edges", "pending_closures", "needs_optimization"}
+    assert set(stats) - set(c) == {"edges", "pending_closures", "needs_optimization",
+                                   "optimization_run_ms"}
 
 
 # ------------------------------------------------------------------------ optimization

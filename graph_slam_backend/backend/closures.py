@@ -69,6 +69,7 @@ from typing import Any
 import numpy as np
 
 from graph_slam_backend.backend.clock_epochs import epoch_spans, resolve_closure
+from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import LOG, WarnOnce
 from graph_slam_backend.backend.keyframe_store import renumbered
 from graph_slam_backend.backend.measurements import (
@@ -87,6 +88,7 @@ from graph_slam_backend.noise.propagation import (
     propagate_covariance,
     stddev_covariance,
 )
+from graph_slam_backend.validation.covariance import is_clearly_definite_3x3
 from graph_slam_backend.validation.pose import check_pose7, stamp_reason
 from graph_slam_backend.validation.reasons import Reason
 
@@ -95,6 +97,11 @@ __all__ = ["ClosureBook", "PendingClosure"]
 #: The parameter behind each way the history can miss an old stamp.
 _CAP_PARAMETERS = {"max_age": "odometry_history_seconds", "max_size": "odometry_history_size"}
 
+
+
+def _nanoseconds(seconds: float) -> int | None:
+    """``seconds`` as integer nanoseconds; ``None`` for ``inf`` (no limit)."""
+    return None if math.isinf(seconds) else int(round(seconds * 1e9))
 
 @dataclass
 class PendingClosure:
@@ -128,20 +135,23 @@ class ClosureBook(BackendPart):
 
     def __init__(self, shared: SharedState) -> None:
         super().__init__(shared)
-        config = shared.config
-        self._default_cov = stddev_covariance(config.loop_default_stddev, self.dim)
         self._warn_once = WarnOnce()
-        self._future_ns = (
-            None if math.isinf(config.closure_future_seconds)
-            else int(round(config.closure_future_seconds * 1e9))
-        )
-        gap = config.max_interpolation_gap
-        self._max_gap_ns = None if math.isinf(gap) else int(round(gap * 1e9))
         self.queue: deque[PendingClosure] = deque()
-        self.rejected: deque[tuple[int, int, str]] = deque(maxlen=config.rejected_closures_kept)
+        self.rejected: deque[tuple[int, int, str]] = deque(
+            maxlen=shared.config.rejected_closures_kept)
         self.edge_stamps: dict[int, tuple[int, int]] = {}
         self.keys: set[tuple[int, int]] = set()
         self.unverified: set[int] = set()
+        self.reconfigure(shared.config)
+
+    def reconfigure(self, config: BackendConfig) -> None:
+        """Take live parameter changes: default covariance, time limits, rejections kept."""
+        super().reconfigure(config)
+        self._default_cov = stddev_covariance(config.loop_default_stddev, self.dim)
+        self._future_ns = _nanoseconds(config.closure_future_seconds)
+        self._max_gap_ns = _nanoseconds(config.max_interpolation_gap)
+        if self.rejected.maxlen != config.rejected_closures_kept:
+            self.rejected = deque(self.rejected, maxlen=config.rejected_closures_kept)
 
     # ----------------------------------------------------------------- rejections
     def reject(
@@ -404,11 +414,15 @@ class ClosureBook(BackendPart):
         b_inv = g.between(kf_odom[l_], o_j)
         z_kl = g.compose(g.compose(a, c.measurement), g.inverse(b_inv))
         cov_kl = propagate_covariance(c.cov_body, g.adjoint(b_inv))
-        try:
-            info = edge_information(cov_kl, self.dim, self._limits, "loop closure covariance")
-        except InvalidCovarianceError as exc:
-            return self.reject(exc.reason, str(exc), c.stamp_i, c.stamp_j)
-        edge = store.add_loop_closure(k, l_, z_kl, info)
+        if self.dim == 2 and is_clearly_definite_3x3(cov_kl.tolist()):
+            # surely invertible: converted at the flush, in one batch with the others
+            edge = store.add_loop_closure(k, l_, z_kl, None, (cov_kl, self._information))
+        else:
+            try:
+                info = self._information(cov_kl)
+            except InvalidCovarianceError as exc:
+                return self.reject(exc.reason, str(exc), c.stamp_i, c.stamp_j)
+            edge = store.add_loop_closure(k, l_, z_kl, info)
         self.edge_stamps[edge] = (c.stamp_i, c.stamp_j)
         self.keys.add((c.stamp_i, c.stamp_j))
         self.unverified.add(edge)
@@ -416,6 +430,10 @@ class ClosureBook(BackendPart):
         if c.defaulted:
             self._counters.count("closures_default_covariance")
         return ClosureOutcome(ClosureStatus.ACCEPTED, None, edge, (k, l_))
+
+    def _information(self, cov_kl: np.ndarray) -> np.ndarray:
+        """Information of a re-anchored closure covariance (raises InvalidCovarianceError)."""
+        return edge_information(cov_kl, self.dim, self._limits, "loop closure covariance")
 
     def drain(self, stamp: int) -> int:
         """Insert the waiting closures whose newer stamp the odometry now covers.

@@ -5,11 +5,12 @@ adds around it) is one field of :class:`BackendConfig`.  The field's default, it
 description, its allowed values and the section it opens (for the generated parameters
 file) live in one table (the dataclass field metadata), from which
 
-* :func:`parameter_descriptors` lists ``(name, default, description)`` triples, so the ROS
-  node can declare its parameters from the same table;
 * :meth:`BackendConfig.validate` checks every value (it runs on construction), raising
   :class:`ConfigError` with a message naming the parameter;
-* :func:`config_from_parameters` builds a configuration from a ``ros__parameters`` mapping.
+* :mod:`graph_slam_backend.backend.parameter_table` lists ``(name, default, description)``
+  rows (``parameter_descriptors``), so the ROS node declares its parameters from the same
+  table, and builds a configuration from a ``ros__parameters`` mapping
+  (``config_from_parameters``).
 
 The parameters-file side, :func:`config_from_yaml_dict`, :func:`load_config` (reading a ROS 2
 parameters YAML file, ``{node_name or '/**': {ros__parameters: {...}}}``) and
@@ -22,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 from graph_slam_backend.backend.config_values import (
     ConfigError,
@@ -31,13 +32,7 @@ from graph_slam_backend.backend.config_values import (
 )
 from graph_slam_backend.backend.config_values import declare as _param
 
-__all__ = [
-    "BackendConfig",
-    "ConfigError",
-    "ParameterDescriptor",
-    "config_from_parameters",
-    "parameter_descriptors",
-]
+__all__ = ["BackendConfig", "ConfigError"]
 
 MODES = ("2d", "3d")
 ODOMETRY_COVARIANCE_MODES = ("delta", "absolute", "fixed")
@@ -51,20 +46,6 @@ MIN_AUTOSAVE_PERIOD = 1.0
 #: Robust kernels of :mod:`graph_slam_backend.solver.kernels` (kept here: this module stays light).
 KERNELS = ("none", "huber", "cauchy", "dcs")
 
-#: ``ros__parameters`` keys that belong to rclpy itself, not to the back-end; ignored.
-ROS_BUILTIN_PARAMETERS = frozenset(
-    {"use_sim_time", "qos_overrides", "start_type_description_service"}
-)
-
-
-class ParameterDescriptor(NamedTuple):
-    """One row of the parameter table: unpacks as ``name, default, description``."""
-
-    name: str
-    default: Any
-    description: str
-
-
 @dataclass
 class BackendConfig:
     """All back-end parameters, validated on construction.
@@ -75,22 +56,22 @@ class BackendConfig:
     """
 
     map_frame: str = _param(
-        "map", "Global frame of the optimized keyframe poses.", kind="frame",
+        "map", "Global frame of the optimized keyframe poses.", kind="frame", read_only=True,
         section="Frames (REP 105)",
     )
     odom_frame: str = _param(
-        "odom", "Frame of the incoming odometry poses (header.frame_id).", kind="frame"
-    )
+        "odom", "Frame of the incoming odometry poses (header.frame_id).", kind="frame",
+        read_only=True)
     base_frame: str = _param(
         "base_link",
         "Robot body frame (odometry child_frame_id, frame of loop closure measurements).",
-        kind="frame",
+        kind="frame", read_only=True,
     )
     mode: str = _param(
         "2d",
         "'2d': poses (x, y, theta), only the (x, y, yaw) part of inputs is used; "
         "'3d': full SE(3) poses.",
-        choices=MODES, section="Problem",
+        choices=MODES, section="Problem", read_only=True,
     )
     planar_z_tolerance: float = _param(
         0.2,
@@ -130,7 +111,7 @@ class BackendConfig:
         "covariance of the accumulated pose in the odom frame (relative covariance "
         "derived from the two keyframes' covariances); 'fixed' = ignored, "
         "odometry_stddev is used for every odometry edge.",
-        choices=ODOMETRY_COVARIANCE_MODES, section="Odometry",
+        choices=ODOMETRY_COVARIANCE_MODES, section="Odometry", read_only=True,
     )
     odometry_stddev: list[float] = _param(
         [0.05, 0.05, 0.05, 0.01, 0.01, 0.02],
@@ -156,14 +137,14 @@ class BackendConfig:
         "Odometry kept for re-anchoring loop closures (s); .inf keeps the whole run (64 "
         "bytes a message in 3D). A finite value is a memory cap: a closure whose older "
         "stamp is older than this is rejected ('too_old') unless it is a keyframe stamp.",
-        positive=True, allow_inf=True,
+        positive=True, allow_inf=True, read_only=True,
     )
     odometry_history_size: int = _param(
         0,
         "Maximum number of odometry messages kept for re-anchoring loop closures; 0 keeps "
         "every message (1 h of 50 Hz 3D odometry, 180000 messages, takes 16.8 MB). A "
         "positive value (>= 2) is a memory cap, as odometry_history_seconds.",
-        minimum=0,
+        minimum=0, read_only=True,
     )
     max_interpolation_gap: float = _param(
         0.5,
@@ -333,13 +314,30 @@ class BackendConfig:
     max_iterations: int = _param(
         20, "Maximum solver iterations per (warm-started) optimization.", minimum=1
     )
+    tick_max_iterations: int = _param(
+        0,
+        "Solver iterations per timer optimization while new keyframes or closures keep "
+        "arriving (0: up to max_iterations). Not while the consistency gate has new closures "
+        "to judge (it judges at a converged estimate). The estimate is refined to "
+        "convergence (up to max_iterations) by the next timer optimization that finds "
+        "nothing new, and by ~/optimize.",
+        minimum=0,
+    )
+    optimization_time_budget: float = _param(
+        float("inf"),
+        "Wall time (s) per timer optimization while new data keeps arriving: the solver "
+        "stops after the iteration whose successor would end past it (at least one runs); "
+        "not while the gate has new closures to judge; refined to convergence as for "
+        "tick_max_iterations. .inf: no budget.",
+        positive=True, allow_inf=True,
+    )
     resume_odometry: str = _param(
         "continue",
         "After Backend.load: 'continue' = the odometry continues in the same odom frame "
         "as the saved run (the next message links to the saved last odometry pose); "
         "'restart' = the odometry frame restarted, the first message is taken to be at "
         "the last saved keyframe.",
-        choices=RESUME_ODOMETRY_MODES, section="Resume (Backend.load)",
+        choices=RESUME_ODOMETRY_MODES, section="Resume (Backend.load)", read_only=True,
     )
     optimization_period: float = _param(
         1.0,
@@ -349,9 +347,9 @@ class BackendConfig:
     publish_tf: bool = _param(True, "Node: broadcast the map -> odom transform.")
     graph_file: str = _param(
         "",
-        "Node: g2o file written by ~/save_graph (resume data next to it, <file>.json). If "
-        "set and present at start-up, the node resumes from it. Empty: saving is disabled. "
-        "Replay ignores it.",
+        "Node: g2o file of ~/save_graph and autosave (resume data beside it); if set and "
+        "present at start-up, the node resumes from it. Empty: no resume, saves go to "
+        "$ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). Replay ignores it.",
     )
     autosave_period: float = _param(
         0.0,
@@ -415,23 +413,7 @@ class BackendConfig:
         """
         for f in dataclasses.fields(self):
             setattr(self, f.name, check_field(f, getattr(self, f.name)))
-        frames = (self.map_frame, self.odom_frame, self.base_frame)
-        if len(set(frames)) != 3:
-            raise ConfigError(
-                f"map_frame, odom_frame, base_frame: must be distinct (got {frames})"
-            )
-        if 0.0 < self.autosave_period < MIN_AUTOSAVE_PERIOD:
-            raise ConfigError(
-                f"autosave_period: must be 0 (off) or at least {MIN_AUTOSAVE_PERIOD} s "
-                f"(got {self.autosave_period})"
-            )
-        if self.odometry_history_size == 1:
-            raise ConfigError("odometry_history_size: must be 0 (unbounded) or >= 2 (got 1)")
-        if self.min_variance >= self.max_variance:
-            raise ConfigError(
-                f"min_variance: must be below max_variance "
-                f"(got {self.min_variance} >= {self.max_variance})"
-            )
+        _check_combinations(self)
 
     @property
     def dim(self) -> int:
@@ -462,36 +444,25 @@ class BackendConfig:
         ConfigError
             Unknown parameter (when ``strict``) or invalid value.
         """
+        from graph_slam_backend.backend.parameter_table import config_from_parameters
+
         return config_from_parameters(values, strict=strict)
 
 
-def parameter_descriptors() -> list[ParameterDescriptor]:
-    """Return the parameter table: ``(name, default, description)`` for every parameter.
-
-    Defaults are fresh copies (lists of float for ``double[]`` parameters).  Allowed
-    values are appended to the description of choice parameters.
-    """
-    out = []
-    for f in dataclasses.fields(BackendConfig):
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
-        description = f.metadata["description"]
-        choices = f.metadata.get("choices")
-        if choices is not None:
-            description = f"{description} One of: {', '.join(choices)}."
-        out.append(ParameterDescriptor(f.name, default, description))
-    return out
-
-
-def config_from_parameters(values: Mapping[str, Any], strict: bool = True) -> BackendConfig:
-    """Build a :class:`BackendConfig` from ``{name: value}`` (as ``BackendConfig.from_dict``)."""
-    if not isinstance(values, Mapping):
-        raise ConfigError(f"ros__parameters: must be a mapping (got {type(values).__name__})")
-    names = {f.name for f in dataclasses.fields(BackendConfig)}
-    kwargs = {}
-    for key, value in values.items():
-        if key in names:
-            kwargs[key] = value
-        elif strict and key not in ROS_BUILTIN_PARAMETERS:
-            raise ConfigError(f"{key}: unknown parameter")
-    return BackendConfig(**kwargs)
-
+def _check_combinations(cfg: BackendConfig) -> None:
+    """Check the rules that tie fields together (each field is valid on its own)."""
+    frames = (cfg.map_frame, cfg.odom_frame, cfg.base_frame)
+    if len(set(frames)) != 3:
+        raise ConfigError(f"map_frame, odom_frame, base_frame: must be distinct (got {frames})")
+    if 0.0 < cfg.autosave_period < MIN_AUTOSAVE_PERIOD:
+        raise ConfigError(
+            f"autosave_period: must be 0 (off) or at least {MIN_AUTOSAVE_PERIOD} s "
+            f"(got {cfg.autosave_period})"
+        )
+    if cfg.odometry_history_size == 1:
+        raise ConfigError("odometry_history_size: must be 0 (unbounded) or >= 2 (got 1)")
+    if cfg.min_variance >= cfg.max_variance:
+        raise ConfigError(
+            f"min_variance: must be below max_variance "
+            f"(got {cfg.min_variance} >= {cfg.max_variance})"
+        )

@@ -32,16 +32,17 @@ The reasons are :class:`~graph_slam_backend.validation.reasons.Reason` values.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend import persistence
+from graph_slam_backend.backend import live_config, persistence
+from graph_slam_backend.backend.batch_intake import BatchedOdometryIntake
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.intake import OdometryIntake
 from graph_slam_backend.backend.optimization import OptimizationCycle, run_optimization
 from graph_slam_backend.backend.outcomes import (
     ClosureOutcome,
@@ -107,10 +108,33 @@ class Backend:
         """Fresh parts (everything but the configuration, counters and generation)."""
         shared = SharedState.fresh(self.config, self._counters)
         self._keyframes = shared.keyframes
-        self._intake = OdometryIntake(shared)
+        self._intake = BatchedOdometryIntake(shared)
         self._closures = ClosureBook(shared)
         self._optimization = OptimizationCycle(shared, self._closures, self._generation)
         self._outputs = Outputs(self._keyframes, self._intake, self._closures)
+
+    def apply_config(self, config: BackendConfig) -> set[str]:
+        """Take a new configuration at once, keeping the graph, odometry, queues and counters.
+
+        Only live fields may differ (:mod:`.live_config`: the table's ``read_only`` fields,
+        frames, ``mode``, ... need a new back-end); the parts re-derive what they cached.
+
+        Returns
+        -------
+        set of str
+            The names of the fields that changed.
+
+        Raises
+        ------
+        ConfigError
+            A read-only field differs; nothing is changed then.
+        """
+        changed = live_config.check_live_change(self.config, config)
+        if changed:
+            self.config = config
+            for part in (self._intake, self._closures, self._optimization):
+                part.reconfigure(config)
+        return changed
 
     def reset(self) -> None:
         """Forget the graph, odometry and queues; keep the configuration and counters."""
@@ -167,6 +191,42 @@ class Backend:
             outcome.closures_added = self._closures.drain(self._intake.last_stamp)
         return outcome
 
+    def add_odometry_batch(
+        self,
+        stamps_ns: Any,
+        poses7: Any,
+        covariances: Any = None,
+        frame_ids: Sequence[str | None] | None = None,
+        child_frame_ids: Sequence[str | None] | None = None,
+    ) -> list[OdometryOutcome]:
+        """Take many odometry messages, in order: exactly :meth:`add_odometry` on each in turn.
+
+        Runs of messages on the common path are validated and chained vectorised; any other
+        message (a rejection, a clamp, a fault, a restart, a waiting closure) goes through
+        :meth:`add_odometry` (see :mod:`~graph_slam_backend.backend.batch_intake`).
+
+        Parameters
+        ----------
+        stamps_ns
+            ``(N,)`` int stamps (ns).
+        poses7
+            ``(N, 7)`` poses, as :meth:`add_odometry`'s ``pose7``.
+        covariances
+            ``(N, 36)`` (or ``(N, 6, 6)``) ROS covariances; ``None``: all unknown.
+        frame_ids, child_frame_ids
+            Per message (``None`` entries or ``None``: not checked).
+
+        Returns
+        -------
+        list of OdometryOutcome
+            One per message.
+        """
+        batch = self._intake.prepare(stamps_ns, poses7, covariances, frame_ids, child_frame_ids)
+        return self._intake.add_batch(
+            batch, lambda i: self.add_odometry(*batch.message(i)),
+            lambda: not self._closures.queue,
+        )
+
     # ----------------------------------------------------------------- loop closures
     @property
     def pending_closures(self) -> int:
@@ -217,16 +277,21 @@ class Backend:
     # ----------------------------------------------------------------- optimization
     @property
     def needs_optimization(self) -> bool:
-        """Whether the graph changed since the last optimization was applied."""
+        """Whether the graph changed or the last applied tick fell short of convergence."""
         return self._optimization.needs_optimization
 
     def solver_config(self) -> SolverConfig:
         """Solver settings from the configuration: warm start, ``max_iterations``, kernels."""
         return self._optimization.solver_config()
 
-    def prepare_optimization(self) -> OptimizationSnapshot:
-        """Copy what the solver needs (call under the caller's lock; O(graph size) copy)."""
-        return self._optimization.prepare()
+    def prepare_optimization(self, full: bool = True) -> OptimizationSnapshot:
+        """Copy what the solver needs (call under the caller's lock; O(graph size) copy).
+
+        ``full=False`` (a timer tick): the per-tick limits ``tick_max_iterations`` and
+        ``optimization_time_budget`` when the graph has new data, else a full run that
+        refines the last tick's estimate (see :attr:`needs_optimization`).
+        """
+        return self._optimization.prepare(full)
 
     def apply_optimization(
         self, snapshot: OptimizationSnapshot, result: OptimizationResult
@@ -259,9 +324,9 @@ class Backend:
         """
         return self._optimization.apply(snapshot, result)
 
-    def optimize_now(self) -> OptimizationSummary:
+    def optimize_now(self, full: bool = True) -> OptimizationSummary:
         """:meth:`prepare_optimization`, :func:`run_optimization`, :meth:`apply_optimization`."""
-        snapshot = self.prepare_optimization()
+        snapshot = self.prepare_optimization(full)
         return self.apply_optimization(snapshot, run_optimization(snapshot))
 
     # ----------------------------------------------------------------- outputs

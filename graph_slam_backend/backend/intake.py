@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import LOG, WarnOnce
 from graph_slam_backend.backend.keyframes import (
     IntervalCovariance,
@@ -71,7 +72,7 @@ from graph_slam_backend.backend.segments import (
     step_size,
 )
 from graph_slam_backend.geometry import group
-from graph_slam_backend.noise.information import InvalidCovarianceError
+from graph_slam_backend.noise.information import InvalidCovarianceError, cleared_information
 from graph_slam_backend.noise.propagation import parent_to_body_covariance, stddev_covariance
 from graph_slam_backend.validation.pose import check_pose7, stamp_reason
 from graph_slam_backend.validation.reasons import Reason
@@ -96,10 +97,9 @@ class OdometryIntake(BackendPart):
         super().__init__(shared)
         config = shared.config
         self._counts = shared.counters.values  # the live dict, for the per-message increments
-        self._policy = KeyframePolicy.from_config(config)
-        self.default_cov = stddev_covariance(config.odometry_stddev, self.dim)
         self.interval = IntervalCovariance(
-            self.dim, config.odometry_covariance, self.default_cov,
+            self.dim, config.odometry_covariance, stddev_covariance(config.odometry_stddev,
+                                                                    self.dim),
             config.relative_covariance_floor,
         )
         self._internal_pose = INTERNAL_POSE[self.dim]
@@ -112,12 +112,22 @@ class OdometryIntake(BackendPart):
         self.rel = np.zeros(group(self.dim).POSE_SIZE)
         self._kf_ref: Reference = ()
         self._restart_pending = False
-        self._faults = FaultLimits.from_config(config)
-        self._link_info = segment_link_information(config, shared.limits)
         self._held: HeldRun | None = None
         self._last_ref: Reference = ()
         self._step_sigmas: float | None = None  # of the step last tested (_is_plausible)
         self._last_sigmas: float | None = None  # of the step into the last taken message
+        self._store.information_of = self._batch_information
+        self.reconfigure(config)
+
+    def reconfigure(self, config: BackendConfig) -> None:
+        """Take live parameter changes: keyframe policy, default covariance, fault limits."""
+        super().reconfigure(config)
+        self._policy = KeyframePolicy.from_config(config)
+        self.default_cov = stddev_covariance(config.odometry_stddev, self.dim)
+        self.interval.default_cov = self.default_cov.copy()
+        self.interval.floor = float(config.relative_covariance_floor)
+        self._faults = FaultLimits.from_config(config)
+        self._link_info = segment_link_information(config, self._limits)
 
     # ----------------------------------------------------------------- rejections
     def reject(self, reason: str, message: str, detail: str | None = None) -> OdometryOutcome:
@@ -408,16 +418,23 @@ class OdometryIntake(BackendPart):
         cov, defaulted = self.interval.covariance(rel)
         if defaulted:
             self._counters.count("odometry_default_covariance")
-        try:
-            info = edge_information(cov, self.dim, self._limits, "odometry interval covariance")
-        except InvalidCovarianceError as exc:
-            self._counters.count("odometry_default_covariance")
-            LOG.warning("odometry edge covariance unusable (%s): using odometry_stddev", exc)
-            info = edge_information(self.default_cov, self.dim, self._limits, "odometry_stddev")
-        index = self._store.add(stamp, pose, rel, info)
+        index = self._store.add_with_covariance(stamp, pose, rel, cov, self.interval_information)
         self._start_interval(pose, block)
         self._counters.count("keyframes")
         return index
+
+    def _batch_information(self, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Information of the pending edges' covariances, where the batch clears them."""
+        return cleared_information(covs, self.dim, self._limits)
+
+    def interval_information(self, cov: np.ndarray) -> np.ndarray:
+        """Return the information of an odometry edge's interval covariance (or the default)."""
+        try:
+            return edge_information(cov, self.dim, self._limits, "odometry interval covariance")
+        except InvalidCovarianceError as exc:
+            self._counters.count("odometry_default_covariance")
+            LOG.warning("odometry edge covariance unusable (%s): using odometry_stddev", exc)
+            return edge_information(self.default_cov, self.dim, self._limits, "odometry_stddev")
 
     # ----------------------------------------------------------------- resume
     def _restart(self, pose: np.ndarray, block: np.ndarray | None) -> None:

@@ -10,11 +10,18 @@ Pending keyframes
 Keyframes after the first are made on the per-message path, where a PoseGraph append per
 keyframe costs more than everything else.  They wait in a pending batch (their odometry
 measurement and information) and go into the graph in one vectorised :meth:`KeyframeStore.flush`.
-The flush is explicit: every operation that needs the complete graph (closure insertion,
-optimization, outputs, saving, :attr:`Backend.graph`) calls it; nothing else touches the
-graph while keyframes are pending.  Keyframe ``m`` enters the graph at
-``X_base * between(O_base, O_m)``, ``base`` being the last keyframe already in it: the
-latest estimate composed with the odometry since.
+The flush is explicit: every operation that needs the complete graph (optimization,
+outputs, saving, :attr:`Backend.graph`) calls it; nothing else touches the graph while
+keyframes are pending.  Keyframe ``m`` enters the graph at ``X_base * between(O_base, O_m)``,
+``base`` being the last keyframe already in it: the latest estimate composed with the
+odometry since.
+
+Loop closures wait in the same batch, in arrival order among the odometry edges
+(:meth:`KeyframeStore.add_loop_closure` returns the index the edge gets), so a closure costs
+no graph append of its own.  A closure marks a *piece boundary*: at the flush the keyframes
+before it are chained from ``base`` and the ones after it from the last of them (with its
+quaternion normalized as the graph stores it), exactly the poses a flush at every closure
+would give.
 
 Trajectory segments and clock epochs
 ------------------------------------
@@ -34,13 +41,18 @@ nothing extra is saved.  The intake also says when a clock reset starts an epoch
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from graph_slam_backend.geometry import group
+from graph_slam_backend.geometry import group, se3
 from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 
-__all__ = ["KeyframeStore", "renumbered"]
+__all__ = ["Converter", "KeyframeStore", "renumbered"]
+
+#: Converts one covariance into an information matrix.
+Converter = Callable[[np.ndarray], np.ndarray]
 
 
 def renumbered(edges: np.ndarray, removed: np.ndarray) -> np.ndarray:
@@ -71,9 +83,20 @@ class KeyframeStore:
     def __init__(self, dim: int) -> None:
         self.dim = dim
         self._graph = PoseGraph(dim)
-        self._measurements: list[np.ndarray] = []  # pending keyframes' odometry edges
+        self._edge_i: list[int] = []  # pending edges, in order: odometry, links, closures
+        self._edge_j: list[int] = []
+        self._measurements: list[np.ndarray] = []
         self._information: list[np.ndarray] = []
         self._kinds: list[int] = []
+        self._chain_edges: list[int] = []  # positions of the pending keyframes' own edges
+        self._pieces: list[int] = []  # store size at each pending closure (piece boundaries)
+        # pending edge -> its covariance, and what converts it one at a time
+        self._covariances: dict[int, tuple[np.ndarray, Converter]] = {}
+        self.information_of: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+        """Converts the ``(K, d, d)`` covariances of the pending edges into information in one
+        batch at the flush: ``(information, converted)``, the rows not converted going to
+        their own converter (set by the odometry intake:
+        :func:`~graph_slam_backend.noise.information.cleared_information`)."""
         self._links: dict[int, np.ndarray] = {}  # segment start -> its link's measurement
         self._epochs: list[int] = [0]  # first keyframe of each clock epoch
         self._epoch_pending = False
@@ -95,7 +118,7 @@ class KeyframeStore:
     @property
     def has_edges(self) -> bool:
         """Whether the graph has (or will have, once flushed) an edge."""
-        return self._graph.num_edges > 0 or bool(self._measurements)
+        return self._graph.num_edges > 0 or bool(self._kinds)
 
     @property
     def segment_starts(self) -> list[int]:
@@ -115,6 +138,29 @@ class KeyframeStore:
         """Add a pending keyframe linked to the previous one by an odometry edge."""
         return self._add_pending(stamp, pose, measurement, information, EdgeKind.ODOMETRY)
 
+    def add_with_covariance(
+        self, stamp: int, pose: np.ndarray, measurement: np.ndarray, covariance: np.ndarray,
+        convert: Converter,
+    ) -> int:
+        """:meth:`add`, the information to come from ``covariance`` at the flush.
+
+        In one batch with the other pending covariances (:attr:`information_of`), or by
+        ``convert(covariance)`` if the batch does not convert it.
+        """
+        self._covariances[len(self._kinds)] = (covariance, convert)
+        return self._add_pending(stamp, pose, measurement, None, EdgeKind.ODOMETRY)
+
+    def _converted(self) -> None:
+        """Turn the covariances of the pending edges into information (:attr:`information_of`)."""
+        if self._covariances:
+            positions = list(self._covariances)
+            pending = [self._covariances[k] for k in positions]
+            infos, converted = self.information_of(np.array([cov for cov, _ in pending]))
+            for k, (cov, convert), info, ok in zip(positions, pending, infos,
+                                                   converted.tolist(), strict=True):
+                self._information[k] = info if ok else convert(cov)
+            self._covariances.clear()
+
     def add_segment_start(
         self, stamp: int, pose: np.ndarray, link: np.ndarray, information: np.ndarray
     ) -> int:
@@ -129,18 +175,28 @@ class KeyframeStore:
         return index
 
     def _add_pending(
-        self, stamp: int, pose: np.ndarray, measurement: np.ndarray, information: np.ndarray,
-        kind: EdgeKind,
+        self, stamp: int, pose: np.ndarray, measurement: np.ndarray,
+        information: np.ndarray | None, kind: EdgeKind,
     ) -> int:
         index = self.stamps.size
         if self._epoch_pending or (self.newest_stamp is not None and stamp <= self.newest_stamp):
             self._epochs.append(index)
             self._epoch_pending = False
+        self._chain_edges.append(len(self._kinds))
+        self._pend_edge(index - 1, index, measurement, information, kind)
+        self._append(stamp, pose)
+        return index
+
+    def _pend_edge(
+        self, i: int, j: int, measurement: np.ndarray, information: np.ndarray | None, kind: int
+    ) -> int:
+        """Queue an edge for the next flush; return the edge index it will get."""
+        self._edge_i.append(i)
+        self._edge_j.append(j)
         self._measurements.append(measurement)
         self._information.append(information)
         self._kinds.append(int(kind))
-        self._append(stamp, pose)
-        return index
+        return self._graph.num_edges + len(self._kinds) - 1
 
     def _append(self, stamp: int, pose: np.ndarray) -> None:
         self.stamps.append_one(stamp)
@@ -196,33 +252,59 @@ class KeyframeStore:
         return np.concatenate(pieces)
 
     # ----------------------------------------------------------------- the graph
+    def _pending_poses(self, base: int) -> np.ndarray:
+        """Return the pending keyframes' initial poses: chained from ``base``, piece by piece."""
+        graph, stop = self._graph, self.size
+        anchor, start, pieces = graph.poses[base], base, []
+        for b in [*self._pieces, stop]:
+            if b <= start + 1:
+                continue  # no keyframe since the previous boundary
+            piece = self.chained(anchor, start, b)
+            if self.dim == 3:  # as the graph stores them, where the next piece starts
+                piece[:, 3:] = se3.renormalize_quat(piece[:, 3:])
+            pieces.append(piece)
+            anchor, start = piece[-1], b - 1
+        return np.concatenate(pieces)
+
     def flush(self) -> PoseGraph:
-        """Put the pending keyframes and their odometry edges into the graph; return it.
+        """Put the pending keyframes and edges into the graph; return it.
 
         One vectorised batch (see the module docstring).  Cheap when nothing is pending.
         """
-        if not self._measurements:
+        if not self._kinds:
             return self._graph
         graph = self._graph
-        base = graph.num_poses - 1
-        count = len(self._measurements)
-        indices = graph.add_poses(self.chained(graph.poses[base], base, base + count + 1))
+        self._converted()
+        if self.size > graph.num_poses:
+            graph.add_poses(self._pending_poses(graph.num_poses - 1))
         edges = graph.add_edges(
-            np.concatenate([[base], indices[:-1]]),
-            indices,
+            np.asarray(self._edge_i, dtype=np.int64),
+            np.asarray(self._edge_j, dtype=np.int64),
             np.asarray(self._measurements),
             np.asarray(self._information),
             np.asarray(self._kinds, dtype=np.int8),
         )
-        self.edge_into.append(edges)
-        self._measurements.clear()
-        self._information.clear()
-        self._kinds.clear()
+        self.edge_into.append(edges[self._chain_edges])
+        for pending in (self._edge_i, self._edge_j, self._measurements, self._information,
+                        self._kinds, self._chain_edges, self._pieces):
+            pending.clear()
         return graph
 
-    def add_loop_closure(self, k: int, l_: int, z: np.ndarray, information: np.ndarray) -> int:
-        """Add a loop closure edge between keyframes ``k`` and ``l_``; return its index."""
-        edge = self.flush().add_edge(k, l_, z, information, EdgeKind.LOOP_CLOSURE)
+    def add_loop_closure(
+        self, k: int, l_: int, z: np.ndarray, information: np.ndarray | None,
+        covariance: tuple[np.ndarray, Converter] | None = None,
+    ) -> int:
+        """Add a loop closure edge between keyframes ``k`` and ``l_``; return its index.
+
+        It waits for the next :meth:`flush` with the pending keyframes (see the module
+        docstring).  ``covariance``: ``(covariance, convert)`` whose information is to come
+        at the flush (``information`` is then ``None``), as :meth:`add_with_covariance`.
+        """
+        if self.size > self._graph.num_poses:
+            self._pieces.append(self.size)
+        if covariance is not None:
+            self._covariances[len(self._kinds)] = covariance
+        edge = self._pend_edge(k, l_, z, information, EdgeKind.LOOP_CLOSURE)
         self.closure_version += 1
         self.version += 1
         return edge
@@ -257,9 +339,9 @@ class KeyframeStore:
     def restore(self, graph: PoseGraph, stamps: np.ndarray, odometry: np.ndarray) -> None:
         """Take a saved graph (with edge kinds and gauge) and its keyframe rows."""
         self._graph = graph
-        self._measurements.clear()
-        self._information.clear()
-        self._kinds.clear()
+        for pending in (self._edge_i, self._edge_j, self._measurements, self._information,
+                        self._kinds, self._chain_edges, self._pieces, self._covariances):
+            pending.clear()
         self.stamps.replace(stamps)
         self.odometry.replace(odometry)
         edge_into = np.full(stamps.shape[0], -1, dtype=np.int64)

@@ -235,11 +235,35 @@ class OdometryHistory:
         if self._capped:
             self._evict(stamp_ns)
 
-    def _make_room(self) -> None:
+    def extend(self, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
+        """Add messages with increasing stamps, as :meth:`append` one after the other.
+
+        One copy when no break is pending and no cap applies; else :meth:`append` per
+        message (each cap evicts as it goes).
+        """
+        count = stamps_ns.shape[0]
+        end = self._end
+        if self._capped or self._break_pending or not count or (
+                end > self._start and stamps_ns[0] <= self._stamps[end - 1]) or (
+                count > 1 and not (np.diff(stamps_ns) > 0).all()):
+            for stamp, pose in zip(stamps_ns.tolist(), poses, strict=True):
+                self.append(stamp, pose)
+            return
+        if end + count > self._stamps.shape[0]:
+            self._make_room(end + count - self._start)
+            end = self._end
+        self._stamps[end:end + count] = stamps_ns
+        self._poses[end:end + count] = poses
+        self._end = end + count
+
+    def _make_room(self, needed: int = 0) -> None:
+        """Double the buffer if over half full (or until it holds ``needed``), else compact it."""
         n = len(self)
         capacity = self._stamps.shape[0]
-        if n > capacity // 2:
+        if n > capacity // 2 or needed > capacity:
             capacity = 2 * capacity
+            while capacity < needed:
+                capacity *= 2
             stamps = np.zeros(capacity, dtype=np.int64)
             poses = np.zeros((capacity, self.pose_size))
         else:

@@ -41,6 +41,7 @@ from graph_slam_backend.backend.outcomes import (
     OptimizationSummary,
 )
 from graph_slam_backend.backend.parts import BackendPart, SharedState
+from graph_slam_backend.backend.tick_budget import TimeBudget
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
@@ -197,19 +198,41 @@ class OptimizationCycle(BackendPart):
         self.generation = generation
         self._optimized_version = 0  # the graph version the last applied result covers
         self._applied_version = 0  # snapshot version of the last applied result
+        self._settled = True  # the last applied result converged, or was a full run
         self._rejected_claims = RejectedClaims(group(self.dim).POSE_SIZE)
 
     @property
     def needs_optimization(self) -> bool:
-        """Whether the graph changed since the last optimization was applied."""
-        return self._store.version != self._optimized_version and self._store.has_edges
+        """Whether the graph changed since the last applied result, or that one was a tick.
 
-    def solver_config(self) -> SolverConfig:
-        """Solver settings from the configuration: warm start, ``max_iterations``, kernels."""
+        A tick (:meth:`prepare` with ``full=False`` on a changed graph) stops at
+        ``tick_max_iterations`` / ``optimization_time_budget``; unless it converged, the
+        next optimization refines its estimate.
+        """
+        changed = self._store.version != self._optimized_version or not self._settled
+        return changed and self._store.has_edges
+
+    @property
+    def has_new_data(self) -> bool:
+        """Whether keyframes or edges came (or went) since the last applied result."""
+        return self._store.version != self._optimized_version
+
+    def solver_config(self, tick: bool = False) -> SolverConfig:
+        """Solver settings from the configuration: warm start, iterations, kernels.
+
+        ``tick``: the limits of a timer optimization on new data (``tick_max_iterations``,
+        ``optimization_time_budget``, whose clock starts now); otherwise
+        ``max_iterations``, no time limit.
+        """
         cfg = self.config
+        iterations = cfg.max_iterations
+        if tick and cfg.tick_max_iterations > 0:
+            iterations = min(iterations, cfg.tick_max_iterations)
+        budget = cfg.optimization_time_budget
         return SolverConfig(
             algorithm=cfg.solver_algorithm,
-            max_iterations=cfg.max_iterations,
+            max_iterations=iterations,
+            callback=TimeBudget(budget) if tick and math.isfinite(budget) else None,
             initialization="none",
             kernels=RobustKernels(
                 odometry=RobustKernel(cfg.odometry_kernel, cfg.odometry_kernel_width),
@@ -217,14 +240,25 @@ class OptimizationCycle(BackendPart):
             ),
         )
 
-    def prepare(self) -> OptimizationSnapshot:
-        """Copy what the solver needs (flushes pending keyframes; O(graph size) copy)."""
+    def prepare(self, full: bool = True) -> OptimizationSnapshot:
+        """Copy what the solver needs (flushes pending keyframes; O(graph size) copy).
+
+        ``full=False`` (the timer): a tick with the per-tick limits when the graph has new
+        data (:meth:`solver_config`) and the consistency gate has no new closure to judge
+        (it judges at a converged estimate only), else a full run, which also refines the
+        last tick's estimate.
+        """
         graph = self._store.flush()
         self._screen_aliased(graph)
         graph = self._store.flush()
+        # new closures are judged by the gate at a converged estimate only (judged after a
+        # capped iteration, true closures were rejected on sphere2500): no limits then
+        judging = 0.0 < self.config.loop_closure_max_error < math.inf and self._closures.unverified
+        tick = not full and self.has_new_data and not judging
         return OptimizationSnapshot(
             graph=graph.copy(),
-            solver_config=self.solver_config(),
+            solver_config=self.solver_config(tick),
+            tick=tick,
             num_keyframes=graph.num_poses,
             version=self._store.version,
             generation=self.generation,
@@ -264,6 +298,7 @@ class OptimizationCycle(BackendPart):
             return summary
         self._applied_version = snapshot.version
         self._optimized_version = snapshot.version
+        self._settled = not snapshot.tick or result.status == OptimizationStatus.CONVERGED
         fault = result_fault(snapshot, result, self.dim)
         if fault is not None:
             summary.status, summary.message = fault

@@ -171,6 +171,9 @@ class OptimizationSnapshot:
         The gate's threshold (``loop_closure_max_error``; 0 = no gate).
     verify
         The gate's second test (``loop_closure_verify``).
+    tick
+        A timer optimization on new data, with the per-tick limits (``tick_max_iterations``,
+        ``optimization_time_budget``); unless it converges, the next one refines it.
     """
 
     graph: PoseGraph
@@ -183,6 +186,7 @@ class OptimizationSnapshot:
     )
     max_error: float = 0.0
     verify: bool = False
+    tick: bool = False
 
 
 @dataclass

@@ -22,9 +22,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from graph_slam_backend.backend.config import (
-    BackendConfig,
-    ConfigError,
+from graph_slam_backend.backend.config import BackendConfig, ConfigError
+from graph_slam_backend.backend.parameter_table import (
     config_from_parameters,
     parameter_descriptors,
 )

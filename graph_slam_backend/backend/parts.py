@@ -75,3 +75,12 @@ class BackendPart:
         self._history = shared.history
         self._counters = shared.counters
         self._limits = shared.limits
+
+    def reconfigure(self, config: BackendConfig) -> None:
+        """Take a configuration that differs in live fields only (:mod:`.live_config`).
+
+        Parts that derive values from the configuration at construction derive them again
+        here (they extend this method).
+        """
+        self.config = config
+        self._limits = CovarianceLimits(config.min_variance, config.max_variance)

@@ -39,12 +39,16 @@ class CorrectedPoseStream:
     """
 
     def __init__(self, max_rate: float, queue_size: int = QUEUE_SIZE) -> None:
-        rate = float(max_rate)
-        self._min_step = 0 if math.isinf(rate) else int(_PERIOD_SLACK * 1e9 / rate)
         self._queue: deque[CorrectedPose] = deque()
         self._size = int(queue_size)
         self._last: int | None = None
         self.dropped = 0
+        self.set_rate(max_rate)
+
+    def set_rate(self, max_rate: float) -> None:
+        """Decimate to at most ``max_rate`` Hz from now on (``corrected_pose_max_rate``)."""
+        rate = float(max_rate)
+        self._min_step = 0 if math.isinf(rate) else int(_PERIOD_SLACK * 1e9 / rate)
 
     def offer(self, stamp_ns: int, corrected: Callable[[], CorrectedPose | None]) -> bool:
         """Queue ``corrected()`` for the message at ``stamp_ns`` unless decimated (return if so)."""

@@ -35,10 +35,12 @@ monotonic clock for the node.  The session is not thread-safe: the caller serial
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import (
     Backend,
     ClosureOutcome,
@@ -47,9 +49,15 @@ from graph_slam_backend.backend.facade import (
     OptimizationSnapshot,
     OptimizationSummary,
 )
-from graph_slam_backend.backend.outcomes import CorrectedPose
+from graph_slam_backend.backend.output_pacing import (
+    PUBLISH_MAX_DUTY,
+    PUBLISH_MIN_INTERVAL_S,
+    Outputs,
+    SessionConfig,
+)
 from graph_slam_backend.backend.planar_motion import PlanarMotionWatch
 from graph_slam_backend.backend.pose_stream import CorrectedPoseStream
+from graph_slam_backend.backend.run_times import RunTimes
 from graph_slam_backend.backend.stamp_gaps import StampGapCounter
 from graph_slam_backend.validation.reasons import Reason
 
@@ -70,71 +78,7 @@ __all__ = [
 ODOMETRY = "odometry"
 LOOP_CLOSURE = "loop_closure"
 
-#: Message-triggered outputs are coalesced to at most one per this interval (optimizations,
-#: resets and loads always publish at once) ...
-PUBLISH_MIN_INTERVAL_S = 0.05
-#: ... and to at most this fraction of the time (a big graph's Path and markers take a while
-#: to build, and the node's worker shares the interpreter with the subscriptions).
-PUBLISH_MAX_DUTY = 0.2
-
 _NS = 1_000_000_000
-
-
-@dataclass(frozen=True)
-class SessionConfig:
-    """How a :class:`Session` paces its outputs.
-
-    Attributes
-    ----------
-    publish_min_interval_s
-        Message-triggered outputs at most once per this interval (seconds of the caller's
-        clock).
-    publish_max_duty
-        And at most this fraction of the time, from the publication times reported to
-        :meth:`Session.published` (a caller on bag time reports 0: interval only).
-    outputs_on_input
-        Messages make outputs due (the node); ``False``: only optimizations do (replay's
-        ``--outputs optimizations``).
-    pose_per_message
-        ``corrected_pose`` is not coalesced: one per accepted odometry message (decimated to
-        ``corrected_pose_max_rate``), computed when the message is taken and handed out in
-        :attr:`Outputs.poses` (the node); ``False``: the latest pose with the coalesced
-        outputs (:attr:`Outputs.pose`).
-    """
-
-    publish_min_interval_s: float = PUBLISH_MIN_INTERVAL_S
-    publish_max_duty: float = PUBLISH_MAX_DUTY
-    outputs_on_input: bool = True
-    pose_per_message: bool = False
-
-    def __post_init__(self) -> None:
-        if not self.publish_min_interval_s >= 0.0:
-            raise ValueError(f"publish_min_interval_s must be >= 0, got "
-                             f"{self.publish_min_interval_s!r}")
-        if not 0.0 < self.publish_max_duty <= 1.0:
-            raise ValueError(f"publish_max_duty must be in (0, 1], got {self.publish_max_duty!r}")
-
-
-@dataclass(frozen=True)
-class Outputs:
-    """Which outputs to publish.
-
-    Attributes
-    ----------
-    graph
-        ``optimized_path`` and ``graph_markers``.
-    pose
-        ``corrected_pose`` (the latest).  ``map_to_odom`` goes with either.
-    poses
-        Corrected poses, one per odometry message (:attr:`SessionConfig.pose_per_message`).
-    """
-
-    graph: bool = False
-    pose: bool = False
-    poses: tuple[CorrectedPose, ...] = ()
-
-    def __bool__(self) -> bool:
-        return self.graph or self.pose or bool(self.poses)
 
 
 @dataclass(frozen=True)
@@ -143,6 +87,7 @@ class PreparedOptimization:
 
     backend: Backend
     snapshot: OptimizationSnapshot
+    began: float  # perf_counter() before the snapshot
 
 
 class StaleOptimization(RuntimeError):
@@ -196,6 +141,7 @@ class Session:
         self._messages = {ODOMETRY: 0, LOOP_CLOSURE: 0}
         self._lost = {ODOMETRY: 0, LOOP_CLOSURE: 0}  # reported by the middleware
         self._stamp_gaps = StampGapCounter()  # over the accepted odometry stamps
+        self.run_times = RunTimes()  # wall time of each optimization, snapshot to applied
         self._odometry_refused = 0  # odometry refused since the last accepted one
         self._graph = self._pose = self._now = False
         self._optimize = False
@@ -216,6 +162,19 @@ class Session:
         self._planar = (PlanarMotionWatch(cfg.planar_z_tolerance, cfg.planar_tilt_tolerance)
                         if backend.dim == 2 else None)
         self._poses = CorrectedPoseStream(cfg.corrected_pose_max_rate)
+
+    def apply_config(self, config: BackendConfig) -> set[str]:
+        """Apply live parameter changes to the back-end and to the session's watches.
+
+        Returns the changed fields; raises ``ConfigError`` (nothing changed) for a
+        read-only one (:meth:`Backend.apply_config`).
+        """
+        changed = self.backend.apply_config(config)
+        if self._planar is not None:
+            self._planar.z_tolerance = float(config.planar_z_tolerance)
+            self._planar.tilt_tolerance = float(config.planar_tilt_tolerance)
+        self._poses.set_rate(config.corrected_pose_max_rate)
+        return changed
 
     def reset(self, backend: Backend | None = None) -> None:
         """Handle ``~/reset``: drive ``backend`` (new parameters) or reset the current back-end.
@@ -238,11 +197,16 @@ class Session:
     def odometry(self, stamp_ns: int, pose7: Any, cov6: Any = None, frame_id: str | None = None,
                  child_frame_id: str | None = None) -> OdometryOutcome:
         """One odometry message (arguments as :meth:`Backend.add_odometry`)."""
-        self._messages[ODOMETRY] += 1
         outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
+        self.odometry_taken(stamp_ns, pose7, outcome)
+        return outcome
+
+    def odometry_taken(self, stamp_ns: int, pose7: Any, outcome: OdometryOutcome) -> None:
+        """Count an odometry message the back-end took (or refused); mark its outputs."""
+        self._messages[ODOMETRY] += 1
         if not outcome.accepted:
             self._odometry_refused += 1
-            return outcome
+            return
         # the messages refused since the last one arrived: no gap
         self._stamp_gaps.add(stamp_ns, arrived_between=self._odometry_refused)
         self._odometry_refused = 0
@@ -254,7 +218,6 @@ class Session:
             self._mark(graph=graph, pose=not per_message)
             if per_message and self._poses.offer(stamp_ns, self.backend.corrected_pose):
                 self._news = True
-        return outcome
 
     def loop_closure(
         self, stamp_j_ns: int, frame_id: str, rel_pose7: Any, cov6: Any
@@ -355,7 +318,9 @@ class Session:
         self._optimize = False
         if not due:
             return None
-        return PreparedOptimization(self.backend, self.backend.prepare_optimization())
+        began = time.perf_counter()
+        return PreparedOptimization(self.backend, self.backend.prepare_optimization(force),
+                                    began)
 
     def apply_optimization(
         self, prepared: PreparedOptimization, result: Any
@@ -370,7 +335,9 @@ class Session:
         self.request_outputs(now=True)
         if prepared.backend is not self.backend:
             raise StaleOptimization("the back-end was reset during the optimization")
-        return self.backend.apply_optimization(prepared.snapshot, result)
+        summary = self.backend.apply_optimization(prepared.snapshot, result)
+        self.run_times.add(1e3 * (time.perf_counter() - prepared.began))
+        return summary
 
     def optimize_now(self, force: bool = False) -> OptimizationSummary | None:
         """Optimize synchronously if due (:meth:`optimization_due`); outputs due at once."""
@@ -378,7 +345,9 @@ class Session:
         self._optimize = False
         if not due:
             return None
-        summary = self.backend.optimize_now()
+        began = time.perf_counter()
+        summary = self.backend.optimize_now(force)
+        self.run_times.add(1e3 * (time.perf_counter() - began))
         self.request_outputs(now=True)
         return summary
 
@@ -470,7 +439,8 @@ class Session:
         """Return :meth:`counters` plus the graph size, as in ``~/stats`` and ``summary.json``.
 
         The graph size is ``keyframes``, ``edges``, ``pending_closures`` and
-        ``needs_optimization``.
+        ``needs_optimization``; ``optimization_run_ms`` the optimizations' wall times
+        (:class:`~graph_slam_backend.backend.run_times.RunTimes`).
         """
         b = self.backend
         out: dict[str, Any] = self.counters()
@@ -479,5 +449,6 @@ class Session:
             edges=b.graph.num_edges,
             pending_closures=b.pending_closures,
             needs_optimization=b.needs_optimization,
+            optimization_run_ms=self.run_times.as_dict(),
         )
         return out

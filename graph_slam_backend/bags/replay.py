@@ -63,6 +63,7 @@ from typing import Any
 
 import numpy as np
 
+from graph_slam_backend.backend.batch_feed import odometry_batch
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, OptimizationSummary
 from graph_slam_backend.backend.session import (
@@ -74,7 +75,11 @@ from graph_slam_backend.backend.session import (
 )
 from graph_slam_backend.bags.replay_cli import build_parser, main
 from graph_slam_backend.bags.replay_files import prepare_out_dir, write_files, write_tum
-from graph_slam_backend.bags.replay_inputs import NoInputMessagesError, input_topics
+from graph_slam_backend.bags.replay_inputs import (
+    NoInputMessagesError,
+    OdometryRun,
+    input_topics,
+)
 from graph_slam_backend.bags.replay_outputs import GraphRecording, _Outputs, open_output_bag
 from graph_slam_backend.bags.replay_params import ReplayTopics, load_parameters
 from graph_slam_backend.bags.replay_summary import RunRecord, build_summary
@@ -99,6 +104,7 @@ NS = 1_000_000_000
 PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 _PROGRESS_MIN_MESSAGES = 20000
 _PROGRESS_STEP = 4096
+_RUN_MAX = 1024  # odometry messages put into the session at once, at most
 
 
 @dataclass
@@ -228,17 +234,28 @@ class _Run:
 
     def feed(self, reader: Any, wanted: list[str] | None, writer: Any, copied: dict[str, str],
              bar: Any) -> None:
-        """Every message of the bag, in log-time order, through the session."""
+        """Every message of the bag, in log-time order, through the session.
+
+        Odometry goes in runs (:func:`~graph_slam_backend.backend.batch_feed.odometry_batch`)
+        between the other events (a loop closure, a timer tick, an undecodable message), each
+        message's outputs checked after it as before; the outputs read the back-end only when
+        an output bag is written, so then, with ``--outputs node``, the messages go one at a
+        time.
+        """
         session, names, counts = self.session, self.record.names, self.record.counts
         odo_name, loop_name, gt_name = names["odometry"], names["loop_closure"], names[
             "ground_truth"]
         store, fast = reader.typestore, self.opts.fast_decode
+        run = OdometryRun() if writer is None or self.opts.outputs != "node" else None
         n_read = 0
         for topic, msgtype, log_time, data in reader.messages(wanted):
             n_read += 1
             if bar is not None and n_read % _PROGRESS_STEP == 0:
                 bar.update(_PROGRESS_STEP)
-            for tick in session.timer_ticks(log_time):  # the optimization timer, on bag time
+            ticks = session.timer_ticks(log_time)  # the optimization timer, on bag time
+            if ticks:
+                self._take_run(run)
+            for tick in ticks:
                 session.tick(tick)
                 self.optimize(tick)
             self.last_log = log_time
@@ -251,13 +268,21 @@ class _Run:
                 try:
                     stamp, frame, child, pose7, cov = _decode(data, msgtype, store, fast)
                 except Exception as exc:  # undecodable or invalid: counted, skipped
+                    self._take_run(run)
                     session.reject_error(role, exc, undecodable=True)
+                    continue
+                if role == ODOMETRY and run is not None:
+                    run.add(stamp, frame, child, pose7, cov, log_time)
+                    if len(run.stamps) >= _RUN_MAX:
+                        self._take_run(run)
                     continue
                 if role == ODOMETRY:
                     session.odometry(stamp, pose7, cov, frame, child)
-                elif session.loop_closure(stamp, frame, pose7, cov).reason == \
-                        Reason.BAD_FRAME_ID_STAMP:
-                    continue
+                else:
+                    self._take_run(run)
+                    if session.loop_closure(stamp, frame, pose7, cov).reason == \
+                            Reason.BAD_FRAME_ID_STAMP:
+                        continue
             elif topic == gt_name:
                 self.gt_messages.append((msgtype, bytes(data)))
                 continue
@@ -265,8 +290,28 @@ class _Run:
                 continue
             if session.outputs_due(log_time):
                 self.publish(log_time)
+        self._take_run(run)
         if bar is not None:
             bar.update(n_read % _PROGRESS_STEP)
+
+    def _take_run(self, run: OdometryRun | None) -> None:
+        """Put the waiting odometry run into the session; publish what is due after each."""
+        if run is None or not run.stamps:
+            return
+        session, log_times = self.session, run.log_times
+
+        def after(i: int, _outcome: Any) -> None:
+            if session.outputs_due(log_times[i]):
+                self.publish(log_times[i])
+
+        if any(cov is None for cov in run.covariances):
+            for i, m in enumerate(zip(run.stamps, run.poses7, run.covariances, run.frames,
+                                      run.children, strict=True)):
+                after(i, session.odometry(*m))
+        else:
+            odometry_batch(session, run.stamps, np.array(run.poses7),
+                           np.array(run.covariances), run.frames, run.children, after)
+        run.clear()
 
     def finish(self) -> None:
         """After the last message: the final optimization, or the pending outputs."""

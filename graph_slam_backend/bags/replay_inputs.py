@@ -1,4 +1,7 @@
-"""A replay's input topics, found in the bag by role; a bag with nothing to replay is refused."""
+"""A replay's inputs: its topics by role, and the odometry runs it puts into the session.
+
+A bag with nothing to replay is refused.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +12,7 @@ from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.bags.replay_truth import GROUND_TRUTH_TYPES
 
-__all__ = ["NoInputMessagesError", "input_topics", "topics_found"]
+__all__ = ["NoInputMessagesError", "OdometryRun", "input_topics", "topics_found"]
 
 #: The bags.replay logger (warnings of a replay come from one logger).
 LOG = logging.getLogger("graph_slam_backend.bags.replay")
@@ -77,3 +80,29 @@ def input_topics(reader: Any, topics: ReplayTopics, config: BackendConfig) -> di
         LOG.warning("the bag was made for mode %r but the parameters say mode %r",
                     recorded_mode, config.mode)
     return names
+
+
+class OdometryRun:
+    """Decoded odometry messages waiting to go into the session as one batch."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget the messages."""
+        self.stamps: list[int] = []
+        self.frames: list[str | None] = []
+        self.children: list[str | None] = []
+        self.poses7: list[Any] = []
+        self.covariances: list[Any] = []
+        self.log_times: list[int] = []
+
+    def add(self, stamp: int, frame: str | None, child: str | None, pose7: Any, cov: Any,
+            log_time: int) -> None:
+        """Append a decoded message received at ``log_time``."""
+        self.stamps.append(stamp)
+        self.frames.append(frame)
+        self.children.append(child)
+        self.poses7.append(pose7)
+        self.covariances.append(cov)
+        self.log_times.append(log_time)

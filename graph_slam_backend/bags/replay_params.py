@@ -17,10 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from graph_slam_backend.backend.config import (
+from graph_slam_backend.backend.config import BackendConfig, ConfigError
+from graph_slam_backend.backend.parameter_table import (
     ROS_BUILTIN_PARAMETERS,
-    BackendConfig,
-    ConfigError,
     config_from_parameters,
 )
 

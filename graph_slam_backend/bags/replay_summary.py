@@ -108,6 +108,7 @@ def build_summary(session: Session, run: RunRecord) -> dict:
             "accepted": len(accepted_runs),
             "failed": c.get("optimizations_failed", 0),
             "solver_time_s": sum(s.time_ms for s in optimizations) / 1e3,
+            "run_ms": stats["optimization_run_ms"],
             "published": run.published,
             "paths_published": run.paths,
             "paths_recorded": run.paths_recorded,
@@ -138,7 +139,7 @@ def print_summary(summary: dict, out_dir: Path) -> None:
            if cl["rejected_by_reason"] else ""),
         f"optimizations: {summary['optimization']['runs']}"
         + (f", final chi2 {summary['final']['chi2_final']:.6g} ({summary['final']['status']})"
-           if summary["final"] else ""),
+           if summary["final"] else "") + _run_times(summary["optimization"]["run_ms"]),
     ]
     damage = (summary.get("bag_read") or {}).get("damage")
     if damage:
@@ -156,3 +157,10 @@ def print_summary(summary: dict, out_dir: Path) -> None:
     lines.append(f"outputs in {out_dir}")
     print("\n".join(lines))
 
+
+def _run_times(run_ms: dict) -> str:
+    """``, wall p50 / p95 / max ... ms`` of the optimizations (empty when none ran)."""
+    if not run_ms["count"]:
+        return ""
+    return (f", wall p50 {run_ms['p50_ms']:.1f} / p95 {run_ms['p95_ms']:.1f} / max "
+            f"{run_ms['max_ms']:.1f} ms, {run_ms['total_ms'] / 1e3:.2f} s in all")

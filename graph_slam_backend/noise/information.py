@@ -46,6 +46,7 @@ from graph_slam_backend.noise.charts import (
     g2o_to_ros_covariance,
     ros_to_g2o_covariance,
 )
+from graph_slam_backend.validation.batch_checks import cleared_factors
 from graph_slam_backend.validation.covariance import (
     SYMMETRY_RTOL,
     asymmetric_pairs,
@@ -66,6 +67,7 @@ __all__ = [
     "CovarianceLimits",
     "InvalidCovarianceError",
     "covariance_to_information",
+    "cleared_information",
     "embed_2d",
     "extract_2d",
     "g2o_covariance_to_ros",
@@ -274,6 +276,54 @@ def covariance_to_information(
     chol = _correlation_factor(block, field)
     std = np.sqrt(np.clip(block.diagonal(), limits.min_variance, limits.max_variance))
     return _inverse_from_parts(std, chol, np.ones(3) if two_d else J_DIAG)
+
+
+def cleared_information(
+    blocks: FloatArray, dim: int, limits: CovarianceLimits = DEFAULT_LIMITS
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Information of a batch of body-frame ROS-ordered covariance blocks, where surely valid.
+
+    The batched form of :func:`covariance_to_information` (of the block embedded as a ROS
+    6x6 in 2D) for the rows that the fast checks of
+    :func:`~graph_slam_backend.validation.batch_checks.covariances_cleared` clear (finite,
+    positive variances, symmetric, a Cholesky factor of the correlation matrix well away
+    from singular): the same arithmetic and the same LAPACK routine per matrix, so each
+    cleared row is bit for bit what :func:`covariance_to_information` returns for it.  The
+    other rows are left zero: the caller converts them one at a time (and gets the
+    reference's error for a bad one).
+
+    Parameters
+    ----------
+    blocks
+        ``(N, 3, 3)`` over ``(x, y, yaw)`` (2D) or ``(N, 6, 6)`` ROS order (3D).
+    dim
+        2 or 3.
+    limits
+        Variance clamping bounds and symmetry tolerance.
+
+    Returns
+    -------
+    info : numpy.ndarray
+        ``(N, d, d)`` information (g2o parameterization), zero where not cleared.
+    cleared : numpy.ndarray
+        ``(N,)`` bool.
+    """
+    n = blocks.shape[-1]
+    info = np.zeros_like(blocks)
+    cleared, chol = cleared_factors(blocks, np.inf, limits.symmetry_rtol)
+    rows = np.flatnonzero(cleared)
+    if not rows.size:
+        return info, cleared
+    block = blocks[rows]
+    var = np.diagonal(block, axis1=-2, axis2=-1)
+    std = np.sqrt(np.clip(var, limits.min_variance, limits.max_variance))
+    scale = np.ones(3) if dim == 2 else J_DIAG
+    linv = np.linalg.solve(chol, np.broadcast_to(np.eye(n), chol.shape))
+    rinv = np.swapaxes(linv, -1, -2) @ linv
+    d = 1.0 / (std * scale)
+    out = rinv * d[:, :, None] * d[:, None, :]
+    info[rows] = 0.5 * (out + np.swapaxes(out, -1, -2))
+    return info, cleared
 
 
 #: An information matrix's faults, named as such (its diagonal is not a variance).

@@ -1,4 +1,10 @@
-"""Entry point of ``ros2 run graph_slam_backend node``: spin, signals, ordered shutdown."""
+"""Entry point of ``ros2 run graph_slam_backend node``: spin, signals, ordered shutdown.
+
+``node --managed`` (before any ``--ros-args``) starts the managed (lifecycle) node,
+:class:`~graph_slam_backend.ros.managed_node.ManagedBackendNode`, instead of the plain one:
+rclpy needs the node's class before it reads parameters, so the choice is a command-line
+flag of the same executable, not a parameter.
+"""
 
 from __future__ import annotations
 
@@ -12,9 +18,28 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from graph_slam_backend.ros.graph_file import StartupError
+from graph_slam_backend.ros.managed_node import ManagedBackendNode
 from graph_slam_backend.ros.node import NODE_NAME, BackendNode
+from graph_slam_backend.solver.blas_threads import limit_blas_threads
 
-__all__ = ["main"]
+__all__ = ["MANAGED_FLAG", "main", "split_managed_flag"]
+
+#: The command-line flag that starts the managed node.
+MANAGED_FLAG = "--managed"
+
+
+def split_managed_flag(argv: Sequence[str]) -> tuple[bool, list[str]]:
+    """Return whether :data:`MANAGED_FLAG` is among the program's own arguments, and the rest.
+
+    Only arguments before ``--ros-args`` are the program's (``argv[0]`` is the program).
+    """
+    argv = list(argv)
+    end = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    own = argv[1:end]
+    if MANAGED_FLAG not in own:
+        return False, argv
+    own.remove(MANAGED_FLAG)
+    return True, [*argv[:1], *own, *argv[end:]]
 
 
 def _spin(executor: SingleThreadedExecutor, failures: list[BaseException]) -> None:
@@ -35,12 +60,18 @@ def main(args: Sequence[str] | None = None) -> int:
     destroy the node, shut rclpy down.  The executor spins in a thread; the main thread
     waits for a signal.
 
+    With :data:`MANAGED_FLAG` the node is a lifecycle node (unconfigured at start); after
+    its shutdown transition the process exits as after a signal, and a signal runs the
+    shutdown transition (autosave) unless it ran already.
+
     Returns
     -------
     int
-        0 after SIGINT / SIGTERM, 1 when ROS cannot start or the executor failed, 2 for an
-        invalid parameter or ``graph_file``.
+        0 after SIGINT / SIGTERM (or the managed node's shutdown), 1 when ROS cannot start
+        or the executor failed, 2 for an invalid parameter or ``graph_file``.
     """
+    managed, args = split_managed_flag(sys.argv if args is None else args)
+    limit_blas_threads()  # the solver's BLAS threads only spin on small machines
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -50,7 +81,7 @@ def main(args: Sequence[str] | None = None) -> int:
         print(f"{NODE_NAME}: cannot initialize ROS: {exc}", file=sys.stderr)
         return 1
     try:
-        node = BackendNode()
+        node = ManagedBackendNode(on_finalized=stop.set) if managed else BackendNode()
     except StartupError as exc:
         rclpy.logging.get_logger(NODE_NAME).error(str(exc))
         rclpy.try_shutdown()

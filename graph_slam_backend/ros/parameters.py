@@ -1,5 +1,11 @@
 """The node's parameters: declared from the configuration table, validated by it.
 
+The table's read-only fields (:func:`~graph_slam_backend.backend.live_config.read_only_fields`:
+frames, ``mode``, ...) are declared ``read_only``, so rclpy itself refuses to set them
+(``Trying to set a read-only parameter``) and ``ros2 param describe`` shows it; their
+values come from the start-up parameters (``-p``, a parameters file).  Every other
+parameter is live: the node applies an accepted change at once.
+
 No rclpy import: the node is passed in (``declare_parameter``, ``get_parameter``); the
 result type of the set-parameters callback comes from ``rcl_interfaces``.
 """
@@ -10,16 +16,16 @@ from typing import Any
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError, parameter_descriptors
+from graph_slam_backend.backend.config import BackendConfig, ConfigError
+from graph_slam_backend.backend.live_config import read_only_fields
+from graph_slam_backend.backend.parameter_table import parameter_descriptors
 
-__all__ = ["LIVE_CONFIG_FIELDS", "NodeParameters"]
+__all__ = ["LIVE_CONFIG_FIELDS", "READ_ONLY_FIELDS", "NodeParameters"]
 
-#: Configuration fields that the node applies at once when changed at run time.
-LIVE_CONFIG_FIELDS = frozenset(
-    {"optimization_period", "publish_tf", "graph_file", "autosave_period", "odometry_timeout",
-     "odometry_message_type", "odometry_reliability", "tf_publish_period",
-     "transform_timeout"}
-)
+#: Configuration fields declared read-only: rclpy refuses to change them while the node runs.
+READ_ONLY_FIELDS = read_only_fields()
+#: Configuration fields that the node applies at once when changed at run time (all others).
+LIVE_CONFIG_FIELDS = frozenset(d.name for d in parameter_descriptors()) - READ_ONLY_FIELDS
 
 
 class NodeParameters:
@@ -39,7 +45,8 @@ class NodeParameters:
         self.names = [d.name for d in parameter_descriptors()]
         for d in parameter_descriptors():
             node.declare_parameter(d.name, d.default, ParameterDescriptor(
-                description=d.description, dynamic_typing=True))
+                description=d.description, dynamic_typing=True,
+                read_only=d.name in READ_ONLY_FIELDS))
 
     def values(self) -> dict[str, Any]:
         """``{name: value}`` of the declared parameters."""
@@ -61,7 +68,6 @@ class NodeParameters:
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
-    def changed(self, parameters: list[Any]) -> tuple[set[str], list[str]]:
-        """Names among ``parameters`` that are ours, and those applied only at a reset."""
-        names = {p.name for p in parameters} & set(self.names)
-        return names, sorted(names - LIVE_CONFIG_FIELDS)
+    def changed(self, parameters: list[Any]) -> set[str]:
+        """Return the names among ``parameters`` that are ours."""
+        return {p.name for p in parameters} & set(self.names)

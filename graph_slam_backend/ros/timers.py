@@ -37,15 +37,20 @@ class NodeTimers:
         self._timers: list[Any] = []
         self._periods: tuple[float, float, float] | None = None
 
+    def stop(self) -> None:
+        """Destroy the timers (a managed node's deactivation); :meth:`update` makes new ones."""
+        for timer in self._timers:
+            self._node.destroy_timer(timer)
+        self._timers, self._periods = [], None
+
     def update(self, config: BackendConfig) -> None:
         """(Re)create the timers if their periods changed since the last call."""
         periods = (config.optimization_period, config.autosave_period,
                    config.tf_publish_period)
         if periods == self._periods:
             return
+        self.stop()
         self._periods = periods
-        for timer in self._timers:
-            self._node.destroy_timer(timer)
         self._timers = [
             self._node.create_timer(period, callback, clock=self._clock)
             for period, callback in zip(periods, self._callbacks, strict=True) if period > 0.0

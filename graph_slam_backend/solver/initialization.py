@@ -20,7 +20,15 @@ import numpy as np
 from graph_slam_backend.geometry import se2, se3
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.linear_solvers import SparseCholesky
-from graph_slam_backend.solver.linear_system import build_pattern, edge_blocks, expand_step, fill
+from graph_slam_backend.solver.linear_system import (
+    BlockStructure,
+    block_structure,
+    edge_blocks,
+    expand_pattern,
+    expand_step,
+    fill,
+)
+from graph_slam_backend.solver.ordering import expand_ordering, node_ordering
 
 
 @dataclass
@@ -59,13 +67,23 @@ class LinearProblem:
 
 
 class LinearStage:
-    """The sparse structure and symbolic factorization shared by the linear problems."""
+    """The sparse structure and symbolic factorization shared by the linear problems.
 
-    def __init__(self, graph: PoseGraph, fixed: np.ndarray, d: int, solver: SparseCholesky
+    ``blocks`` and ``order`` (the graph's block structure and fill-reducing pose order) are
+    computed here when not given; the optimizer passes its own so that the structure and the
+    ordering are computed once for Gauss-Newton and the chordal stages together.
+    """
+
+    def __init__(self, graph: PoseGraph, fixed: np.ndarray, d: int, solver: SparseCholesky,
+                 blocks: BlockStructure | None = None, order: np.ndarray | None = None
                  ) -> None:
         self.graph, self.fixed, self.solver = graph, fixed, solver
-        self.pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, d)
-        solver.analyze(self.pattern)
+        if blocks is None:
+            blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
+        if order is None:
+            order = node_ordering(blocks)
+        self.pattern = expand_pattern(blocks, d)
+        solver.analyze(self.pattern, expand_ordering(order, d))
 
     def solve(self, problem: LinearProblem, weights: np.ndarray | None = None
               ) -> list[np.ndarray]:
@@ -169,10 +187,22 @@ def poses_from(graph: PoseGraph, fixed: np.ndarray, rotations: np.ndarray,
     return out
 
 
+def chordal_stage(graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
+                  blocks: BlockStructure | None = None, order: np.ndarray | None = None
+                  ) -> LinearStage:
+    """Return the linear stage of the chordal initialization (``d = 2`` in 2D, 3 in 3D)."""
+    return LinearStage(graph, fixed, 2 if graph.dim == 2 else 3, solver, blocks, order)
+
+
 def chordal_initialization(graph: PoseGraph, fixed: np.ndarray,
-                           solver: SparseCholesky) -> np.ndarray:
-    """Return a chordal initial estimate of the graph's poses (2D or 3D)."""
-    stage = LinearStage(graph, fixed, 2 if graph.dim == 2 else 3, solver)
+                           solver: SparseCholesky, stage: LinearStage | None = None
+                           ) -> np.ndarray:
+    """Return a chordal initial estimate of the graph's poses (2D or 3D).
+
+    ``stage`` (from :func:`chordal_stage`, for this graph's structure) is reused when given.
+    """
+    if stage is None:
+        stage = chordal_stage(graph, fixed, solver)
     problem, _ = rotation_problem(graph)
     rotations = rotations_from(graph, fixed, stage.solve(problem))
     (translations,) = stage.solve(translation_problem(graph, rotations))

@@ -22,6 +22,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from graph_slam_backend.solver.linear_system import SparsityPattern
+from graph_slam_backend.solver.ordering import minimum_degree
 
 
 class NotPositiveDefiniteError(ArithmeticError):
@@ -33,8 +34,14 @@ class SparseCholesky:
 
     name = "abstract"
 
-    def analyze(self, pattern: SparsityPattern) -> None:  # pragma: no cover - interface
-        """Compute the ordering and symbolic structure for this pattern."""
+    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None
+                ) -> None:  # pragma: no cover - interface
+        """Compute the symbolic structure for this pattern.
+
+        ``ordering`` is a fill-reducing permutation of the variables (``ordering[k]`` is
+        eliminated ``k``-th, see :mod:`graph_slam_backend.solver.ordering`); without it the
+        back-end computes its own.
+        """
         raise NotImplementedError
 
     def factorize(self, data: np.ndarray) -> None:  # pragma: no cover - interface
@@ -51,21 +58,17 @@ class ScipyCholesky(SparseCholesky):
 
     name = "scipy"
 
-    def analyze(self, pattern: SparsityPattern) -> None:
-        """Compute a minimum-degree ordering once and the index map that applies it."""
+    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None) -> None:
+        """Use ``ordering`` (else compute a minimum-degree one) and the map that applies it."""
         n = pattern.num_vars
         self._n = n
         if n == 0:
             return
+        if ordering is None:
+            perm = minimum_degree(pattern.to_csc(np.ones(pattern.nnz)))
+        else:
+            perm = np.asarray(ordering, np.int64)
         probe = pattern.to_csc(np.arange(1, pattern.nnz + 1, dtype=float))
-        # An ordering only needs the structure: factor a diagonally dominant matrix with it.
-        structure = sp.csc_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
-                                  shape=(n, n))
-        structure = structure + sp.identity(n, format="csc") * (structure.sum(0).max() + 1)
-        lu = spla.splu(structure.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})
-        # perm_c maps new to old columns the other way round from fancy indexing.
-        perm = np.argsort(lu.perm_c)
         permuted = probe[perm][:, perm].tocsc()
         permuted.sort_indices()
         self._perm = perm
@@ -108,32 +111,40 @@ class CholmodCholesky(SparseCholesky):
         self._cvxopt = cvxopt
         self._cholmod = cvxopt.cholmod
 
-    def analyze(self, pattern: SparsityPattern) -> None:
-        """Build the cvxopt matrix once and run CHOLMOD's symbolic analysis (AMD)."""
+    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None) -> None:
+        """Build the cvxopt matrix of the lower triangle once and run the symbolic analysis.
+
+        The lower triangle's triplets are passed in CSC order, so cvxopt stores the values in
+        the order given and every ``factorize`` is one gather. With ``ordering`` CHOLMOD uses
+        it as its only method (``nmethods=1``); without it CHOLMOD runs its own AMD.
+        """
         cvxopt = self._cvxopt
         n = pattern.num_vars
         self._n = n
         if n == 0:
             return
-        cols = np.repeat(np.arange(n), np.diff(pattern.indptr))
-        lower = pattern.indices >= cols
-        self._lower = lower
-        rows_l = pattern.indices[lower].astype(np.int64)
-        cols_l = cols[lower].astype(np.int64)
-        values = np.arange(1, rows_l.shape[0] + 1, dtype=float)
-        self._matrix = cvxopt.spmatrix(cvxopt.matrix(values), cvxopt.matrix(rows_l),
-                                       cvxopt.matrix(cols_l), (n, n))
-        # cvxopt sorts the triplets column-major; recover where each stored value came from.
-        order = np.array(self._matrix.V, dtype=float).reshape(-1).astype(np.int64) - 1
-        self._value_order = np.flatnonzero(lower)[order]
-        self._cholmod.options["supernodal"] = 2
-        self._factor = self._cholmod.symbolic(self._matrix, uplo="L")
+        cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr))
+        self._lower = np.flatnonzero(pattern.indices >= cols)
+        rows_l = pattern.indices[self._lower].astype(np.int64)
+        self._matrix = cvxopt.spmatrix(0.0, cvxopt.matrix(rows_l),
+                                       cvxopt.matrix(cols[self._lower]), (n, n))
+        options = self._cholmod.options
+        options["supernodal"] = 2
+        if ordering is None:
+            self._factor = self._cholmod.symbolic(self._matrix, uplo="L")
+            return
+        options["nmethods"] = 1
+        try:
+            self._factor = self._cholmod.symbolic(
+                self._matrix, p=cvxopt.matrix(np.asarray(ordering, np.int64)), uplo="L")
+        finally:
+            del options["nmethods"]
 
     def factorize(self, data: np.ndarray) -> None:
         """Numeric Cholesky with the stored symbolic analysis."""
         if self._n == 0:
             return
-        self._matrix.V = self._cvxopt.matrix(np.ascontiguousarray(data[self._value_order]))
+        self._matrix.V = self._cvxopt.matrix(data[self._lower])
         try:
             self._cholmod.numeric(self._matrix, self._factor)
         except ArithmeticError as exc:

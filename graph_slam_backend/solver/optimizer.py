@@ -6,7 +6,11 @@ The result is an :class:`OptimizationResult` with a status and a chi2 history, i
 * ``converged``: the relative chi2 decrease of the step, actual or predicted by the linear
   model, fell below ``relative_tolerance``; or chi2 fell below ``absolute_tolerance``; or the
   largest step component fell below ``step_tolerance``; or LM's damping grew past
-  ``max_damping`` without finding a decrease (nothing left to gain at this precision).
+  ``max_damping`` without finding a decrease (nothing left to gain at this precision); or,
+  after a Gauss-Newton step that lowered chi2 by less than ``NEAR_CONVERGENCE`` (1e-2)
+  relative, the next step solved with the previous factorization predicts a decrease below
+  ``relative_tolerance`` (that step is then taken when it lowers chi2, and no factorization
+  is spent only to confirm convergence).
 * ``max_iterations``: the iteration budget ran out first.
 * ``stopped``: the callback returned ``True``.
 * ``failed``: the linear system could not be solved or the step was not finite. The returned
@@ -27,22 +31,32 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from graph_slam_backend.graph.pose_graph import PoseGraph
-from graph_slam_backend.solver.initialization import chordal_initialization
+from graph_slam_backend.solver.initialization import (
+    LinearStage,
+    chordal_initialization,
+    chordal_stage,
+)
 from graph_slam_backend.solver.kernels import RobustKernels
 from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError, make_linear_solver
 from graph_slam_backend.solver.linear_system import (
+    BlockStructure,
     SparsityPattern,
-    build_pattern,
-    edge_blocks,
+    block_structure,
+    expand_pattern,
     expand_step,
-    fill,
 )
-from graph_slam_backend.solver.residuals import linearize, retract, weighted_squares
+from graph_slam_backend.solver.linearization import Linearization, Objective
+from graph_slam_backend.solver.ordering import expand_ordering, node_ordering
+from graph_slam_backend.solver.residuals import retract
 
 _NEGATIVE_CHI2 = ("chi2 became negative: an information matrix is not positive semi-definite, "
                   "so the problem has no minimum")
 
 Callback = Callable[[int, float, np.ndarray], bool | None]
+
+NEAR_CONVERGENCE = 1e-2
+"""Relative chi2 decrease below which a step is followed by the convergence test that predicts
+the next decrease with the previous factorization (see ``_next_decrease_negligible``)."""
 
 
 @dataclass
@@ -176,45 +190,16 @@ def gauge_fixed(graph: PoseGraph) -> np.ndarray:
     return fixed
 
 
-class _Objective:
-    """What is minimized: per-edge weights (fixed) and robust kernels (per edge kind)."""
+@dataclass
+class _Structure:
+    """What one graph structure fixes: the gauge, the blocks, the ordering, the pattern."""
 
-    def __init__(self, graph: PoseGraph, kernels: RobustKernels,
-                 weights: np.ndarray | None) -> None:
-        self.graph, self.kernels = graph, kernels
-        self.weights = None if weights is None else np.asarray(weights, float)
-
-    def evaluate(self, errors: np.ndarray) -> tuple[float, np.ndarray | None]:
-        """Return the objective and the IRLS weights (``None`` for plain least squares)."""
-        s = weighted_squares(errors, self.graph.information)
-        weights = self.weights
-        if self.kernels.active:
-            s, kernel_weights = self.kernels.cost_and_weight(s, self.graph.edge_kind)
-            weights = kernel_weights if weights is None else weights * kernel_weights
-        elif weights is not None:
-            s = s * weights
-        return float(np.sum(s)), weights
-
-
-class _Linearization:
-    """The errors, objective and normal equations of the graph at one estimate."""
-
-    def __init__(self, objective: _Objective, pattern: SparsityPattern, poses: np.ndarray
-                 ) -> None:
-        self.poses = poses
-        self.errors, self._a, self._b = linearize(objective.graph, poses)
-        self.chi2, self._weights = objective.evaluate(self.errors)
-        self._graph = objective.graph
-        self._pattern = pattern
-        self._system: tuple[np.ndarray, np.ndarray] | None = None
-
-    def system(self) -> tuple[np.ndarray, np.ndarray]:
-        """Return ``(H data, b)`` (computed on first use)."""
-        if self._system is None:
-            h, g = edge_blocks(self._a, self._b, self._graph.information, self.errors,
-                               self._weights)
-            self._system = fill(self._pattern, h, g)
-        return self._system
+    key: tuple
+    fixed: np.ndarray
+    blocks: BlockStructure
+    order: np.ndarray
+    pattern: SparsityPattern
+    init_stage: LinearStage | None = None
 
 
 class Optimizer:
@@ -234,43 +219,56 @@ class Optimizer:
 
     def __init__(self, config: SolverConfig | None = None) -> None:
         self.config = config or SolverConfig()
-        self._key: tuple | None = None
-        self._fixed: np.ndarray | None = None
-        self._pattern: SparsityPattern | None = None
+        self._cached: _Structure | None = None
         self._solver = make_linear_solver(self.config.linear_solver)
         self._init_solver = make_linear_solver(self.config.linear_solver)
 
-    def _structure(self, graph: PoseGraph) -> tuple[np.ndarray, SparsityPattern]:
+    def _structure(self, graph: PoseGraph) -> _Structure:
+        """Return the structure of ``graph``, computing it (and the analysis) when new.
+
+        One fill-reducing order of the poses serves the Gauss-Newton system and the chordal
+        stages, expanded to each one's variables (:mod:`graph_slam_backend.solver.ordering`).
+        """
         fixed = gauge_fixed(graph)
         ij = np.stack([graph.edge_i, graph.edge_j], 1)
         key = (graph.dim, graph.num_poses, hash(ij.tobytes()), hash(fixed.tobytes()))
-        if key != self._key:
-            self._pattern = build_pattern(graph.edge_i, graph.edge_j, fixed,
-                                          graph.tangent_size)
-            self._solver.analyze(self._pattern)
-            self._key, self._fixed = key, fixed
-        return self._fixed, self._pattern
+        if self._cached is None or key != self._cached.key:
+            blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
+            order = node_ordering(blocks)
+            pattern = expand_pattern(blocks, graph.tangent_size)
+            self._solver.analyze(pattern, expand_ordering(order, graph.tangent_size))
+            self._cached = _Structure(key, fixed, blocks, order, pattern)
+        return self._cached
+
+    def _chordal_guess(self, graph: PoseGraph, structure: _Structure) -> np.ndarray | None:
+        """Return the chordal estimate (``None`` when its linear systems are singular)."""
+        try:
+            if structure.init_stage is None:
+                structure.init_stage = chordal_stage(graph, structure.fixed, self._init_solver,
+                                                     structure.blocks, structure.order)
+            return chordal_initialization(graph, structure.fixed, self._init_solver,
+                                          structure.init_stage)
+        except NotPositiveDefiniteError:
+            return None
 
     def optimize(self, graph: PoseGraph, edge_weights: np.ndarray | None = None,
                  config: SolverConfig | None = None) -> OptimizationResult:
         """Optimize ``graph`` (see :func:`optimize`); ``config`` overrides this one's."""
         config = config or self.config
         start = time.perf_counter()
-        fixed, pattern = self._structure(graph)
-        objective = _Objective(graph, config.kernels, edge_weights)
-        current = _Linearization(objective, pattern, graph.poses.copy())
+        structure = self._structure(graph)
+        pattern = structure.pattern
+        objective = Objective(graph, config.kernels, edge_weights)
+        current = Linearization(objective, pattern, graph.poses.copy())
         chi2_initial = current.chi2
         used_init = "none"
         consistent = chi2_initial <= config.consistent_chi2_per_residual * max(
             graph.num_edges * graph.tangent_size, 1)
         if (config.initialization == "chordal" and graph.num_edges and np.isfinite(chi2_initial)
                 and not consistent):
-            try:
-                guess = chordal_initialization(graph, fixed, self._init_solver)
-            except NotPositiveDefiniteError:
-                guess = None
+            guess = self._chordal_guess(graph, structure)
             if guess is not None and np.all(np.isfinite(guess)):
-                candidate = _Linearization(objective, pattern, guess)
+                candidate = Linearization(objective, pattern, guess)
                 if candidate.chi2 < current.chi2:
                     current, used_init = candidate, "chordal"
         run = _Iterations(objective, pattern, self._solver, config)
@@ -312,7 +310,7 @@ def optimize(graph: PoseGraph, config: SolverConfig | None = None,
 class _Iterations:
     """The iteration loop of :func:`optimize`, with its state."""
 
-    def __init__(self, objective: _Objective, pattern: SparsityPattern, solver,
+    def __init__(self, objective: Objective, pattern: SparsityPattern, solver,
                  config: SolverConfig) -> None:
         self.objective, self.pattern, self.solver, self.config = objective, pattern, solver, config
         self.graph = objective.graph
@@ -321,8 +319,8 @@ class _Iterations:
         self.nu = 2.0
         self.iterations = 0
         self.history: list[float] = []
-        self.current: _Linearization | None = None
-        self.best: _Linearization | None = None
+        self.current: Linearization | None = None
+        self.best: Linearization | None = None
         self.increases = 0
 
     def _step(self, h_data: np.ndarray, grad: np.ndarray) -> np.ndarray:
@@ -344,7 +342,7 @@ class _Iterations:
         self.damping = self.config.initial_damping
         self.nu = 2.0
 
-    def iterate(self, current: _Linearization) -> tuple[str, str]:
+    def iterate(self, current: Linearization) -> tuple[str, str]:
         """Run until a stopping rule holds; return ``(status, message)``."""
         cfg = self.config
         self.current = self.best = current
@@ -384,7 +382,7 @@ class _Iterations:
         cfg = self.config
         old = self.current
         increments = expand_step(self.pattern, dx, self.graph.num_poses)
-        candidate = _Linearization(self.objective, self.pattern,
+        candidate = Linearization(self.objective, self.pattern,
                                    retract(self.graph.dim, old.poses, increments))
         predicted = float(-grad @ dx)
         if self.damping:
@@ -413,7 +411,7 @@ class _Iterations:
             return None
         return self._converged(old.chi2, actual, predicted, dx)
 
-    def _judge(self, candidate: _Linearization, finite: bool) -> tuple[bool, bool]:
+    def _judge(self, candidate: Linearization, finite: bool) -> tuple[bool, bool]:
         """Return ``(accept, tentative)`` for a candidate step.
 
         ``gn`` accepts every finite step. ``lm`` accepts decreases. ``auto`` accepts Gauss-Newton
@@ -448,7 +446,38 @@ class _Iterations:
             return "converged", "relative chi2 decrease below relative_tolerance"
         if float(np.max(np.abs(dx))) <= cfg.step_tolerance:
             return "converged", "step below step_tolerance"
+        if self._next_decrease_negligible(chi2_old, actual):
+            return "converged", "predicted decrease of the next step below relative_tolerance"
         return None
+
+    def _next_decrease_negligible(self, chi2_old: float, actual: float) -> bool:
+        """Tell whether the next Gauss-Newton step would lower chi2 by less than the tolerance.
+
+        Checked only near convergence (the step just taken lowered chi2 by less than
+        :data:`NEAR_CONVERGENCE` relative) and after an undamped step: the new gradient is
+        solved with the factorization of the previous ``H``, which near the optimum predicts
+        the next decrease ``-b^T dx`` as well as a new one would, for one solve instead of a
+        fill, a factorization and a solve that only confirm convergence. When the prediction
+        is below the tolerance, that step is still taken if it lowers chi2 (one error
+        evaluation): the estimate returned is then as refined as after the confirming step.
+        """
+        if self.damping or not 0.0 <= actual <= NEAR_CONVERGENCE * chi2_old:
+            return False
+        grad = self.current.gradient()
+        dx = self.solver.solve(-grad)
+        self.iterations += 1
+        predicted = float(-grad @ dx)
+        if not 0.0 <= predicted <= self.config.relative_tolerance * self.current.chi2:
+            return False
+        if np.all(np.isfinite(dx)):
+            increments = expand_step(self.pattern, dx, self.graph.num_poses)
+            polished = Linearization(self.objective, self.pattern,
+                                     retract(self.graph.dim, self.current.poses, increments),
+                                     final=True)
+            if polished.chi2 <= self.current.chi2:
+                self.current = self.best = polished
+        self.history.append(self.current.chi2)
+        return True
 
     def _update_damping(self, accepted: bool, actual: float, predicted: float) -> None:
         """Nielsen's rule: shrink on a good step, grow geometrically on a rejected one."""

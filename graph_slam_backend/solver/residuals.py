@@ -4,6 +4,12 @@
 ``EDGE_SE3:QUAT`` with right-multiplied increments whose rotation part is a quaternion vector
 part (see :mod:`graph_slam_backend.geometry.conventions`). ``A`` is ``de/d(dx_i)``, ``B`` is
 ``de/d(dx_j)``, both at ``dx = 0``.
+
+The graph-level functions (:func:`edge_errors`, :func:`linearize`, :func:`evaluate`,
+:func:`weighted_squares`, :func:`retract`) run the compiled kernels of
+:mod:`~graph_slam_backend.solver.compiled_kernels` when
+:mod:`~graph_slam_backend.solver.kernel_dispatch` says they are in use; the numpy functions
+here are the reference and the fallback (same results to rounding).
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ import numpy as np
 
 from graph_slam_backend.geometry import se2, se3
 from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.kernel_dispatch import compiled, kernel_floats, kernel_indices
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -22,25 +29,34 @@ def _skew(v: np.ndarray) -> np.ndarray:
                      np.stack([-y, x, z], -1)], -2)
 
 
+def _se2_terms(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return ``(e, c, s, dx, dy)``: errors and the terms their Jacobians reuse.
+
+    ``c, s`` are the cosine and sine of ``theta_i + theta_z`` and ``(dx, dy) = t_j - t_i``;
+    the error translation is ``R_z^T R_i^T (t_j - t_i) - R_z^T t_z``, fused into one pass.
+    """
+    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
+    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+    c, s = ci * cz - si * sz, si * cz + ci * sz
+    e = np.empty((z.shape[0], 3))
+    e[:, 0] = c * dx + s * dy - (cz * z[:, 0] + sz * z[:, 1])
+    e[:, 1] = -s * dx + c * dy - (-sz * z[:, 0] + cz * z[:, 1])
+    e[:, 2] = se2.wrap_angle(xj[:, 2] - xi[:, 2] - z[:, 2])
+    return e, c, s, dx, dy
+
+
 def errors_se2(xi: np.ndarray, xj: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Return the ``EDGE_SE2`` errors, shape ``(M, 3)``."""
-    return se2.between(z, se2.between(xi, xj))
+    """Return the ``EDGE_SE2`` errors, shape ``(M, 3)`` (fused formulas, no Jacobians)."""
+    return _se2_terms(xi, xj, z)[0]
 
 
 def linearize_se2(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return errors ``(M, 3)`` and Jacobians ``A, B`` ``(M, 3, 3)`` of ``EDGE_SE2`` edges."""
-    ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
-    cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
-    dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
-    # Rotation R_z^T R_i^T, applied to (t_j - t_i), gives the error translation.
-    c, s = ci * cz - si * sz, si * cz + ci * sz  # cos, sin of theta_i + theta_z
-    m = z.shape[0]
-    e = np.empty((m, 3))
-    e[:, 0] = c * dx + s * dy - (cz * z[:, 0] + sz * z[:, 1])
-    e[:, 1] = -s * dx + c * dy - (-sz * z[:, 0] + cz * z[:, 1])
-    e[:, 2] = se2.wrap_angle(xj[:, 2] - xi[:, 2] - z[:, 2])
-    b = np.zeros((m, 3, 3))
+    e, c, s, dx, dy = _se2_terms(xi, xj, z)
+    b = np.zeros((z.shape[0], 3, 3))
     b[:, 0, 0], b[:, 0, 1], b[:, 1, 0], b[:, 1, 1], b[:, 2, 2] = c, s, -s, c, 1.0
     a = -b
     a[:, 0, 2] = -s * dx + c * dy
@@ -83,9 +99,20 @@ def linearize_se3(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
     return e, a, b
 
 
+def _compiled_edges(kernels, graph: PoseGraph, poses: np.ndarray,  # noqa: ANN001 - a module
+                    jacobians: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return errors and (or empty) Jacobians of every edge from the compiled kernels."""
+    fn = kernels.se2_edges if graph.dim == 2 else kernels.se3_edges
+    return fn(kernel_floats(poses), kernel_indices(graph.edge_i), kernel_indices(graph.edge_j),
+              kernel_floats(graph.measurements), jacobians)
+
+
 def edge_errors(graph: PoseGraph, poses: np.ndarray | None = None) -> np.ndarray:
     """Return the error of every edge at ``poses`` (default: the graph's estimate)."""
     x = graph.poses if poses is None else poses
+    kernels = compiled()
+    if kernels is not None:
+        return _compiled_edges(kernels, graph, x, False)[0]
     xi, xj = x[graph.edge_i], x[graph.edge_j]
     fn = errors_se2 if graph.dim == 2 else errors_se3
     return fn(xi, xj, graph.measurements)
@@ -95,13 +122,37 @@ def linearize(graph: PoseGraph, poses: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return errors and Jacobians ``A, B`` of every edge at ``poses``."""
     x = graph.poses if poses is None else poses
+    kernels = compiled()
+    if kernels is not None:
+        return _compiled_edges(kernels, graph, x, True)
     xi, xj = x[graph.edge_i], x[graph.edge_j]
     fn = linearize_se2 if graph.dim == 2 else linearize_se3
     return fn(xi, xj, graph.measurements)
 
 
+def evaluate(graph: PoseGraph, poses: np.ndarray, jacobians: bool = True
+             ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """Return the errors at ``poses`` and, when they come at no extra cost, the Jacobians.
+
+    2D: errors only (``None``): the Jacobians are cheaper to recompute with
+    :func:`linearize` when another iteration needs them than to build for every candidate.
+    3D: errors and ``(A, B)``, which share the relative pose and its rotation matrices, unless
+    ``jacobians`` is false (an estimate that is only scored). With the compiled kernels the
+    errors alone cost a fraction of the Jacobians, so ``(A, B)`` are left to
+    :func:`linearize` in 3D too.
+    """
+    if graph.dim == 2 or not jacobians or compiled() is not None:
+        return edge_errors(graph, poses), None
+    errors, a, b = linearize(graph, poses)
+    return errors, (a, b)
+
+
 def weighted_squares(errors: np.ndarray, information: np.ndarray) -> np.ndarray:
     """Return ``e^T Omega e`` per edge, shape ``(M,)``."""
+    kernels = compiled()
+    if (kernels is not None and errors.ndim == 2
+            and information.shape == errors.shape + errors.shape[-1:]):
+        return kernels.weighted_squares(kernel_floats(errors), kernel_floats(information))
     return np.einsum("mi,mij,mj->m", errors, information, errors)
 
 
@@ -112,4 +163,7 @@ def chi2(graph: PoseGraph, poses: np.ndarray | None = None) -> float:
 
 def retract(dim: int, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """Apply tangent increments ``(N, d)`` to poses ``(N, p)`` with the graph's convention."""
+    kernels = compiled()
+    if dim == 3 and kernels is not None and poses.ndim == 2 and delta.shape == (len(poses), 6):
+        return kernels.se3_retract(kernel_floats(poses), kernel_floats(delta))
     return se2.retract(poses, delta) if dim == 2 else se3.retract(poses, delta)

@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from graph_slam_backend.solver.blas_threads import limit_blas_threads
+
 __all__ = ["main", "run_demo"]
 
 REPO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "backend.yaml"
@@ -82,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # rejections are counted in the summary; do not print one warning per message
     logging.basicConfig(level=logging.ERROR, format="demo: %(levelname)s: %(message)s")
+    logging.getLogger(__name__).info(limit_blas_threads())  # threads only spin here
     out = Path(args.out)
     start = time.perf_counter()
     summary = run_demo(out, args.scenario, args.duration, args.wrong_closure_fraction, args.seed)

@@ -41,6 +41,7 @@ __all__ = [
     "covariance_block",
     "covariance_problem",
     "covariance_problem_3x3",
+    "is_clearly_definite_3x3",
     "correlation_is_semidefinite",
     "min_principal_minor",
     "zero_variance_cross_terms",
@@ -244,3 +245,26 @@ def covariance_problem_3x3(
     if min(minors) < -PSD_TOLERANCE:
         return Reason.NOT_POSITIVE_SEMIDEFINITE
     return None
+
+
+def is_clearly_definite_3x3(m: list[list[float]]) -> bool:
+    """Whether a 3x3 block is valid (:func:`covariance_problem_3x3`) and far from singular.
+
+    Far: every variance positive and the squared Cholesky pivots of its correlation matrix,
+    in plain floats, at least ``1e-8`` (rounding is ~1e-16), so that the conversion to
+    information (which refuses pivots below 1e-10 as ``singular``) surely succeeds.
+    """
+    if covariance_problem_3x3(m) is not None:
+        return False
+    d0, d1, d2 = m[0][0], m[1][1], m[2][2]
+    if d0 <= 0.0 or d1 <= 0.0 or d2 <= 0.0:
+        return False
+    s0, s1, s2 = math.sqrt(d0), math.sqrt(d1), math.sqrt(d2)
+    r01 = 0.5 * (m[0][1] + m[1][0]) / s0 / s1
+    r02 = 0.5 * (m[0][2] + m[2][0]) / s0 / s2
+    r12 = 0.5 * (m[1][2] + m[2][1]) / s1 / s2
+    p1 = 1.0 - r01 * r01
+    if not p1 >= _CLEARLY_DEFINITE_PIVOT:
+        return False
+    l21 = (r12 - r01 * r02) / math.sqrt(p1)
+    return 1.0 - r02 * r02 - l21 * l21 >= _CLEARLY_DEFINITE_PIVOT

@@ -1,0 +1,305 @@
+"""The batched odometry intake: runs of consecutive messages on the common path at once.
+
+:meth:`BatchedOdometryIntake.add_batch` (:meth:`Backend.add_odometry_batch`) takes many
+odometry messages and gives each exactly the outcome, the counters and the state changes
+that :meth:`~graph_slam_backend.backend.intake.OdometryIntake.add` would give it, one after
+the other.  It validates the whole batch vectorised
+(:mod:`graph_slam_backend.validation.batch_checks`), then takes the run of messages from
+the current one that are clearly on the *common path*:
+
+* the intake is chaining normally (a keyframe exists, no fault held, no restart pending, no
+  loop closure waiting, ``odometry_covariance`` ``delta`` or ``fixed``);
+* the message is cleared by the vectorised checks (frames, a set stamp in order and within
+  ``max_stamp_jump`` of the previous one, a valid pose, a valid covariance that needs no
+  clamp) and its step from the previous message is clearly plausible (speed limits and the
+  step's sigmas, with a relative margin of :data:`DECISION_MARGIN` for the last-bit
+  differences between numpy's and ``math``'s functions).
+
+Within the run the keyframe decisions are made on relative poses computed with the very
+arithmetic of :mod:`~graph_slam_backend.backend.relative_floats` (so bit for bit the same),
+a message near a keyframe threshold being decided by the per-message formula, and the
+history grows by one append.  The first message off the
+common path (a rejection, a clamp, a stamp jump, a teleport, a restart, a waiting closure,
+a borderline value) goes through the per-message path, and the next run starts after it.
+Keyframes wait in the store with their interval covariances, converted to information in
+one batch at the flush (as on the per-message path).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from graph_slam_backend.backend.intake import OdometryIntake
+from graph_slam_backend.backend.keyframes import motion_magnitude
+from graph_slam_backend.backend.outcomes import OdometryOutcome
+from graph_slam_backend.backend.relative_floats import RELATIVE
+from graph_slam_backend.backend.segments import MIN_STEP_INTERVAL_NS, STEP_SIGMA_RATIO, step_sigmas
+from graph_slam_backend.validation.batch_checks import (
+    blocks_of,
+    covariances_cleared,
+    poses_cleared,
+)
+
+__all__ = ["DECISION_MARGIN", "BatchedOdometryIntake", "OdometryBatch"]
+
+#: Relative margin by which a vectorised decision must clear its threshold; nearer ones go
+#: through the per-message formula.
+DECISION_MARGIN = 1e-9
+_BELOW = 1.0 - DECISION_MARGIN
+
+
+@dataclass
+class OdometryBatch:
+    """A batch of odometry messages, as arrays, with what does not depend on the state.
+
+    Attributes
+    ----------
+    stamps
+        ``(N,)`` int64 stamps (ns).
+    poses7, covariances
+        The messages as given: ``(N, 7)`` and ``(N, 36)`` (``None``: every covariance
+        unknown).
+    frame_ids, child_frame_ids
+        Per message, or ``None`` (not checked).
+    cleared
+        ``(N,)``: frames, stamp set, pose and covariance clearly valid.
+    poses
+        ``(N, 3|7)`` internal poses (meaningful where cleared).
+    blocks
+        ``(N, d, d)`` covariance blocks, or ``None`` when not used (``fixed`` mode).
+    """
+
+    stamps: np.ndarray
+    poses7: np.ndarray
+    covariances: np.ndarray | None
+    frame_ids: Sequence[str | None] | None
+    child_frame_ids: Sequence[str | None] | None
+    cleared: np.ndarray
+    poses: np.ndarray
+    blocks: np.ndarray | None
+
+    def message(self, i: int) -> tuple:
+        """Message ``i`` as :meth:`OdometryIntake.add` takes it."""
+        cov = None if self.covariances is None else self.covariances[i]
+        frame = None if self.frame_ids is None else self.frame_ids[i]
+        child = None if self.child_frame_ids is None else self.child_frame_ids[i]
+        return int(self.stamps[i]), self.poses7[i], cov, frame, child
+
+
+def internal_poses(poses7: np.ndarray, dim: int) -> np.ndarray:
+    """Return the internal poses of ROS poses (the arithmetic of ``INTERNAL_POSE``)."""
+    qx, qy, qz, qw = poses7[:, 3], poses7[:, 4], poses7[:, 5], poses7[:, 6]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        if dim == 2:
+            num = (2.0 * (qw * qz + qx * qy)).tolist()
+            den = (1.0 - 2.0 * (qy * qy + qz * qz)).tolist()
+            yaw = np.array([math.atan2(a, b) for a, b in zip(num, den, strict=True)])
+            yaw = np.where(yaw >= math.pi, yaw - 2.0 * math.pi, yaw)
+            return np.column_stack([poses7[:, 0], poses7[:, 1], yaw])
+        n = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        return np.column_stack([poses7[:, :3], qx / n, qy / n, qz / n, qw / n])
+
+
+def relative_poses(poses: np.ndarray, ref: Any, dim: int) -> np.ndarray:
+    """``between(O_ref, O)`` of many poses: ``RELATIVE`` itself, applied to the columns.
+
+    The same arithmetic element by element (so bit for bit the per-message result); ``ref``
+    is a reference tuple (``REFERENCE``) of floats, or of arrays broadcasting against the
+    poses (one reference per pose).
+    """
+    return np.ascontiguousarray(RELATIVE[dim](list(poses.T), ref).T)
+
+
+def references(poses: np.ndarray, dim: int) -> tuple:
+    """Return ``REFERENCE`` of many poses, as arrays (numpy's cos/sin: for decisions only)."""
+    if dim == 2:
+        return np.cos(poses[:, 2]), np.sin(poses[:, 2]), poses[:, 0], poses[:, 1], poses[:, 2]
+    return (poses[:, 0], poses[:, 1], poses[:, 2], -poses[:, 3], -poses[:, 4], -poses[:, 5],
+            poses[:, 6])
+
+
+def magnitudes(rel: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return translation lengths and rotation angles of relative poses (``motion_magnitude``)."""
+    if dim == 2:
+        return np.hypot(rel[:, 0], rel[:, 1]), np.abs(rel[:, 2])
+    distance = np.sqrt((rel[:, :3] ** 2).sum(axis=1))
+    vector = np.sqrt((rel[:, 3:6] ** 2).sum(axis=1))
+    return distance, 2.0 * np.arctan2(vector, np.abs(rel[:, 6]))
+
+
+def _sigmas(distance: np.ndarray, angle: np.ndarray, blocks: np.ndarray, dim: int) -> np.ndarray:
+    """:func:`~.segments.step_sigmas` of many steps (approximately: for decisions)."""
+    diagonal = np.diagonal(blocks, axis1=-2, axis2=-1)
+    split = 2 if dim == 2 else 3
+    out = np.zeros(distance.shape)
+    for size, trace in ((distance, diagonal[:, :split].sum(axis=1)),
+                        (angle, diagonal[:, split:].sum(axis=1))):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = np.maximum(out, np.where(trace > 0.0, size / np.sqrt(trace), 0.0))
+    return out
+
+
+class BatchedOdometryIntake(OdometryIntake):
+    """The odometry intake with the batched path (see the module docstring)."""
+
+    def prepare(self, stamps: Any, poses7: Any, covariances: Any,
+                frame_ids: Sequence[str | None] | None,
+                child_frame_ids: Sequence[str | None] | None) -> OdometryBatch:
+        """Arrays of a batch and the checks that do not depend on the state."""
+        cfg = self.config
+        t = np.asarray(stamps, dtype=np.int64).reshape(-1)
+        p7 = np.asarray(poses7, dtype=float).reshape(t.shape[0], 7)
+        cov = None if covariances is None else np.asarray(covariances, dtype=float).reshape(
+            t.shape[0], 36)
+        ok = (t > 0) & poses_cleared(p7, cfg.max_translation)
+        for names, wanted in ((frame_ids, cfg.odom_frame), (child_frame_ids, cfg.base_frame)):
+            if names is not None:
+                ok &= np.array([f is None or f == wanted for f in names], dtype=bool)
+        blocks = None
+        if cfg.odometry_covariance != "fixed":
+            if cov is None:
+                ok[:] = False
+            else:
+                blocks = blocks_of(cov, self.dim)
+                ok &= covariances_cleared(cov, blocks, self._limits.max_variance)
+        return OdometryBatch(t, p7, cov, frame_ids, child_frame_ids, ok,
+                             internal_poses(p7, self.dim), blocks)
+
+    def on_common_path(self) -> bool:
+        """Whether the intake's state lets a run be taken in bulk."""
+        return (self._held is None and not self._restart_pending
+                and self.last_stamp is not None and self._store.newest_stamp is not None
+                and self.config.odometry_covariance in ("delta", "fixed"))
+
+    def add_batch(self, batch: OdometryBatch, per_message: Callable[[int], OdometryOutcome],
+                  can_batch: Callable[[], bool]) -> list[OdometryOutcome]:
+        """Take every message of ``batch``, in order (see the module docstring).
+
+        Parameters
+        ----------
+        batch
+            From :meth:`prepare`.
+        per_message
+            Takes message ``i`` through the per-message path (the facade's, with the
+            closure queue).
+        can_batch
+            Whether the caller's state allows a run now (no closure waiting).
+        """
+        n = batch.stamps.shape[0]
+        outcomes: list[OdometryOutcome] = []
+        i = 0
+        while i < n:
+            taken = self._take_run(batch, i) if can_batch() and self.on_common_path() else []
+            outcomes.extend(taken)
+            i += len(taken)
+            if i < n:
+                outcomes.append(per_message(i))
+                i += 1
+        return outcomes
+
+    # ----------------------------------------------------------------- one run
+    def _run_length(self, batch: OdometryBatch, i: int) -> int:
+        """How many messages from ``i`` are cleared and in order, with plausible steps."""
+        t, jump = batch.stamps[i:], self._faults.max_jump_ns
+        gaps = np.diff(t, prepend=self.last_stamp)
+        ok = batch.cleared[i:] & (gaps > 0) & (gaps <= jump)
+        stop = int(np.argmin(ok)) if not ok.all() else ok.shape[0]
+        if stop == 0:
+            return 0
+        poses = batch.poses[i:i + stop]
+        previous = np.concatenate([self.last_pose[None], poses[:-1]])
+        step = relative_poses(poses, references(previous, self.dim), self.dim)
+        distance, angle = magnitudes(step, self.dim)
+        f = self._faults
+        seconds = np.maximum(gaps[:stop], MIN_STEP_INTERVAL_NS) * 1e-9
+        plausible = (distance <= f.max_linear_speed * seconds * _BELOW) & (
+            angle <= f.max_angular_speed * seconds * _BELOW)
+        if batch.blocks is not None:
+            sigmas = _sigmas(distance, angle, batch.blocks[i:i + stop], self.dim)
+            before = np.concatenate([[np.nan if self._last_sigmas is None else self._last_sigmas],
+                                     sigmas[:-1]])
+            inlier = (sigmas <= f.max_step_mahalanobis * _BELOW) | np.isnan(before) | (
+                sigmas <= STEP_SIGMA_RATIO * before * _BELOW)
+            plausible &= inlier
+        return int(np.argmin(plausible)) if not plausible.all() else stop
+
+    def _take_run(self, batch: OdometryBatch, i: int) -> list[OdometryOutcome]:
+        """Take the run of common-path messages from ``i``; return their outcomes."""
+        count = self._run_length(batch, i)
+        if count == 0:
+            return []
+        end = i + count
+        made = self._chain(batch, i, end)
+        outcomes = [OdometryOutcome(True) for _ in range(count)]
+        for index, q in zip(self._store_keyframes(made), made, strict=True):
+            outcomes[q[0] - i].keyframe = index
+        last = end - 1
+        block = None if batch.blocks is None else batch.blocks[last]
+        previous = self._last_ref if count == 1 else self._reference(
+            batch.poses[last - 1].tolist())
+        self.last_stamp = int(batch.stamps[last])
+        self.last_pose = batch.poses[last].copy()
+        self.last_cov_block = None if block is None else block.copy()
+        self._last_ref = self._reference(self.last_pose.tolist())
+        self._last_sigmas = None if block is None else step_sigmas(
+            *motion_magnitude(self._relative(self.last_pose.tolist(), previous), self.dim),
+            block, self.dim)
+        self._step_sigmas = None
+        self._history.extend(batch.stamps[i:end], batch.poses[i:end])
+        self._counts["odometry_received"] += count
+        self._counts["odometry_accepted"] += count
+        return outcomes
+
+    def _chain(self, batch: OdometryBatch, i: int, end: int) -> list[tuple]:
+        """Account for messages ``i .. end - 1`` in the interval; return the keyframes made.
+
+        Each keyframe as ``(message, stamp, pose, relative, covariance, defaulted)``; the
+        interval restarts at each (as :meth:`OdometryIntake._advance` does).
+        """
+        policy, dim, interval = self._policy, self.dim, self.interval
+        newest = self._store.newest_stamp
+        made: list[tuple] = []
+        s = i
+        while s < end:
+            rel = relative_poses(batch.poses[s:end], self._kf_ref, dim)
+            distance, angle = magnitudes(rel, dim)
+            elapsed = batch.stamps[s:end] - newest
+            maybe = (distance >= policy.distance * _BELOW) | (angle >= policy.angle * _BELOW)
+            if policy.time_ns > 0:
+                maybe |= elapsed >= policy.time_ns
+            found = next((int(q) for q in np.flatnonzero(maybe) if policy.is_keyframe(
+                *motion_magnitude(rel[q], dim), int(elapsed[q]))), None)
+            taken = end - s if found is None else found + 1
+            if batch.blocks is None:
+                interval.messages += taken
+            else:
+                for m in range(taken):
+                    interval.add_delta(rel[m], batch.blocks[s + m])
+            if found is None:
+                self.rel = rel[taken - 1].copy()
+                break
+            q = s + found
+            cov, defaulted = interval.covariance(rel[found])
+            made.append((q, int(batch.stamps[q]), batch.poses[q], rel[found], cov, defaulted))
+            self._start_interval(batch.poses[q], None if batch.blocks is None else
+                                 batch.blocks[q])
+            newest = int(batch.stamps[q])
+            s = q + 1
+        return made
+
+    def _store_keyframes(self, made: list[tuple]) -> list[int]:
+        """Add the run's keyframes to the store (information converted at the flush)."""
+        indices = []
+        for _, stamp, pose, rel, cov, defaulted in made:
+            if defaulted:
+                self._counters.count("odometry_default_covariance")
+            indices.append(self._store.add_with_covariance(stamp, pose, rel, cov,
+                                                           self.interval_information))
+        if made:
+            self._counters.count("keyframes", len(made))
+        return indices

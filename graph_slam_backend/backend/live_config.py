@@ -1,0 +1,61 @@
+"""Which parameters a running back-end takes at once, and how it takes them.
+
+The parameter table (:class:`~graph_slam_backend.backend.config.BackendConfig`) marks a
+field ``read_only=True`` when a change would alter the meaning of what the back-end already
+holds, or cannot happen while it runs:
+
+* ``map_frame``, ``odom_frame``, ``base_frame``: the frames the graph, the odometry and the
+  published outputs are in;
+* ``mode``: the dimension of every pose and edge in the graph;
+* ``odometry_covariance``: the meaning of the covariances already accumulated since the
+  last keyframe;
+* ``odometry_history_seconds``, ``odometry_history_size``: the odometry history's caps (a
+  larger cap cannot bring back odometry already dropped, a smaller one would drop odometry
+  that queued closures need);
+* ``resume_odometry``: used once, when the node resumes from ``graph_file`` at start-up.
+
+Every other field is *live*: ``Session.apply_config`` hands it to a running session and
+its back-end (``Backend.apply_config``) at once, without touching the graph, the odometry or
+the queues.  Most parts read ``self.config`` at use time; those that derive values from it
+at construction (nanosecond thresholds, the keyframe policy, covariances made from standard
+deviations, the variance limits) derive them again in their ``reconfigure`` method
+(:meth:`~graph_slam_backend.backend.parts.BackendPart.reconfigure`).  That the result
+equals a back-end freshly built with the new configuration is tested field by field
+(``test/test_live_parameters.py``), so a part that starts caching another value fails there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from graph_slam_backend.backend.config import BackendConfig, ConfigError
+
+__all__ = ["changed_fields", "check_live_change", "read_only_fields"]
+
+
+def read_only_fields() -> frozenset[str]:
+    """Return the names of the fields the table marks ``read_only``."""
+    return frozenset(f.name for f in dataclasses.fields(BackendConfig)
+                     if f.metadata.get("read_only", False))
+
+
+def changed_fields(old: BackendConfig, new: BackendConfig) -> set[str]:
+    """Return the names of the fields whose values differ between two configurations."""
+    return {f.name for f in dataclasses.fields(BackendConfig)
+            if getattr(old, f.name) != getattr(new, f.name)}
+
+
+def check_live_change(old: BackendConfig, new: BackendConfig) -> set[str]:
+    """Return the changed fields; raise if one of them is read-only.
+
+    Raises
+    ------
+    ConfigError
+        ``new`` changes a read-only field (the message names them).
+    """
+    changed = changed_fields(old, new)
+    frozen = sorted(changed & read_only_fields())
+    if frozen:
+        raise ConfigError(f"{', '.join(frozen)}: read-only while the back-end runs "
+                          f"(set at start-up; see graph_slam_backend.backend.live_config)")
+    return changed

@@ -1,0 +1,60 @@
+"""Cap the thread pools of the BLAS libraries (OpenBLAS, MKL, OpenMP) of this process.
+
+The solver's BLAS calls are small (batched 3x3 / 6x6 products, supernodal blocks of a few
+hundred rows); on a 2-core machine OpenBLAS's second thread only spins and costs time
+(city10000: 0.43 s with two threads, 0.24 s with one, see bench/README.md).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_blas_threads(n: int = 1) -> str:
+    """Cap every BLAS thread pool of this process at ``n`` threads, as far as possible.
+
+    What it can do:
+
+    * before numpy is imported: set ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and
+      ``MKL_NUM_THREADS`` (unless already set by the user), which the libraries read when
+      they load;
+    * with ``threadpoolctl`` importable (optional, pinned in requirements/runtime.txt): also
+      set the pool size of every BLAS/OpenMP library already loaded (numpy's, which it loads
+      first, and scipy's and cvxopt's OpenBLAS when loaded), at any time, also after numpy
+      has started its threads.
+
+    What it cannot do: without threadpoolctl, once numpy is imported its BLAS has read the
+    variables and keeps its pool; the call then changes nothing (and says so). Libraries
+    loaded after a threadpoolctl call keep their own default; call it again after importing
+    them. It never raises.
+
+    Parameters
+    ----------
+    n : int
+        Threads per pool (at least 1).
+
+    Returns
+    -------
+    str
+        What was done, in words (for a log line).
+
+    """
+    n = max(int(n), 1)
+    numpy_loaded = "numpy" in sys.modules
+    if not numpy_loaded:
+        for name in _THREAD_VARIABLES:
+            os.environ.setdefault(name, str(n))
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        if numpy_loaded:
+            return ("threadpoolctl not installed and numpy already imported: "
+                    "BLAS thread pools left as they are")
+        return f"{', '.join(_THREAD_VARIABLES)} set to {n} (unless already set)"
+    import numpy  # noqa: F401  (loads numpy's BLAS so that its pool is seen)
+
+    threadpool_limits(limits=n)
+    return f"threadpoolctl: every loaded BLAS pool capped at {n} thread(s)"

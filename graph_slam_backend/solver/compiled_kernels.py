@@ -1,0 +1,354 @@
+"""Compiled (numba) kernels for the solver's per-edge work: one loop over the edges each.
+
+The numpy functions in :mod:`~graph_slam_backend.solver.residuals` and
+:mod:`~graph_slam_backend.solver.linear_system` are the reference and the fallback; these
+compute the same quantities edge by edge, without the temporaries and per-call overhead of
+batched numpy (about 1 us per SE(3) edge there):
+
+* from :mod:`~graph_slam_backend.solver.compiled_residuals`: ``se2_edges``, ``se3_edges``
+  (errors and, on request, the Jacobians ``A, B``, with the poses gathered inside the loop),
+  ``weighted_squares`` (``e^T Omega e``) and ``se3_retract``;
+* :func:`hessian_values`, :func:`gradient_values`: ``J^T W J`` and ``J^T W e`` per edge
+  (``W = w Omega``), summed straight into the CSC values of ``H`` and into ``b`` through
+  the pattern's index maps (the same additions, in the same order, as the reference
+  ``bincount``);
+* :func:`hessian_blocks`, :func:`gradient_blocks`, :func:`scatter_add`: the block products
+  and the scatter-add on their own, for the public block functions;
+* :func:`expand_pattern`: a block structure's scalar CSC pattern and index maps.
+
+This module is the namespace the dispatch hands out (all of them, and :func:`warm`).
+
+Every kernel is ``@njit(cache=True, nogil=True)`` (:mod:`~graph_slam_backend.solver.jit`):
+no ``fastmath`` (the results match the numpy ones to rounding) and no ``parallel`` (numba's
+threading layer stays unused). Without numba the module still imports (``AVAILABLE`` is
+false) and the functions are plain Python.
+Which implementation the solver uses is decided by
+:mod:`~graph_slam_backend.solver.kernel_dispatch`; where the cache lives, by
+:mod:`~graph_slam_backend.solver.kernel_cache`.
+
+Warm the cache (``make`` does this after installing)::
+
+    python -m graph_slam_backend.solver.compiled_kernels --warm
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from graph_slam_backend.solver.compiled_residuals import (
+    se2_edges,
+    se3_edges,
+    se3_retract,
+    weighted_squares,
+)
+from graph_slam_backend.solver.jit import AVAILABLE, LOCATION
+from graph_slam_backend.solver.jit import jit as _jit
+from graph_slam_backend.solver.kernel_cache import cache_is_warm, write_warm_stamp
+
+__all__ = ["AVAILABLE", "KERNELS", "expand_pattern", "gradient_blocks", "gradient_values",
+           "hessian_blocks", "hessian_values", "main", "scatter_add", "se2_edges", "se3_edges",
+           "se3_retract", "warm", "weighted_squares"]
+
+
+@_jit
+def _weighted(information, weights, n, out):  # noqa: ANN001, ANN202
+    """Write ``W = w_n Omega_n`` into ``out`` (``Omega_n`` when ``weights`` is empty)."""
+    d = out.shape[0]
+    if weights.shape[0] == 0:
+        for r in range(d):
+            for c in range(d):
+                out[r, c] = information[n, r, c]
+    else:
+        for r in range(d):
+            for c in range(d):
+                out[r, c] = information[n, r, c] * weights[n]
+
+
+def _make_edge_hessian(size: int) -> Callable:
+    """Return the per-edge ``H`` block kernel for ``d = size`` (``0``: any ``d``).
+
+    A size known at compile time lets LLVM unroll the ``d x d`` products (1.7-2.3x faster
+    than with ``d`` read from the array shape); numba caches each closure on its own.
+    """
+
+    @_jit
+    def edge_hessian(a, b, w, n, atw, btw, hii, hij, hjj):  # noqa: ANN001, ANN202
+        d = size if size > 0 else w.shape[0]
+        for r in range(d):
+            for c in range(d):
+                sa = 0.0
+                sb = 0.0
+                for k in range(d):
+                    sa += a[n, k, r] * w[k, c]
+                    sb += b[n, k, r] * w[k, c]
+                atw[r, c] = sa
+                btw[r, c] = sb
+        for r in range(d):
+            for c in range(d):
+                s_ii = 0.0
+                s_ij = 0.0
+                s_jj = 0.0
+                for k in range(d):
+                    s_ii += atw[r, k] * a[n, k, c]
+                    s_ij += atw[r, k] * b[n, k, c]
+                    s_jj += btw[r, k] * b[n, k, c]
+                hii[r, c] = s_ii
+                hij[r, c] = s_ij
+                hjj[r, c] = s_jj
+
+    return edge_hessian
+
+
+_EDGE_HESSIAN_3 = _make_edge_hessian(3)
+_EDGE_HESSIAN_6 = _make_edge_hessian(6)
+_EDGE_HESSIAN_ANY = _make_edge_hessian(0)
+
+
+@_jit
+def _edge_hessian(a, b, w, n, atw, btw, hii, hij, hjj):  # noqa: ANN001, ANN202
+    """Write edge ``n``'s ``A^T W A``, ``A^T W B``, ``B^T W B`` (``atw, btw`` scratch)."""
+    d = w.shape[0]
+    if d == 6:
+        _EDGE_HESSIAN_6(a, b, w, n, atw, btw, hii, hij, hjj)
+    elif d == 3:
+        _EDGE_HESSIAN_3(a, b, w, n, atw, btw, hii, hij, hjj)
+    else:
+        _EDGE_HESSIAN_ANY(a, b, w, n, atw, btw, hii, hij, hjj)
+
+
+@_jit
+def _edge_gradient(a, b, w, errors, n, we, gi, gj):  # noqa: ANN001, ANN202
+    """Write edge ``n``'s ``A^T W e`` and ``B^T W e`` (``we`` scratch)."""
+    d = w.shape[0]
+    for k in range(d):
+        s = 0.0
+        for c in range(d):
+            s += w[k, c] * errors[n, c]
+        we[k] = s
+    for r in range(d):
+        s_i = 0.0
+        s_j = 0.0
+        for k in range(d):
+            s_i += a[n, k, r] * we[k]
+            s_j += b[n, k, r] * we[k]
+        gi[r] = s_i
+        gj[r] = s_j
+
+
+@_jit
+def hessian_values(a, b, information, weights, entry_position, nnz):  # noqa: ANN001, ANN201
+    """Return the CSC values of ``H``: every edge's blocks summed through ``entry_position``.
+
+    ``entry_position`` is the pattern's map of the ``M * 4 * d * d`` block entries (ii, ij,
+    ji, jj, row-major) to the value array, ``nnz`` for a fixed pose's entry (dropped).
+    """
+    m, d = a.shape[0], a.shape[1]
+    dd = d * d
+    out = np.zeros(nnz + 1)
+    w, atw, btw = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
+    hii, hij, hjj = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
+    for n in range(m):
+        _weighted(information, weights, n, w)
+        _edge_hessian(a, b, w, n, atw, btw, hii, hij, hjj)
+        base = n * 4 * dd
+        for r in range(d):
+            for c in range(d):
+                out[entry_position[base + r * d + c]] += hii[r, c]
+                out[entry_position[base + dd + r * d + c]] += hij[r, c]
+                out[entry_position[base + 2 * dd + r * d + c]] += hij[c, r]
+                out[entry_position[base + 3 * dd + r * d + c]] += hjj[r, c]
+    return out[:nnz]
+
+
+@_jit
+def gradient_values(a, b, information, weights, errors, gradient_position,  # noqa: ANN001, ANN201
+                    num_vars):
+    """Return ``b``: every edge's ``A^T W e``, ``B^T W e`` summed through ``gradient_position``."""
+    m, d = a.shape[0], a.shape[1]
+    out = np.zeros(num_vars + 1)
+    w = np.empty((d, d))
+    we, gi, gj = np.empty(d), np.empty(d), np.empty(d)
+    for n in range(m):
+        _weighted(information, weights, n, w)
+        _edge_gradient(a, b, w, errors, n, we, gi, gj)
+        base = n * 2 * d
+        for r in range(d):
+            out[gradient_position[base + r]] += gi[r]
+            out[gradient_position[base + d + r]] += gj[r]
+    return out[:num_vars]
+
+
+@_jit
+def hessian_blocks(a, b, omega):  # noqa: ANN001, ANN201
+    """Return the per-edge blocks ``(M, 4, d, d)`` of ``H``: ii, ij, ji, jj."""
+    m, d = a.shape[0], a.shape[1]
+    out = np.empty((m, 4, d, d))
+    atw, btw = np.empty((d, d)), np.empty((d, d))
+    hii, hij, hjj = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
+    for n in range(m):
+        _edge_hessian(a, b, omega[n], n, atw, btw, hii, hij, hjj)
+        for r in range(d):
+            for c in range(d):
+                out[n, 0, r, c] = hii[r, c]
+                out[n, 1, r, c] = hij[r, c]
+                out[n, 2, r, c] = hij[c, r]
+                out[n, 3, r, c] = hjj[r, c]
+    return out
+
+
+@_jit
+def gradient_blocks(a, b, omega, errors):  # noqa: ANN001, ANN201
+    """Return the per-edge blocks ``(M, 2, d)`` of ``b``."""
+    m, d = a.shape[0], a.shape[1]
+    out = np.empty((m, 2, d))
+    we, gi, gj = np.empty(d), np.empty(d), np.empty(d)
+    for n in range(m):
+        _edge_gradient(a, b, omega[n], errors, n, we, gi, gj)
+        for r in range(d):
+            out[n, 0, r] = gi[r]
+            out[n, 1, r] = gj[r]
+    return out
+
+
+@_jit
+def scatter_add(positions, values, size):  # noqa: ANN001, ANN201
+    """Return ``bincount(positions, values, minlength=size + 1)[:size]``: one pass, in order."""
+    out = np.zeros(size + 1)
+    for k in range(positions.shape[0]):
+        out[positions[k]] += values[k]
+    return out[:size]
+
+
+@_jit
+def expand_pattern(block_row, block_col, per_col, edge_block, diagonal_block,  # noqa: ANN001, ANN201
+                   edge_slots, d):
+    """Return ``indptr, indices, entry_position, diagonal_position, gradient_position``.
+
+    The scalar pattern of a block structure, entry by entry, as the reference
+    ``linear_system.expand_pattern`` computes it with arrays: block ``u`` (the ``rank``-th
+    of the ``k`` blocks of its column) puts its entry ``(r, c)`` at
+    ``start[u] + c * k * d + rank * d + r``.
+    """
+    num_free, num_blocks = per_col.shape[0], block_row.shape[0]
+    dd = d * d
+    first = np.zeros(num_free + 1, np.int64)
+    for f in range(num_free):
+        first[f + 1] = first[f] + per_col[f]
+    indptr = np.zeros(num_free * d + 1, np.int64)
+    for f in range(num_free):
+        for c in range(d):
+            indptr[f * d + c + 1] = indptr[f * d + c] + per_col[f] * d
+    nnz = indptr[num_free * d]
+    indices = np.empty(nnz, np.int32)
+    table = np.empty((num_blocks + 1, dd), np.int64)  # the last row: dropped entries
+    for u in range(num_blocks):
+        col = block_col[u]
+        k = per_col[col]
+        start = first[col] * dd + (u - first[col]) * d
+        for r in range(d):
+            for c in range(d):
+                p = start + c * k * d + r
+                table[u, r * d + c] = p
+                indices[p] = block_row[u] * d + r
+    table[num_blocks, :] = nnz
+    entry_position = np.empty(edge_block.shape[0] * dd, np.int64)
+    for e in range(edge_block.shape[0]):
+        u = edge_block[e] if edge_block[e] >= 0 else num_blocks
+        for q in range(dd):
+            entry_position[e * dd + q] = table[u, q]
+    diagonal_position = np.empty(num_free * d, np.int64)
+    for f in range(num_free):
+        for r in range(d):
+            diagonal_position[f * d + r] = table[diagonal_block[f], r * d + r]
+    num_vars = num_free * d
+    gradient_position = np.empty(edge_slots.shape[0] * 2 * d, np.int64)
+    for m in range(edge_slots.shape[0]):
+        for side in range(2):
+            slot = edge_slots[m, side]
+            for r in range(d):
+                gradient_position[(m * 2 + side) * d + r] = slot * d + r if slot >= 0 else num_vars
+    return indptr, indices, entry_position, diagonal_position, gradient_position
+
+
+KERNELS = (se2_edges, se3_edges, hessian_values, gradient_values, hessian_blocks,
+           gradient_blocks, scatter_add, expand_pattern, weighted_squares, se3_retract)
+"""The entry points, in the order :func:`warm` compiles them."""
+
+
+def _warm_calls() -> list[tuple[Callable, tuple]]:
+    """Return one call per entry point with arguments of the types the solver passes."""
+    poses3 = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
+    poses2 = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1]])
+    ei, ej = np.array([0], np.int64), np.array([1], np.int64)
+    jac = np.zeros((1, 6, 6))
+    info = np.eye(6)[None].copy()
+    err = np.zeros((1, 6))
+    no_weights = np.zeros(0)
+    entries = np.zeros(4 * 36, np.int64)
+    gradient = np.zeros(12, np.int64)
+    return [(se2_edges, (poses2, ei, ej, poses2[1:].copy(), True)),
+            (se3_edges, (poses3, ei, ej, poses3[1:].copy(), True)),
+            (hessian_values, (jac, jac, info, no_weights, entries, 1)),
+            (gradient_values, (jac, jac, info, no_weights, err, gradient, 1)),
+            (hessian_blocks, (jac, jac, info)),
+            (gradient_blocks, (jac, jac, info, err)),
+            (scatter_add, (entries, np.zeros(entries.shape[0]), 1)),
+            (expand_pattern, (ei, ei, np.array([1], np.int64), np.array([0, -1, -1, -1]),
+                              ei, np.array([[0, -1]], np.int64), 6)),
+            (weighted_squares, (err, info)),
+            (se3_retract, (poses3, np.zeros((2, 6))))]
+
+
+def warm() -> dict[str, object]:
+    """Compile every kernel (or load it from the cache) and record a warm cache.
+
+    Returns
+    -------
+    dict
+        ``seconds`` spent, ``compiled`` (kernels that missed the cache), ``cache`` (where
+        it is, or ``None``), ``stamp`` (whether the warm stamp was written).
+
+    Raises
+    ------
+    RuntimeError
+        When numba is not importable.
+
+    """
+    if not AVAILABLE:
+        raise RuntimeError("numba is not importable: the compiled kernels are unavailable")
+    start = time.perf_counter()
+    for fn, args in _warm_calls():
+        fn(*args)
+    compiled = [fn.py_func.__name__ for fn in KERNELS if sum(fn.stats.cache_misses.values())]
+    stamp = (not compiled and cache_is_warm(LOCATION)) or write_warm_stamp(LOCATION)
+    return {"seconds": time.perf_counter() - start, "compiled": compiled,
+            "cache": None if LOCATION.directory is None else str(LOCATION.directory),
+            "cache_origin": LOCATION.origin, "stamp": stamp}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: ``--warm`` compiles the kernels into the cache and reports."""
+    parser = argparse.ArgumentParser(description="graph_slam_backend compiled kernels")
+    parser.add_argument("--warm", action="store_true", help="compile into the JIT cache")
+    args = parser.parse_args(argv)
+    if not AVAILABLE:
+        print("compiled kernels: numba not importable, the numpy kernels are used")
+        return 0
+    if not args.warm:
+        parser.print_help()
+        return 0
+    report = warm()
+    stamp = "written" if report["stamp"] else "not written"
+    print(f"compiled kernels: {len(KERNELS)} ready in {report['seconds']:.2f} s, "
+          f"{len(report['compiled'])} compiled, cache {report['cache']} "
+          f"({report['cache_origin']}), warm stamp {stamp}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
