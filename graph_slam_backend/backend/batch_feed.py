@@ -3,17 +3,40 @@
 :func:`odometry_batch` is :meth:`Session.odometry` on each of many messages in turn, the
 back-end taking them in one :meth:`~graph_slam_backend.backend.facade.Backend.add_odometry_batch`
 (bulk replay; the node gets one message per callback and keeps :meth:`Session.odometry`).
+:func:`paced_odometry_batch` also takes the outputs due after each message, as a caller that
+records them without building messages (replay with no output bag) does, and keeps the
+session's bookkeeping of the whole batch in one call (:meth:`Session.odometry_run_taken`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from graph_slam_backend.backend.outcomes import OdometryOutcome
+from graph_slam_backend.backend.output_pacing import Outputs
 from graph_slam_backend.backend.session import Session
 
-__all__ = ["odometry_batch"]
+__all__ = ["odometry_batch", "paced_odometry_batch"]
+
+
+def _one_by_one(session: Session, stamps_ns: Any, poses7: Any, covariances: Any,
+                frame_ids: Any, child_frame_ids: Any,
+                each: Callable[[int, OdometryOutcome], None]) -> list[OdometryOutcome]:
+    """:meth:`Session.odometry` on each message, ``each(i, outcome)`` after it."""
+    outcomes = []
+    for i, stamp in enumerate(stamps_ns):
+        outcomes.append(session.odometry(
+            int(stamp), poses7[i], None if covariances is None else covariances[i],
+            None if frame_ids is None else frame_ids[i],
+            None if child_frame_ids is None else child_frame_ids[i]))
+        each(i, outcomes[-1])
+    return outcomes
+
+
+def _per_message_poses(session: Session) -> bool:
+    """Whether the session computes a corrected pose at each message (reads the back-end)."""
+    return session.config.outputs_on_input and session.config.pose_per_message
 
 
 def odometry_batch(
@@ -29,21 +52,47 @@ def odometry_batch(
     corrected poses (``pose_per_message``) read it: then the messages go through
     :meth:`Session.odometry` one at a time.
     """
-    config = session.config
-    if config.outputs_on_input and config.pose_per_message:
-        outcomes = []
-        for i, stamp in enumerate(stamps_ns):
-            outcomes.append(session.odometry(
-                int(stamp), poses7[i], None if covariances is None else covariances[i],
-                None if frame_ids is None else frame_ids[i],
-                None if child_frame_ids is None else child_frame_ids[i]))
-            if each is not None:
-                each(i, outcomes[-1])
-        return outcomes
+    if _per_message_poses(session):
+        return _one_by_one(session, stamps_ns, poses7, covariances, frame_ids,
+                           child_frame_ids, each or (lambda _i, _outcome: None))
     outcomes = session.backend.add_odometry_batch(stamps_ns, poses7, covariances, frame_ids,
                                                   child_frame_ids)
+    if each is None:
+        session.odometry_run_taken(stamps_ns, poses7, outcomes)
+        return outcomes
     for i, outcome in enumerate(outcomes):
         session.odometry_taken(int(stamps_ns[i]), poses7[i], outcome)
-        if each is not None:
-            each(i, outcome)
+        each(i, outcome)
     return outcomes
+
+
+def paced_odometry_batch(
+    session: Session, stamps_ns: Any, poses7: Any, covariances: Any,
+    frame_ids: Any, child_frame_ids: Any, arrivals_ns: Sequence[int],
+) -> tuple[list[OdometryOutcome], list[tuple[int, Outputs]]]:
+    """:func:`odometry_batch`, taking the outputs due after each message at its arrival.
+
+    After message ``i`` the outputs due at ``arrivals_ns[i]`` (:meth:`Session.outputs_due`)
+    are taken and reported published then (:meth:`Session.take_outputs`,
+    :meth:`Session.published` with no build time).
+
+    Returns
+    -------
+    outcomes : list of OdometryOutcome
+        One per message.
+    publications : list of (int, Outputs)
+        The message after which outputs were taken, and what was taken.
+    """
+    if not _per_message_poses(session):
+        outcomes = session.backend.add_odometry_batch(stamps_ns, poses7, covariances, frame_ids,
+                                                      child_frame_ids)
+        return outcomes, session.odometry_run_taken(stamps_ns, poses7, outcomes, arrivals_ns)
+    publications: list[tuple[int, Outputs]] = []
+
+    def take_due(i: int, _outcome: OdometryOutcome) -> None:
+        if session.outputs_due(arrivals_ns[i]):
+            publications.append((i, session.take_outputs()))
+            session.published(arrivals_ns[i])
+
+    return _one_by_one(session, stamps_ns, poses7, covariances, frame_ids, child_frame_ids,
+                       take_due), publications

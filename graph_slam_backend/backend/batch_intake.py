@@ -39,6 +39,7 @@ from graph_slam_backend.backend.keyframes import motion_magnitude
 from graph_slam_backend.backend.outcomes import OdometryOutcome
 from graph_slam_backend.backend.relative_floats import RELATIVE
 from graph_slam_backend.backend.segments import MIN_STEP_INTERVAL_NS, STEP_SIGMA_RATIO, step_sigmas
+from graph_slam_backend.geometry import group
 from graph_slam_backend.validation.batch_checks import (
     blocks_of,
     covariances_cleared,
@@ -259,11 +260,13 @@ class BatchedOdometryIntake(OdometryIntake):
         """Account for messages ``i .. end - 1`` in the interval; return the keyframes made.
 
         Each keyframe as ``(message, stamp, pose, relative, covariance, defaulted)``; the
-        interval restarts at each (as :meth:`OdometryIntake._advance` does).
+        interval restarts at each (as :meth:`OdometryIntake._advance` does), its covariances
+        computed for the whole run at once (:meth:`IntervalCovariance.add_run`).
         """
-        policy, dim, interval = self._policy, self.dim, self.interval
+        policy, dim = self._policy, self.dim
         newest = self._store.newest_stamp
-        made: list[tuple] = []
+        ends: list[int] = []
+        relatives: list[np.ndarray] = []
         s = i
         while s < end:
             rel = relative_poses(batch.poses[s:end], self._kf_ref, dim)
@@ -274,23 +277,22 @@ class BatchedOdometryIntake(OdometryIntake):
                 maybe |= elapsed >= policy.time_ns
             found = next((int(q) for q in np.flatnonzero(maybe) if policy.is_keyframe(
                 *motion_magnitude(rel[q], dim), int(elapsed[q]))), None)
-            taken = end - s if found is None else found + 1
-            if batch.blocks is None:
-                interval.messages += taken
-            else:
-                for m in range(taken):
-                    interval.add_delta(rel[m], batch.blocks[s + m])
             if found is None:
-                self.rel = rel[taken - 1].copy()
+                relatives.append(rel)
+                self.rel = rel[-1].copy()
                 break
+            relatives.append(rel[:found + 1])
             q = s + found
-            cov, defaulted = interval.covariance(rel[found])
-            made.append((q, int(batch.stamps[q]), batch.poses[q], rel[found], cov, defaulted))
-            self._start_interval(batch.poses[q], None if batch.blocks is None else
-                                 batch.blocks[q])
+            ends.append(q - i)
+            self.rel = group(dim).identity()
+            self._kf_ref = self._reference(batch.poses[q].tolist())
             newest = int(batch.stamps[q])
             s = q + 1
-        return made
+        rel = relatives[0] if len(relatives) == 1 else np.concatenate(relatives)
+        blocks = None if batch.blocks is None else batch.blocks[i:end]
+        covs = self.interval.add_run(rel, blocks, ends)
+        return [(i + e, int(batch.stamps[i + e]), batch.poses[i + e], rel[e], cov, defaulted)
+                for e, (cov, defaulted) in zip(ends, covs, strict=True)]
 
     def _store_keyframes(self, made: list[tuple]) -> list[int]:
         """Add the run's keyframes to the store (information converted at the flush)."""

@@ -409,9 +409,8 @@ class ClosureBook(BackendPart):
         except StampOutOfRange as exc:
             return self._unresolved(c, exc)
         g = group(self.dim)
-        kf_odom = store.odometry.view()
-        a = g.between(kf_odom[k], o_i)
-        b_inv = g.between(kf_odom[l_], o_j)
+        # both re-anchorings in one call (the same arithmetic row by row)
+        a, b_inv = g.between(store.odometry.view()[[k, l_]], np.stack([o_i, o_j]))
         z_kl = g.compose(g.compose(a, c.measurement), g.inverse(b_inv))
         cov_kl = propagate_covariance(c.cov_body, g.adjoint(b_inv))
         if self.dim == 2 and is_clearly_definite_3x3(cov_kl.tolist()):

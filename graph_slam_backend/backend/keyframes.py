@@ -195,6 +195,72 @@ class IntervalCovariance:
         self._latest = None if cov_body is None else (cov_body, None)
         self._latest_body = cov_body
 
+    def add_run(self, relative: np.ndarray, cov: np.ndarray | None,
+                ends: list[int]) -> list[tuple[np.ndarray, bool]]:
+        """:meth:`add_delta` on each of many messages, :meth:`covariance` at each keyframe.
+
+        The same arithmetic element by element as one call per message, vectorised: every
+        message's motion is moved to its keyframe at once and summed in the folds
+        :meth:`add_delta` would make; the messages after the last keyframe wait in the buffer.
+        ``'delta'`` or ``'fixed'`` mode.
+
+        Parameters
+        ----------
+        relative
+            ``(N, 3|7)``: pose of each message in the odometry frame of its interval's keyframe.
+        cov
+            ``(N, d, d)`` body-frame motion covariances (``'fixed'`` mode: ignored, may be
+            ``None``).
+        ends
+            Increasing rows that make a keyframe: the interval restarts after each
+            (:meth:`reset`, ``'delta'`` / ``'fixed'``: no start covariance).
+
+        Returns
+        -------
+        list of (numpy.ndarray, bool)
+            :meth:`covariance` at each of ``ends``.
+        """
+        if self.mode == "absolute" or (self.mode == "delta" and cov is None):
+            raise ValueError("add_run takes 'delta' motions with covariances, or 'fixed' mode")
+        n, delta = relative.shape[0], self.mode == "delta"
+        out: list[tuple[np.ndarray, bool]] = []
+        if delta and ends:
+            lie, held, start = group(self.dim), self._count, 0
+            moved = propagate_covariance(np.concatenate([self._cov[:held], cov[:ends[-1] + 1]]),
+                                         lie.adjoint(np.concatenate([self._rel[:held],
+                                                                     relative[:ends[-1] + 1]])))
+            backs = lie.adjoint(lie.inverse(relative[ends]))
+            for k, end in enumerate(ends):
+                stop = held + end + 1
+                if self.unknown:
+                    out.append((self.default_cov.copy(), True))
+                else:
+                    for a in range(start, stop, _FOLD_BATCH):
+                        self._sum += moved[a:min(a + _FOLD_BATCH, stop)].sum(axis=0)
+                    out.append((propagate_covariance(self._sum, backs[k]), False))
+                self.reset(None)
+                start = stop
+        elif ends:
+            out = [(self.default_cov.copy(), False) for _ in ends]
+            self.reset(None)
+        last = ends[-1] if ends else -1
+        self.messages += n - 1 - last
+        if delta:
+            self._buffer(relative[last + 1:], cov[last + 1:])
+        return out
+
+    def _buffer(self, relative: np.ndarray, cov: np.ndarray) -> None:
+        """Append motions to the buffer, folding it when full (as :meth:`add_delta`)."""
+        k = 0
+        while k < relative.shape[0]:
+            if self._count == _FOLD_BATCH:
+                self._fold()
+            take = min(_FOLD_BATCH - self._count, relative.shape[0] - k)
+            self._rel[self._count:self._count + take] = relative[k:k + take]
+            self._cov[self._count:self._count + take] = cov[k:k + take]
+            self._count += take
+            k += take
+
     def _fold(self) -> None:
         n = self._count
         if n:

@@ -389,6 +389,10 @@ class OdometryHistory:
             If any stamp is outside the kept messages of the epoch or inside a gap
             (``reason`` says which; ``'empty'`` when none of the epoch is kept).
         """
+        if isinstance(stamps_ns, (int, np.integer)):
+            one = self._lookup_one(int(stamps_ns), max_gap_ns, epoch)
+            if one is not None:
+                return one
         t = np.asarray(stamps_ns, dtype=np.int64)
         lo, hi = self._epoch_slots(epoch)
         if hi == lo:
@@ -419,6 +423,30 @@ class OdometryHistory:
         s = np.where(exact, 0.0, (t - stamps[a]).astype(float) / np.where(exact, 1.0, span))
         poses = self._poses[lo:hi]
         return group(self.dim).interpolate(poses[a], poses[b], s)
+
+    def _lookup_one(self, t: int, max_gap_ns: int | None, epoch: int | None) -> np.ndarray | None:
+        """:meth:`lookup` of one stamp on plain ints, or ``None`` (out of range, in a gap).
+
+        The same interpolation call as :meth:`lookup` (bit for bit); whatever would raise is
+        left to :meth:`lookup` (``None``), which raises it.
+        """
+        lo, hi = self._epoch_slots(epoch)
+        stamps = self._stamps
+        if hi == lo or not int(stamps[lo]) <= t <= int(stamps[hi - 1]):
+            return None
+        b = lo + int(np.searchsorted(stamps[lo:hi], t))
+        t_b = int(stamps[b])
+        if t_b == t:
+            return group(self.dim).interpolate(self._poses[b], self._poses[b], 0.0)
+        t_a = int(stamps[b - 1])
+        if max_gap_ns is not None and t_b - t_a > max_gap_ns:
+            return None
+        breaks = self._breaks.view()
+        if breaks.shape[0] and int(breaks[min(int(np.searchsorted(breaks, self._base + b)),
+                                              breaks.shape[0] - 1)]) == self._base + b:
+            return None
+        return group(self.dim).interpolate(self._poses[b - 1], self._poses[b],
+                                           float(t - t_a) / float(t_b - t_a))
 
     def _check_gaps(
         self,

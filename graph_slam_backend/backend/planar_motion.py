@@ -1,4 +1,4 @@
-"""Noticing 3D odometry fed to the 2D back-end (ROS-free, O(1) per message, no arrays).
+"""Noticing 3D odometry fed to the 2D back-end (ROS-free, O(1) per message).
 
 In ``mode: 2d`` only ``(x, y, yaw)`` of an odometry pose is used; a 3D bag or stream is
 flattened.  :class:`PlanarMotionWatch` compares every accepted pose with the first one: a
@@ -7,17 +7,25 @@ from the vertical: roll and pitch) differs from the first one's by more than
 ``planar_tilt_tolerance``, is counted (``odometry_out_of_plane``) and the first such pose
 is warned about once, naming the numbers and the parameters.  A constant mounting tilt
 or height is not motion and does not count.  The node and replay both warn, since both
-drive the back-end through the session.
+drive the back-end through the session.  :meth:`PlanarMotionWatch.add_run` takes many poses
+at once, vectorised, with exactly the decisions of :meth:`PlanarMotionWatch.add` on each.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
 
 from graph_slam_backend.backend.counters import LOG
 
 __all__ = ["PlanarMotionWatch", "tilt_between"]
+
+#: A vectorised tilt within this margin (relative, and absolute in rad) of its tolerance is
+#: decided by :meth:`add` (numpy's ``arccos`` and ``math.acos`` may differ in the last bit).
+_MARGIN = 1e-9
 
 
 def tilt_between(q0: Sequence[float], q1: Sequence[float]) -> float:
@@ -77,3 +85,25 @@ class PlanarMotionWatch:
                 stamp_ns / 1e9, dz, self.z_tolerance, tilt, self.tilt_tolerance,
             )
         return True
+
+    def add_run(self, stamps_ns: Any, poses7: Any, accepted: Sequence[bool]) -> None:
+        """:meth:`add` on each accepted pose of ``(N, 7)`` poses, in order, vectorised.
+
+        A pose the vectorised test does not clearly keep in the plane goes through
+        :meth:`add` (the count and the warning are :meth:`add`'s).
+        """
+        rows = np.flatnonzero(np.asarray(accepted, dtype=bool))
+        if not rows.size:
+            return
+        poses = np.asarray(poses7, dtype=float)[rows]
+        if self._first is None:
+            self.add(int(stamps_ns[rows[0]]), poses[0])
+            rows, poses = rows[1:], poses[1:]
+        first = self._first
+        x, y = poses[:, 3], poses[:, 4]
+        tilt = np.abs(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))
+                      - _tilt(first[3:]))
+        maybe = (np.abs(poses[:, 2] - first[2]) > self.z_tolerance) | ~(
+            tilt <= self.tilt_tolerance * (1.0 - _MARGIN) - _MARGIN)
+        for q in np.flatnonzero(maybe).tolist():
+            self.add(int(stamps_ns[rows[q]]), poses[q])

@@ -36,7 +36,7 @@ monotonic clock for the node.  The session is not thread-safe: the caller serial
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -218,6 +218,45 @@ class Session:
             self._mark(graph=graph, pose=not per_message)
             if per_message and self._poses.offer(stamp_ns, self.backend.corrected_pose):
                 self._news = True
+
+    def odometry_run_taken(self, stamps_ns: Any, poses7: Any, outcomes: Sequence[OdometryOutcome],
+                           arrivals_ns: Sequence[int] | None = None) -> list[tuple[int, Outputs]]:
+        """:meth:`odometry_taken` on each of many messages in turn (the planar watch at once).
+
+        With ``arrivals_ns`` (each message's arrival on the caller's clock), the outputs due
+        after a message at its arrival (:meth:`outputs_due`) are taken then and counted as
+        published then, with no build time (:meth:`take_outputs`, :meth:`published`): what a
+        caller that records them without building messages does.  Returns ``(message,
+        outputs)`` of each such publication.  Not with ``outputs_on_input`` and
+        ``pose_per_message`` (the poses read the back-end at each message: :meth:`odometry`).
+        """
+        cfg = self.config
+        if cfg.outputs_on_input and cfg.pose_per_message:
+            raise ValueError("per-message corrected poses: take the messages with odometry()")
+        accepted = [o.accepted for o in outcomes]
+        self._messages[ODOMETRY] += len(accepted)
+        if self._planar is not None:
+            self._planar.add_run(stamps_ns, poses7, accepted)
+        gaps, refused, marks = self._stamp_gaps, self._odometry_refused, cfg.outputs_on_input
+        graph, pose, now, due_at = self._graph, self._pose, self._now, self._next_publish
+        publications = []
+        for i, outcome in enumerate(outcomes):
+            if accepted[i]:
+                gaps.add(int(stamps_ns[i]), arrived_between=refused)
+                refused = 0
+                changed = outcome.keyframe is not None or outcome.closures_added > 0
+                if marks and (not pose or (changed and not graph)):
+                    graph, pose, self._news = graph or changed, True, True
+            else:
+                refused += 1
+            if arrivals_ns is not None and (graph or pose) and (
+                    now or due_at is None or arrivals_ns[i] >= due_at):
+                publications.append((i, Outputs(graph, pose, self._poses.take())))
+                graph = pose = now = False
+                due_at = int(arrivals_ns[i]) + self._interval_ns
+        self._odometry_refused = refused
+        self._graph, self._pose, self._now, self._next_publish = graph, pose, now, due_at
+        return publications
 
     def loop_closure(
         self, stamp_j_ns: int, frame_id: str, rel_pose7: Any, cov6: Any

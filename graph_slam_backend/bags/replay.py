@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.batch_feed import odometry_batch
+from graph_slam_backend.backend.batch_feed import paced_odometry_batch
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, OptimizationSummary
 from graph_slam_backend.backend.session import (
@@ -236,11 +236,12 @@ class _Run:
              bar: Any) -> None:
         """Every message of the bag, in log-time order, through the session.
 
-        Odometry goes in runs (:func:`~graph_slam_backend.backend.batch_feed.odometry_batch`)
-        between the other events (a loop closure, a timer tick, an undecodable message), each
-        message's outputs checked after it as before; the outputs read the back-end only when
-        an output bag is written, so then, with ``--outputs node``, the messages go one at a
-        time.
+        Odometry goes in runs
+        (:func:`~graph_slam_backend.backend.batch_feed.paced_odometry_batch`) between the other
+        events (a loop closure, a timer tick, an undecodable message), each message's outputs
+        taken after it as before and recorded after the run; the outputs read the back-end
+        only when an output bag is written, so then, with ``--outputs node``, the messages go
+        one at a time.
         """
         session, names, counts = self.session, self.record.names, self.record.counts
         odo_name, loop_name, gt_name = names["odometry"], names["loop_closure"], names[
@@ -308,9 +309,14 @@ class _Run:
             for i, m in enumerate(zip(run.stamps, run.poses7, run.covariances, run.frames,
                                       run.children, strict=True)):
                 after(i, session.odometry(*m))
-        else:
-            odometry_batch(session, run.stamps, np.array(run.poses7),
-                           np.array(run.covariances), run.frames, run.children, after)
+        else:  # the publications are taken with the batch, then recorded
+            _, publications = paced_odometry_batch(
+                session, run.stamps, np.array(run.poses7), np.array(run.covariances),
+                run.frames, run.children, log_times)
+            t0 = time.perf_counter()
+            for i, due in publications:
+                self.outputs.publish(log_times[i], due.graph, due.pose)
+            self.timing["outputs"] += time.perf_counter() - t0
         run.clear()
 
     def finish(self) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from graph_slam_backend.bags.replay_params import DEFAULT_NODE_NAME, load_parameters
 from graph_slam_backend.bags.replay_summary import print_summary
-from graph_slam_backend.solver.blas_threads import limit_blas_threads
+from graph_slam_backend.solver.process_setup import prepare_solver_process
 
 __all__ = ["build_parser", "main"]
 
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="replay: %(levelname)s: %(message)s")
-    logging.getLogger(__name__).info(limit_blas_threads())  # threads only spin here
+    logging.getLogger(__name__).info(prepare_solver_process())
     bag = Path(args.bag)
     out_dir = Path(args.out) if args.out else Path("replay_output") / (bag.stem or "bag")
     from rosbags.rosbag2 import ReaderError, WriterError

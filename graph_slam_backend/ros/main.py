@@ -20,7 +20,7 @@ from rclpy.signals import SignalHandlerOptions
 from graph_slam_backend.ros.graph_file import StartupError
 from graph_slam_backend.ros.managed_node import ManagedBackendNode
 from graph_slam_backend.ros.node import NODE_NAME, BackendNode
-from graph_slam_backend.solver.blas_threads import limit_blas_threads
+from graph_slam_backend.solver.process_setup import prepare_solver_process
 
 __all__ = ["MANAGED_FLAG", "main", "split_managed_flag"]
 
@@ -71,7 +71,7 @@ def main(args: Sequence[str] | None = None) -> int:
         or the executor failed, 2 for an invalid parameter or ``graph_file``.
     """
     managed, args = split_managed_flag(sys.argv if args is None else args)
-    limit_blas_threads()  # the solver's BLAS threads only spin on small machines
+    prepare_solver_process()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

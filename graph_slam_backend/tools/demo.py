@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from graph_slam_backend.solver.blas_threads import limit_blas_threads
+from graph_slam_backend.solver.process_setup import prepare_solver_process
 
 __all__ = ["main", "run_demo"]
 
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     # rejections are counted in the summary; do not print one warning per message
     logging.basicConfig(level=logging.ERROR, format="demo: %(levelname)s: %(message)s")
-    logging.getLogger(__name__).info(limit_blas_threads())  # threads only spin here
+    logging.getLogger(__name__).info(prepare_solver_process())
     out = Path(args.out)
     start = time.perf_counter()
     summary = run_demo(out, args.scenario, args.duration, args.wrong_closure_fraction, args.seed)

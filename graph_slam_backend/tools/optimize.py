@@ -18,9 +18,9 @@ import sys
 
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport, read_g2o, write_g2o
-from graph_slam_backend.solver.blas_threads import limit_blas_threads
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
+from graph_slam_backend.solver.process_setup import prepare_solver_process
 from graph_slam_backend.solver.robust_pipeline import optimize_robust
 
 
@@ -85,7 +85,7 @@ def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
 def main(argv: list[str] | None = None) -> int:
     """Run the command; return the exit status (0 converged, 1 not converged, 2 bad input)."""
     args = build_parser().parse_args(argv)
-    limit_blas_threads(1)  # small BLAS calls: a second OpenBLAS thread only spins
+    prepare_solver_process()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     if args.max_iterations < 0:
         print("optimize: --max-iterations must be >= 0", file=sys.stderr)
