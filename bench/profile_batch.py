@@ -32,6 +32,7 @@ limit_blas_threads(1)
 
 from graph_slam_backend.io.g2o import read_g2o  # noqa: E402
 from graph_slam_backend.solver import (  # noqa: E402
+    complex_stage,
     initialization,
     kernel_dispatch,
     linear_solvers,
@@ -46,6 +47,7 @@ STAGES = [
     (optimizer, "block_structure", "pattern"),
     (optimizer, "expand_pattern", "pattern"),
     (initialization, "expand_pattern", "pattern"),
+    (complex_stage, "expand_pattern", "pattern"),
     (optimizer, "node_ordering", "ordering (AMD on poses)"),
     (linear_solvers.CholmodCholesky, "analyze", "analyze (cvxopt matrix + symbolic)"),
     (linear_solvers.ScipyCholesky, "analyze", "analyze (cvxopt matrix + symbolic)"),
@@ -62,8 +64,10 @@ STAGES = [
     (initialization, "rotation_problem", "chordal: problems and projection"),
     (initialization, "translation_problem", "chordal: problems and projection"),
     (initialization, "rotations_from", "chordal: problems and projection"),
-    (initialization, "edge_blocks", "chordal: blocks and fill"),
-    (initialization, "fill", "chordal: blocks and fill"),
+    (initialization, "planar_chordal", "chordal: problems and projection"),
+    (initialization, "hessian_values", "chordal: blocks and fill"),
+    (initialization, "gradient_values", "chordal: blocks and fill"),
+    (complex_stage.ComplexStage, "solve", "chordal: blocks and fill"),
 ]
 
 

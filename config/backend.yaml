@@ -182,6 +182,12 @@
     # max_iterations) by the next timer optimization that finds nothing new, and by
     # ~/optimize.
     tick_max_iterations: 0
+    # A timer optimization on new data stops once an iteration lowers chi2 by less than this
+    # fraction, or the next one is predicted to (1e-9: the solver's own precision at every
+    # tick). Streaming city10000 and sphere2500, 1e-3 left every tick's chi2 within 5e-6 of
+    # the converged value and made ticks about 20 % cheaper. The estimate is refined to 1e-9
+    # by the next timer optimization that finds nothing new, and by ~/optimize.
+    tick_relative_tolerance: 0.001
     # Wall time (s) per timer optimization while new data keeps arriving: the solver stops
     # after the iteration whose successor would end past it (at least one runs); not while the
     # gate has new closures to judge; refined to convergence as for tick_max_iterations. .inf:

@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from graph_slam_backend.backend.config import BackendConfig, ConfigError
-from graph_slam_backend.backend.parameter_table import parameter_descriptors
+from graph_slam_backend.backend.parameter_table import config_from_parameters, parameter_descriptors
 from graph_slam_backend.backend.parameters_file import (
     config_from_yaml_dict,
     load_config,
@@ -131,12 +131,12 @@ def test_types_are_normalized():
 
 
 def test_from_dict_and_unknown_names():
-    config = BackendConfig.from_dict({"mode": "3d", "use_sim_time": True})
+    config = config_from_parameters({"mode": "3d", "use_sim_time": True})
     assert config.mode == "3d"
     with pytest.raises(ConfigError, match="keyframe_dist: unknown parameter"):
-        BackendConfig.from_dict({"keyframe_dist": 1.0})
-    assert BackendConfig.from_dict({"keyframe_dist": 1.0}, strict=False) == BackendConfig()
-    assert BackendConfig.from_dict(BackendConfig(mode="3d").to_dict()) == BackendConfig(mode="3d")
+        config_from_parameters({"keyframe_dist": 1.0})
+    assert config_from_parameters({"keyframe_dist": 1.0}, strict=False) == BackendConfig()
+    assert config_from_parameters(BackendConfig(mode="3d").to_dict()) == BackendConfig(mode="3d")
 
 
 def test_config_yaml_file_gives_defaults_and_lists_every_parameter():

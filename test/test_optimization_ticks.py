@@ -76,11 +76,11 @@ def test_a_forced_optimization_is_never_limited():
 
 
 def test_a_tick_that_converges_within_its_limits_needs_no_refinement():
-    backend = _backend(tick_max_iterations=50)
+    backend = _backend(tick_max_iterations=50, tick_relative_tolerance=1e-9)
     _drifting_loop(backend)
     snapshot, summary = _tick(backend)
     assert snapshot.tick and summary.status == "converged"
-    assert not backend.needs_optimization
+    assert not backend.needs_optimization  # converged at the solver's own precision
 
 
 def test_the_time_budget_stops_a_tick_after_one_iteration():
@@ -118,11 +118,28 @@ def test_new_closures_for_the_gate_lift_the_tick_limits():
     backend = Backend(BackendConfig(keyframe_distance=0.0, keyframe_angle=0.0,
                                     loop_closure_max_error=10.0, tick_max_iterations=1))
     _drifting_loop(backend)
-    snapshot, summary = _tick(backend)  # the gate judges the 3 closures: a full run
-    assert not snapshot.tick and summary.status == "converged" and summary.accepted
+    snapshot, summary = _tick(backend)  # the gate judges the 3 closures: no iteration cap
+    assert snapshot.tick and snapshot.solver_config.max_iterations > 1
+    assert summary.status == "converged" and summary.accepted
     assert summary.closures_rejected == 0
     stamps = [1_000_000_000 + k * STEP_NS for k in range(60, 70)]
     for k, t in enumerate(stamps):  # odometry only: nothing to judge, the limits apply
         backend.add_odometry(t, pose_to_pose7(np.array([0.1 * k, 0.0, 0.0]), 2), COV)
     snapshot, _ = _tick(backend)
     assert snapshot.tick and snapshot.solver_config.max_iterations == 1
+
+
+def test_a_looser_tick_tolerance_stops_sooner_and_the_refinement_reaches_batch_precision():
+    reference = _backend()
+    _drifting_loop(reference)
+    converged = reference.optimize_now()
+    backend = _backend(tick_relative_tolerance=0.5)
+    _drifting_loop(backend)
+    snapshot, tick = _tick(backend)
+    assert snapshot.tick and snapshot.solver_config.relative_tolerance == 0.5
+    assert tick.status == "converged" and tick.iterations < converged.iterations
+    assert backend.needs_optimization  # converged to the tick's tolerance only
+    snapshot, refined = _tick(backend)
+    assert not snapshot.tick and snapshot.solver_config.relative_tolerance == 1e-9
+    np.testing.assert_allclose(refined.chi2_final, converged.chi2_final, rtol=1e-9)
+    assert not backend.needs_optimization

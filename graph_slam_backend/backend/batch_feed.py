@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from graph_slam_backend.backend.batch_intake import OdometryBatch
 from graph_slam_backend.backend.outcomes import OdometryOutcome
 from graph_slam_backend.backend.output_pacing import Outputs
 from graph_slam_backend.backend.session import Session
@@ -69,12 +70,15 @@ def odometry_batch(
 def paced_odometry_batch(
     session: Session, stamps_ns: Any, poses7: Any, covariances: Any,
     frame_ids: Any, child_frame_ids: Any, arrivals_ns: Sequence[int],
+    prepared: OdometryBatch | None = None,
 ) -> tuple[list[OdometryOutcome], list[tuple[int, Outputs]]]:
     """:func:`odometry_batch`, taking the outputs due after each message at its arrival.
 
     After message ``i`` the outputs due at ``arrivals_ns[i]`` (:meth:`Session.outputs_due`)
     are taken and reported published then (:meth:`Session.take_outputs`,
-    :meth:`Session.published` with no build time).
+    :meth:`Session.published` with no build time).  ``prepared``: the same messages from
+    :meth:`~graph_slam_backend.backend.facade.Backend.prepare_odometry_batch` (prepared
+    with more messages around them), so that they are not prepared again.
 
     Returns
     -------
@@ -84,8 +88,10 @@ def paced_odometry_batch(
         The message after which outputs were taken, and what was taken.
     """
     if not _per_message_poses(session):
-        outcomes = session.backend.add_odometry_batch(stamps_ns, poses7, covariances, frame_ids,
-                                                      child_frame_ids)
+        backend = session.backend
+        outcomes = backend.add_odometry_batch(
+            stamps_ns, poses7, covariances, frame_ids, child_frame_ids,
+        ) if prepared is None else backend.add_prepared_odometry(prepared)
         return outcomes, session.odometry_run_taken(stamps_ns, poses7, outcomes, arrivals_ns)
     publications: list[tuple[int, Outputs]] = []
 

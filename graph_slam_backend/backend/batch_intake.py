@@ -84,6 +84,16 @@ class OdometryBatch:
     poses: np.ndarray
     blocks: np.ndarray | None
 
+    def rows(self, start: int, stop: int) -> OdometryBatch:
+        """Messages ``start .. stop - 1`` (views of the arrays; the checks are row-wise)."""
+        def part(values: Any) -> Any:
+            return None if values is None else values[start:stop]
+
+        return OdometryBatch(self.stamps[start:stop], self.poses7[start:stop],
+                             part(self.covariances), part(self.frame_ids),
+                             part(self.child_frame_ids), self.cleared[start:stop],
+                             self.poses[start:stop], part(self.blocks))
+
     def message(self, i: int) -> tuple:
         """Message ``i`` as :meth:`OdometryIntake.add` takes it."""
         cov = None if self.covariances is None else self.covariances[i]

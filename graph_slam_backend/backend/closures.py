@@ -88,7 +88,10 @@ from graph_slam_backend.noise.propagation import (
     propagate_covariance,
     stddev_covariance,
 )
-from graph_slam_backend.validation.covariance import is_clearly_definite_3x3
+from graph_slam_backend.validation.covariance import (
+    is_clearly_definite_3x3,
+    is_clearly_definite_6x6,
+)
 from graph_slam_backend.validation.pose import check_pose7, stamp_reason
 from graph_slam_backend.validation.reasons import Reason
 
@@ -96,6 +99,8 @@ __all__ = ["ClosureBook", "PendingClosure"]
 
 #: The parameter behind each way the history can miss an old stamp.
 _CAP_PARAMETERS = {"max_age": "odometry_history_seconds", "max_size": "odometry_history_size"}
+#: Whether a re-anchored closure covariance surely converts (then converted at the flush).
+_CLEARLY_DEFINITE = {2: is_clearly_definite_3x3, 3: is_clearly_definite_6x6}
 
 
 
@@ -413,7 +418,7 @@ class ClosureBook(BackendPart):
         a, b_inv = g.between(store.odometry.view()[[k, l_]], np.stack([o_i, o_j]))
         z_kl = g.compose(g.compose(a, c.measurement), g.inverse(b_inv))
         cov_kl = propagate_covariance(c.cov_body, g.adjoint(b_inv))
-        if self.dim == 2 and is_clearly_definite_3x3(cov_kl.tolist()):
+        if _CLEARLY_DEFINITE[self.dim](cov_kl.tolist()):
             # surely invertible: converted at the flush, in one batch with the others
             edge = store.add_loop_closure(k, l_, z_kl, None, (cov_kl, self._information))
         else:

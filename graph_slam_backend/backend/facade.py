@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from graph_slam_backend.backend import live_config, persistence
-from graph_slam_backend.backend.batch_intake import BatchedOdometryIntake
+from graph_slam_backend.backend.batch_intake import BatchedOdometryIntake, OdometryBatch
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import Counters
@@ -221,7 +221,28 @@ class Backend:
         list of OdometryOutcome
             One per message.
         """
-        batch = self._intake.prepare(stamps_ns, poses7, covariances, frame_ids, child_frame_ids)
+        return self.add_prepared_odometry(self.prepare_odometry_batch(
+            stamps_ns, poses7, covariances, frame_ids, child_frame_ids))
+
+    def prepare_odometry_batch(
+        self,
+        stamps_ns: Any,
+        poses7: Any,
+        covariances: Any = None,
+        frame_ids: Sequence[str | None] | None = None,
+        child_frame_ids: Sequence[str | None] | None = None,
+    ) -> OdometryBatch:
+        """Run the checks of :meth:`add_odometry_batch` that do not depend on the state.
+
+        Arguments as :meth:`add_odometry_batch`.  A caller with many messages prepares them
+        once and takes consecutive rows (:meth:`OdometryBatch.rows`) with
+        :meth:`add_prepared_odometry` between its other events (loop closures, ticks),
+        as long as the configuration does not change in between.
+        """
+        return self._intake.prepare(stamps_ns, poses7, covariances, frame_ids, child_frame_ids)
+
+    def add_prepared_odometry(self, batch: OdometryBatch) -> list[OdometryOutcome]:
+        """:meth:`add_odometry_batch` of a batch from :meth:`prepare_odometry_batch`."""
         return self._intake.add_batch(
             batch, lambda i: self.add_odometry(*batch.message(i)),
             lambda: not self._closures.queue,

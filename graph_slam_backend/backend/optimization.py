@@ -217,22 +217,25 @@ class OptimizationCycle(BackendPart):
         """Whether keyframes or edges came (or went) since the last applied result."""
         return self._store.version != self._optimized_version
 
-    def solver_config(self, tick: bool = False) -> SolverConfig:
+    def solver_config(self, tick: bool = False, limited: bool = False) -> SolverConfig:
         """Solver settings from the configuration: warm start, iterations, kernels.
 
-        ``tick``: the limits of a timer optimization on new data (``tick_max_iterations``,
-        ``optimization_time_budget``, whose clock starts now); otherwise
-        ``max_iterations``, no time limit.
+        ``tick``: a timer optimization on new data, which stops at
+        ``tick_relative_tolerance``; ``limited`` adds the per-tick limits
+        (``tick_max_iterations``, ``optimization_time_budget``, whose clock starts now).
+        Otherwise ``max_iterations`` at the solver's own tolerance, no time limit.
         """
         cfg = self.config
         iterations = cfg.max_iterations
-        if tick and cfg.tick_max_iterations > 0:
+        if limited and cfg.tick_max_iterations > 0:
             iterations = min(iterations, cfg.tick_max_iterations)
         budget = cfg.optimization_time_budget
+        tolerance = SolverConfig.relative_tolerance
         return SolverConfig(
             algorithm=cfg.solver_algorithm,
             max_iterations=iterations,
-            callback=TimeBudget(budget) if tick and math.isfinite(budget) else None,
+            relative_tolerance=max(tolerance, cfg.tick_relative_tolerance) if tick else tolerance,
+            callback=TimeBudget(budget) if limited and math.isfinite(budget) else None,
             initialization="none",
             kernels=RobustKernels(
                 odometry=RobustKernel(cfg.odometry_kernel, cfg.odometry_kernel_width),
@@ -243,10 +246,10 @@ class OptimizationCycle(BackendPart):
     def prepare(self, full: bool = True) -> OptimizationSnapshot:
         """Copy what the solver needs (flushes pending keyframes; O(graph size) copy).
 
-        ``full=False`` (the timer): a tick with the per-tick limits when the graph has new
-        data (:meth:`solver_config`) and the consistency gate has no new closure to judge
-        (it judges at a converged estimate only), else a full run, which also refines the
-        last tick's estimate.
+        ``full=False`` (the timer): a tick when the graph has new data: it stops at
+        ``tick_relative_tolerance``, and at the per-tick limits when the consistency gate
+        has no new closure to judge (it judges at a converged estimate only); else a full
+        run, which also refines the last tick's estimate (:meth:`solver_config`).
         """
         graph = self._store.flush()
         self._screen_aliased(graph)
@@ -254,10 +257,10 @@ class OptimizationCycle(BackendPart):
         # new closures are judged by the gate at a converged estimate only (judged after a
         # capped iteration, true closures were rejected on sphere2500): no limits then
         judging = 0.0 < self.config.loop_closure_max_error < math.inf and self._closures.unverified
-        tick = not full and self.has_new_data and not judging
+        tick = not full and self.has_new_data
         return OptimizationSnapshot(
             graph=graph.copy(),
-            solver_config=self.solver_config(tick),
+            solver_config=self.solver_config(tick, limited=tick and not judging),
             tick=tick,
             num_keyframes=graph.num_poses,
             version=self._store.version,
@@ -298,7 +301,9 @@ class OptimizationCycle(BackendPart):
             return summary
         self._applied_version = snapshot.version
         self._optimized_version = snapshot.version
-        self._settled = not snapshot.tick or result.status == OptimizationStatus.CONVERGED
+        self._settled = not snapshot.tick or (
+            result.status == OptimizationStatus.CONVERGED
+            and snapshot.solver_config.relative_tolerance <= SolverConfig.relative_tolerance)
         fault = result_fault(snapshot, result, self.dim)
         if fault is not None:
             summary.status, summary.message = fault

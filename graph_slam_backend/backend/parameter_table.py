@@ -55,7 +55,10 @@ def parameter_descriptors() -> list[ParameterDescriptor]:
 
 
 def config_from_parameters(values: Mapping[str, Any], strict: bool = True) -> BackendConfig:
-    """Build a :class:`BackendConfig` from ``{name: value}`` (as ``BackendConfig.from_dict``)."""
+    """Build a :class:`BackendConfig` from ``{name: value}``; missing names keep defaults.
+
+    ``strict``: refuse unknown names (rclpy built-ins such as ``use_sim_time`` are ignored).
+    """
     if not isinstance(values, Mapping):
         raise ConfigError(f"ros__parameters: must be a mapping (got {type(values).__name__})")
     names = {f.name for f in dataclasses.fields(BackendConfig)}

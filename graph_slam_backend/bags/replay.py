@@ -79,6 +79,7 @@ from graph_slam_backend.bags.replay_inputs import (
     NoInputMessagesError,
     OdometryRun,
     input_topics,
+    stretches,
 )
 from graph_slam_backend.bags.replay_outputs import GraphRecording, _Outputs, open_output_bag
 from graph_slam_backend.bags.replay_params import ReplayTopics, load_parameters
@@ -104,7 +105,6 @@ NS = 1_000_000_000
 PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 _PROGRESS_MIN_MESSAGES = 20000
 _PROGRESS_STEP = 4096
-_RUN_MAX = 1024  # odometry messages put into the session at once, at most
 
 
 @dataclass
@@ -236,88 +236,110 @@ class _Run:
              bar: Any) -> None:
         """Every message of the bag, in log-time order, through the session.
 
-        Odometry goes in runs
+        The bag is read in stretches (:func:`~.replay_inputs.stretches`), their inputs decoded and
+        their odometry prepared at once (:class:`~.replay_inputs.OdometryRun`); then each
+        message in turn.  Odometry goes in runs
         (:func:`~graph_slam_backend.backend.batch_feed.paced_odometry_batch`) between the other
-        events (a loop closure, a timer tick, an undecodable message), each message's outputs
-        taken after it as before and recorded after the run; the outputs read the back-end
-        only when an output bag is written, so then, with ``--outputs node``, the messages go
-        one at a time.
+        events (a loop closure, a timer tick, an undecodable message, an unknown covariance,
+        the end of the stretch), each message's outputs taken after it as before and recorded
+        after the run; the outputs read the back-end only when an output bag is written, so
+        then, with ``--outputs node``, the messages go one at a time.
         """
-        session, names, counts = self.session, self.record.names, self.record.counts
-        odo_name, loop_name, gt_name = names["odometry"], names["loop_closure"], names[
-            "ground_truth"]
-        store, fast = reader.typestore, self.opts.fast_decode
+        names = self.record.names
+        inputs = {names["odometry"]: ODOMETRY, names["loop_closure"]: LOOP_CLOSURE}
+        inputs.pop(None, None)
         run = OdometryRun() if writer is None or self.opts.outputs != "node" else None
         n_read = 0
-        for topic, msgtype, log_time, data in reader.messages(wanted):
-            n_read += 1
-            if bar is not None and n_read % _PROGRESS_STEP == 0:
-                bar.update(_PROGRESS_STEP)
-            ticks = session.timer_ticks(log_time)  # the optimization timer, on bag time
-            if ticks:
-                self._take_run(run)
-            for tick in ticks:
-                session.tick(tick)
-                self.optimize(tick)
-            self.last_log = log_time
-            counts[topic] = counts.get(topic, 0) + 1
-            self.outputs.input_bytes += len(data)
-            if writer is not None and topic in copied:
-                writer.write_raw(copied[topic], log_time, data)
-            if topic == odo_name or topic == loop_name:
-                role = ODOMETRY if topic == odo_name else LOOP_CLOSURE
-                try:
-                    stamp, frame, child, pose7, cov = _decode(data, msgtype, store, fast)
-                except Exception as exc:  # undecodable or invalid: counted, skipped
-                    self._take_run(run)
-                    session.reject_error(role, exc, undecodable=True)
-                    continue
-                if role == ODOMETRY and run is not None:
-                    run.add(stamp, frame, child, pose7, cov, log_time)
-                    if len(run.stamps) >= _RUN_MAX:
-                        self._take_run(run)
-                    continue
-                if role == ODOMETRY:
-                    session.odometry(stamp, pose7, cov, frame, child)
-                else:
-                    self._take_run(run)
-                    if session.loop_closure(stamp, frame, pose7, cov).reason == \
-                            Reason.BAD_FRAME_ID_STAMP:
-                        continue
-            elif topic == gt_name:
-                self.gt_messages.append((msgtype, bytes(data)))
-                continue
-            else:
-                continue
-            if session.outputs_due(log_time):
-                self.publish(log_time)
-        self._take_run(run)
+        for stretch in stretches(reader.messages(wanted)):
+            decoded = self._decoded(stretch, inputs, reader.typestore, run)
+            for message, slot in zip(stretch, decoded, strict=True):
+                n_read += 1
+                if bar is not None and n_read % _PROGRESS_STEP == 0:
+                    bar.update(_PROGRESS_STEP)
+                self._message(message, inputs.get(message[0]), slot, run, writer, copied)
+            self._take_run(run)
         if bar is not None:
             bar.update(n_read % _PROGRESS_STEP)
 
+    def _decoded(self, stretch: list, inputs: dict[str, str], store: Any,
+                 run: OdometryRun | None) -> list:
+        """Decode a stretch's inputs; load its odometry into ``run``.
+
+        Per message: ``None`` (not an input), the exception that decoding raised, or
+        ``(decoded, row)``: ``row`` is the message's row in ``run`` (``None``: it goes in on
+        its own, as a loop closure or an odometry message with an unknown covariance).
+        """
+        fast, slots, rows = self.opts.fast_decode, [], []
+        for topic, msgtype, log_time, data in stretch:
+            role = inputs.get(topic)
+            if role is None:
+                slots.append(None)
+                continue
+            try:
+                value = _decode(data, msgtype, store, fast)
+            except Exception as exc:  # undecodable or invalid: counted, skipped
+                slots.append(exc)
+                continue
+            row = None
+            if role == ODOMETRY and run is not None and value[4] is not None:
+                row = len(rows)
+                rows.append((*value, log_time))
+            slots.append((value, row))
+        if run is not None:
+            run.load(rows, self.session.backend.prepare_odometry_batch)
+        return slots
+
+    def _message(self, message: tuple, role: str | None, slot: Any, run: OdometryRun | None,
+                 writer: Any, copied: dict[str, str]) -> None:
+        """One message of the bag through the session (``slot``: from :meth:`_decoded`)."""
+        topic, msgtype, log_time, data = message
+        session, counts = self.session, self.record.counts
+        ticks = session.timer_ticks(log_time)  # the optimization timer, on bag time
+        if ticks:
+            self._take_run(run)
+        for tick in ticks:
+            session.tick(tick)
+            self.optimize(tick)
+        self.last_log = log_time
+        counts[topic] = counts.get(topic, 0) + 1
+        self.outputs.input_bytes += len(data)
+        if writer is not None and topic in copied:
+            writer.write_raw(copied[topic], log_time, data)
+        if role is None:
+            if topic == self.record.names["ground_truth"]:
+                self.gt_messages.append((msgtype, bytes(data)))
+            return
+        if isinstance(slot, Exception):
+            self._take_run(run)
+            session.reject_error(role, slot, undecodable=True)
+            return
+        (stamp, frame, child, pose7, cov), row = slot
+        if row is not None:
+            run.extend()
+            return
+        self._take_run(run)
+        if role == ODOMETRY:
+            session.odometry(stamp, pose7, cov, frame, child)
+        elif session.loop_closure(stamp, frame, pose7, cov).reason == \
+                Reason.BAD_FRAME_ID_STAMP:
+            return
+        if session.outputs_due(log_time):
+            self.publish(log_time)
+
     def _take_run(self, run: OdometryRun | None) -> None:
         """Put the waiting odometry run into the session; publish what is due after each."""
-        if run is None or not run.stamps:
+        if run is None or not run.waiting:
             return
-        session, log_times = self.session, run.log_times
-
-        def after(i: int, _outcome: Any) -> None:
-            if session.outputs_due(log_times[i]):
-                self.publish(log_times[i])
-
-        if any(cov is None for cov in run.covariances):
-            for i, m in enumerate(zip(run.stamps, run.poses7, run.covariances, run.frames,
-                                      run.children, strict=True)):
-                after(i, session.odometry(*m))
-        else:  # the publications are taken with the batch, then recorded
-            _, publications = paced_odometry_batch(
-                session, run.stamps, np.array(run.poses7), np.array(run.covariances),
-                run.frames, run.children, log_times)
-            t0 = time.perf_counter()
-            for i, due in publications:
-                self.outputs.publish(log_times[i], due.graph, due.pose)
-            self.timing["outputs"] += time.perf_counter() - t0
-        run.clear()
+        start, stop = run.start, run.stop
+        batch, log_times = run.batch.rows(start, stop), run.log_times[start:stop]
+        _, publications = paced_odometry_batch(
+            self.session, run.stamps[start:stop], batch.poses7, batch.covariances,
+            batch.frame_ids, batch.child_frame_ids, log_times, prepared=batch)
+        t0 = time.perf_counter()
+        for i, due in publications:
+            self.outputs.publish(log_times[i], due.graph, due.pose)
+        self.timing["outputs"] += time.perf_counter() - t0
+        run.taken()
 
     def finish(self) -> None:
         """After the last message: the final optimization, or the pending outputs."""

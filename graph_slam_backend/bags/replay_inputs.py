@@ -6,13 +6,16 @@ A bag with nothing to replay is refused.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
+
+import numpy as np
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.bags.replay_truth import GROUND_TRUTH_TYPES
 
-__all__ = ["NoInputMessagesError", "OdometryRun", "input_topics", "topics_found"]
+__all__ = ["NoInputMessagesError", "OdometryRun", "input_topics", "stretches", "topics_found"]
 
 #: The bags.replay logger (warnings of a replay come from one logger).
 LOG = logging.getLogger("graph_slam_backend.bags.replay")
@@ -82,27 +85,59 @@ def input_topics(reader: Any, topics: ReplayTopics, config: BackendConfig) -> di
     return names
 
 
+#: Messages read ahead, decoded and prepared at once.
+STRETCH = 1024
+
+
+def stretches(messages: Iterable[Any], size: int = STRETCH) -> Iterator[list[Any]]:
+    """Yield the messages in lists of ``size`` (the last one shorter)."""
+    stretch = []
+    for message in messages:
+        stretch.append(message)
+        if len(stretch) == size:
+            yield stretch
+            stretch = []
+    if stretch:
+        yield stretch
+
+
 class OdometryRun:
-    """Decoded odometry messages waiting to go into the session as one batch."""
+    """The decoded odometry of a stretch of the bag, prepared at once, and the run waiting.
+
+    :meth:`load` takes the stretch's messages and prepares them in one call (``prepare``:
+    :meth:`~graph_slam_backend.backend.facade.Backend.prepare_odometry_batch`; its checks
+    are row-wise, so any rows of it are what preparing those rows alone gives).  The run
+    waiting to go into the session is rows ``start .. stop - 1``; the next message of the
+    stretch joins it with :meth:`extend`, and :meth:`taken` starts the next run after it.
+    """
 
     def __init__(self) -> None:
-        self.clear()
+        self.load([], lambda *_: None)
 
-    def clear(self) -> None:
-        """Forget the messages."""
-        self.stamps: list[int] = []
-        self.frames: list[str | None] = []
-        self.children: list[str | None] = []
-        self.poses7: list[Any] = []
-        self.covariances: list[Any] = []
-        self.log_times: list[int] = []
+    def load(self, decoded: list[tuple], prepare: Callable[..., Any]) -> None:
+        """Take a stretch: ``(stamp, frame, child, pose7, cov, log_time)`` per message.
 
-    def add(self, stamp: int, frame: str | None, child: str | None, pose7: Any, cov: Any,
-            log_time: int) -> None:
-        """Append a decoded message received at ``log_time``."""
-        self.stamps.append(stamp)
-        self.frames.append(frame)
-        self.children.append(child)
-        self.poses7.append(pose7)
-        self.covariances.append(cov)
-        self.log_times.append(log_time)
+        Every covariance given (a message with an unknown one goes in on its own).
+        """
+        self.stamps: list[int] = [d[0] for d in decoded]
+        self.frames: list[str | None] = [d[1] for d in decoded]
+        self.children: list[str | None] = [d[2] for d in decoded]
+        self.log_times: list[int] = [d[5] for d in decoded]
+        self.batch = None if not decoded else prepare(
+            self.stamps, np.array([d[3] for d in decoded], dtype=float).reshape(-1, 7),
+            np.array([d[4] for d in decoded], dtype=float).reshape(-1, 36),
+            self.frames, self.children)
+        self.start = self.stop = 0
+
+    @property
+    def waiting(self) -> bool:
+        """Whether messages wait in the run."""
+        return self.stop > self.start
+
+    def extend(self) -> None:
+        """Let the next message of the stretch join the run."""
+        self.stop += 1
+
+    def taken(self) -> None:
+        """Mark the run as put into the session: the next one starts after it."""
+        self.start = self.stop

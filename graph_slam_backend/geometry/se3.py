@@ -7,12 +7,41 @@ rotation matrix of ``p * q`` is ``R(p) @ R(q)``. See :mod:`graph_slam_backend.ge
 import numpy as np
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of 3-vectors ``(..., 3)``: the same products and differences, less overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
+def _rotate_floats(q: tuple, v: tuple) -> tuple:
+    """:func:`rotate` of one vector by one quaternion, in plain floats (the same arithmetic)."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+            vz + w * tz + (x * ty - y * tx))
+
+
+def _multiply_floats(p: tuple, q: tuple) -> tuple:
+    """:func:`quat_multiply` of one pair, in plain floats (the same arithmetic and sum order)."""
+    px, py, pz, pw = p
+    qx, qy, qz, qw = q
+    return (pw * qx + qw * px + (py * qz - pz * qy), pw * qy + qw * py + (pz * qx - px * qz),
+            pw * qz + qw * pz + (px * qy - py * qx), pw * qw - (px * qx + py * qy + pz * qz))
+
+
+def _one(a: np.ndarray) -> bool:
+    """Whether ``a`` is a single pose ``(7,)`` (the plain-float fast paths)."""
+    return a.shape == (7,)
+
+
 def quat_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Return the Hamilton product ``p * q`` of quaternions ``(..., 4)`` in ``xyzw`` order."""
     p, q = np.asarray(p, float), np.asarray(q, float)
     pv, pw = p[..., :3], p[..., 3:]
     qv, qw = q[..., :3], q[..., 3:]
-    v = pw * qv + qw * pv + np.cross(pv, qv)
+    v = pw * qv + qw * pv + _cross(pv, qv)
     w = pw * qw - np.sum(pv * qv, -1, keepdims=True)
     return np.concatenate([v, w], -1)
 
@@ -49,8 +78,8 @@ def rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors ``(..., 3)`` by unit quaternions ``(..., 4)``."""
     q, v = np.asarray(q, float), np.asarray(v, float)
     qv, qw = q[..., :3], q[..., 3:]
-    t = 2.0 * np.cross(qv, v)
-    return v + qw * t + np.cross(qv, t)
+    t = 2.0 * _cross(qv, v)
+    return v + qw * t + _cross(qv, t)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -59,12 +88,16 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     xx, yy, zz = x * x, y * y, z * z
     xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
-    rows = [
-        [1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)],
-        [2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)],
-        [2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)],
-    ]
-    return np.stack([np.stack(r, -1) for r in rows], -2)
+    rows = (
+        (1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)),
+        (2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)),
+        (2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)),
+    )
+    out = np.empty(q.shape[:-1] + (3, 3))
+    for i, row in enumerate(rows):
+        for j, value in enumerate(row):
+            out[..., i, j] = value
+    return out
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
@@ -107,6 +140,11 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Compose poses ``a * b``, shape ``(..., 7)``."""
     a, b = np.asarray(a, float), np.asarray(b, float)
+    if _one(a) and _one(b):
+        fa, fb = a.tolist(), b.tolist()
+        t = _rotate_floats(fa[3:], fb[:3])
+        return np.array([fa[0] + t[0], fa[1] + t[1], fa[2] + t[2],
+                         *_multiply_floats(fa[3:], fb[3:])])
     t = a[..., :3] + rotate(a[..., 3:], b[..., :3])
     return np.concatenate([t, quat_multiply(a[..., 3:], b[..., 3:])], -1)
 
@@ -114,6 +152,11 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def inverse(a: np.ndarray) -> np.ndarray:
     """Invert poses, shape ``(..., 7)``."""
     a = np.asarray(a, float)
+    if _one(a):
+        x, y, z, qx, qy, qz, qw = a.tolist()
+        qi = (-qx, -qy, -qz, qw)
+        tx, ty, tz = _rotate_floats(qi, (x, y, z))
+        return np.array([-tx, -ty, -tz, *qi])
     qi = quat_conjugate(a[..., 3:])
     return np.concatenate([-rotate(qi, a[..., :3]), qi], -1)
 
@@ -121,6 +164,11 @@ def inverse(a: np.ndarray) -> np.ndarray:
 def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return ``a^-1 * b``, the pose of ``b`` in the frame of ``a``."""
     a, b = np.asarray(a, float), np.asarray(b, float)
+    if _one(a) and _one(b):
+        fa, fb = a.tolist(), b.tolist()
+        qi = (-fa[3], -fa[4], -fa[5], fa[6])
+        t = _rotate_floats(qi, (fb[0] - fa[0], fb[1] - fa[1], fb[2] - fa[2]))
+        return np.array([*t, *_multiply_floats(qi, fb[3:])])
     qi = quat_conjugate(a[..., 3:])
     t = rotate(qi, b[..., :3] - a[..., :3])
     return np.concatenate([t, quat_multiply(qi, b[..., 3:])], -1)

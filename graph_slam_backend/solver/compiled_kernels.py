@@ -11,9 +11,10 @@ batched numpy (about 1 us per SE(3) edge there):
 * :func:`hessian_values`, :func:`gradient_values`: ``J^T W J`` and ``J^T W e`` per edge
   (``W = w Omega``), summed straight into the CSC values of ``H`` and into ``b`` through
   the pattern's index maps (the same additions, in the same order, as the reference
-  ``bincount``);
-* :func:`hessian_blocks`, :func:`gradient_blocks`, :func:`scatter_add`: the block products
-  and the scatter-add on their own, for the public block functions;
+  ``bincount``); one compiled loop per size (``d`` = 2, 3, 6 and a generic one), picked
+  in Python per call;
+* :func:`hessian_blocks`, :func:`gradient_blocks` (the same kernels with the identity map:
+  every entry in its own slot) and :func:`scatter_add`, for the public block functions;
 * :func:`expand_pattern`: a block structure's scalar CSC pattern and index maps.
 
 This module is the namespace the dispatch hands out (all of them, and :func:`warm`).
@@ -55,164 +56,138 @@ __all__ = ["AVAILABLE", "KERNELS", "expand_pattern", "gradient_blocks", "gradien
            "se3_retract", "warm", "weighted_squares"]
 
 
-@_jit
-def _weighted(information, weights, n, out):  # noqa: ANN001, ANN202
-    """Write ``W = w_n Omega_n`` into ``out`` (``Omega_n`` when ``weights`` is empty)."""
-    d = out.shape[0]
-    if weights.shape[0] == 0:
-        for r in range(d):
-            for c in range(d):
-                out[r, c] = information[n, r, c]
-    else:
-        for r in range(d):
-            for c in range(d):
-                out[r, c] = information[n, r, c] * weights[n]
+def _make_hessian_values(size: int) -> Callable:
+    """Return the fused ``H`` kernel for ``d = size`` (``0``: any ``d``).
 
-
-def _make_edge_hessian(size: int) -> Callable:
-    """Return the per-edge ``H`` block kernel for ``d = size`` (``0``: any ``d``).
-
-    A size known at compile time lets LLVM unroll the ``d x d`` products (1.7-2.3x faster
-    than with ``d`` read from the array shape); numba caches each closure on its own.
+    One loop over the edges with everything inline: per edge ``A^T W`` and ``B^T W``
+    (``W = w_n Omega_n``), then ``A^T W A``, ``A^T W B`` (its transpose for ``ji``) and
+    ``B^T W B`` added straight through ``entry_position``. A size known at compile time
+    lets LLVM unroll the ``d x d`` products, and no helper is called per edge: a call to
+    another compiled function, with its array arguments, cost more than the products.
     """
 
     @_jit
-    def edge_hessian(a, b, w, n, atw, btw, hii, hij, hjj):  # noqa: ANN001, ANN202
-        d = size if size > 0 else w.shape[0]
-        for r in range(d):
-            for c in range(d):
-                sa = 0.0
-                sb = 0.0
+    def kernel(a, b, information, weights, entry_position, nnz):  # noqa: ANN001, ANN202
+        m = a.shape[0]
+        d = size if size > 0 else a.shape[1]
+        dd = d * d
+        out = np.zeros(nnz + 1)
+        atw, btw, hij = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
+        weighted = weights.shape[0] > 0
+        for n in range(m):
+            scale = weights[n] if weighted else 1.0  # times 1.0: exact, Omega itself
+            for r in range(d):
+                for c in range(d):
+                    sa = 0.0
+                    sb = 0.0
+                    for k in range(d):
+                        w = information[n, k, c] * scale
+                        sa += a[n, k, r] * w
+                        sb += b[n, k, r] * w
+                    atw[r, c] = sa
+                    btw[r, c] = sb
+            base = n * 4 * dd
+            for r in range(d):
+                for c in range(d):
+                    s_ii = 0.0
+                    s_ij = 0.0
+                    s_jj = 0.0
+                    for k in range(d):
+                        s_ii += atw[r, k] * a[n, k, c]
+                        s_ij += atw[r, k] * b[n, k, c]
+                        s_jj += btw[r, k] * b[n, k, c]
+                    hij[r, c] = s_ij
+                    out[entry_position[base + r * d + c]] += s_ii
+                    out[entry_position[base + 3 * dd + r * d + c]] += s_jj
+            for r in range(d):
+                for c in range(d):
+                    out[entry_position[base + dd + r * d + c]] += hij[r, c]
+                    out[entry_position[base + 2 * dd + r * d + c]] += hij[c, r]
+        return out[:nnz]
+
+    return kernel
+
+
+def _make_gradient_values(size: int) -> Callable:
+    """Return the fused ``b`` kernel for ``d = size`` (``0``: any ``d``), as above."""
+
+    @_jit
+    def kernel(a, b, information, weights, errors, gradient_position,  # noqa: ANN001, ANN202
+               num_vars):
+        m = a.shape[0]
+        d = size if size > 0 else a.shape[1]
+        out = np.zeros(num_vars + 1)
+        we = np.empty(d)
+        weighted = weights.shape[0] > 0
+        for n in range(m):
+            scale = weights[n] if weighted else 1.0
+            for k in range(d):
+                s = 0.0
+                for c in range(d):
+                    s += information[n, k, c] * scale * errors[n, c]
+                we[k] = s
+            base = n * 2 * d
+            for r in range(d):
+                s_i = 0.0
+                s_j = 0.0
                 for k in range(d):
-                    sa += a[n, k, r] * w[k, c]
-                    sb += b[n, k, r] * w[k, c]
-                atw[r, c] = sa
-                btw[r, c] = sb
-        for r in range(d):
-            for c in range(d):
-                s_ii = 0.0
-                s_ij = 0.0
-                s_jj = 0.0
-                for k in range(d):
-                    s_ii += atw[r, k] * a[n, k, c]
-                    s_ij += atw[r, k] * b[n, k, c]
-                    s_jj += btw[r, k] * b[n, k, c]
-                hii[r, c] = s_ii
-                hij[r, c] = s_ij
-                hjj[r, c] = s_jj
+                    s_i += a[n, k, r] * we[k]
+                    s_j += b[n, k, r] * we[k]
+                out[gradient_position[base + r]] += s_i
+                out[gradient_position[base + d + r]] += s_j
+        return out[:num_vars]
 
-    return edge_hessian
+    return kernel
 
 
-_EDGE_HESSIAN_3 = _make_edge_hessian(3)
-_EDGE_HESSIAN_6 = _make_edge_hessian(6)
-_EDGE_HESSIAN_ANY = _make_edge_hessian(0)
+_SIZES = (2, 3, 6)
+_HESSIAN_VARIANTS = {size: _make_hessian_values(size) for size in (*_SIZES, 0)}
+_GRADIENT_VARIANTS = {size: _make_gradient_values(size) for size in (*_SIZES, 0)}
 
 
-@_jit
-def _edge_hessian(a, b, w, n, atw, btw, hii, hij, hjj):  # noqa: ANN001, ANN202
-    """Write edge ``n``'s ``A^T W A``, ``A^T W B``, ``B^T W B`` (``atw, btw`` scratch)."""
-    d = w.shape[0]
-    if d == 6:
-        _EDGE_HESSIAN_6(a, b, w, n, atw, btw, hii, hij, hjj)
-    elif d == 3:
-        _EDGE_HESSIAN_3(a, b, w, n, atw, btw, hii, hij, hjj)
-    else:
-        _EDGE_HESSIAN_ANY(a, b, w, n, atw, btw, hii, hij, hjj)
+def _variant(variants: dict, d: int) -> Callable:
+    """Return the kernel specialized for ``d`` (2, 3, 6), else the generic one."""
+    return variants[d if d in _SIZES else 0]
 
 
-@_jit
-def _edge_gradient(a, b, w, errors, n, we, gi, gj):  # noqa: ANN001, ANN202
-    """Write edge ``n``'s ``A^T W e`` and ``B^T W e`` (``we`` scratch)."""
-    d = w.shape[0]
-    for k in range(d):
-        s = 0.0
-        for c in range(d):
-            s += w[k, c] * errors[n, c]
-        we[k] = s
-    for r in range(d):
-        s_i = 0.0
-        s_j = 0.0
-        for k in range(d):
-            s_i += a[n, k, r] * we[k]
-            s_j += b[n, k, r] * we[k]
-        gi[r] = s_i
-        gj[r] = s_j
-
-
-@_jit
-def hessian_values(a, b, information, weights, entry_position, nnz):  # noqa: ANN001, ANN201
+def hessian_values(a: np.ndarray, b: np.ndarray, information: np.ndarray, weights: np.ndarray,
+                   entry_position: np.ndarray, nnz: int) -> np.ndarray:
     """Return the CSC values of ``H``: every edge's blocks summed through ``entry_position``.
 
     ``entry_position`` is the pattern's map of the ``M * 4 * d * d`` block entries (ii, ij,
-    ji, jj, row-major) to the value array, ``nnz`` for a fixed pose's entry (dropped).
+    ji, jj, row-major) to the value array, ``nnz`` for a fixed pose's entry (dropped);
+    ``weights`` per edge, or empty for none.
+    """
+    return _variant(_HESSIAN_VARIANTS, a.shape[1])(a, b, information, weights, entry_position,
+                                                   nnz)
+
+
+def gradient_values(a: np.ndarray, b: np.ndarray, information: np.ndarray, weights: np.ndarray,
+                    errors: np.ndarray, gradient_position: np.ndarray, num_vars: int
+                    ) -> np.ndarray:
+    """Return ``b``: every edge's ``A^T W e``, ``B^T W e`` summed through ``gradient_position``."""
+    return _variant(_GRADIENT_VARIANTS, a.shape[1])(a, b, information, weights, errors,
+                                                    gradient_position, num_vars)
+
+
+def hessian_blocks(a: np.ndarray, b: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """Return the per-edge blocks ``(M, 4, d, d)`` of ``H``: ii, ij, ji, jj.
+
+    The fused kernel with the identity map: every entry lands in its own slot.
     """
     m, d = a.shape[0], a.shape[1]
-    dd = d * d
-    out = np.zeros(nnz + 1)
-    w, atw, btw = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
-    hii, hij, hjj = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
-    for n in range(m):
-        _weighted(information, weights, n, w)
-        _edge_hessian(a, b, w, n, atw, btw, hii, hij, hjj)
-        base = n * 4 * dd
-        for r in range(d):
-            for c in range(d):
-                out[entry_position[base + r * d + c]] += hii[r, c]
-                out[entry_position[base + dd + r * d + c]] += hij[r, c]
-                out[entry_position[base + 2 * dd + r * d + c]] += hij[c, r]
-                out[entry_position[base + 3 * dd + r * d + c]] += hjj[r, c]
-    return out[:nnz]
+    size = m * 4 * d * d
+    return hessian_values(a, b, omega, np.zeros(0), np.arange(size, dtype=np.int64),
+                          size).reshape(m, 4, d, d)
 
 
-@_jit
-def gradient_values(a, b, information, weights, errors, gradient_position,  # noqa: ANN001, ANN201
-                    num_vars):
-    """Return ``b``: every edge's ``A^T W e``, ``B^T W e`` summed through ``gradient_position``."""
+def gradient_blocks(a: np.ndarray, b: np.ndarray, omega: np.ndarray, errors: np.ndarray
+                    ) -> np.ndarray:
+    """Return the per-edge blocks ``(M, 2, d)`` of ``b`` (the fused kernel, identity map)."""
     m, d = a.shape[0], a.shape[1]
-    out = np.zeros(num_vars + 1)
-    w = np.empty((d, d))
-    we, gi, gj = np.empty(d), np.empty(d), np.empty(d)
-    for n in range(m):
-        _weighted(information, weights, n, w)
-        _edge_gradient(a, b, w, errors, n, we, gi, gj)
-        base = n * 2 * d
-        for r in range(d):
-            out[gradient_position[base + r]] += gi[r]
-            out[gradient_position[base + d + r]] += gj[r]
-    return out[:num_vars]
-
-
-@_jit
-def hessian_blocks(a, b, omega):  # noqa: ANN001, ANN201
-    """Return the per-edge blocks ``(M, 4, d, d)`` of ``H``: ii, ij, ji, jj."""
-    m, d = a.shape[0], a.shape[1]
-    out = np.empty((m, 4, d, d))
-    atw, btw = np.empty((d, d)), np.empty((d, d))
-    hii, hij, hjj = np.empty((d, d)), np.empty((d, d)), np.empty((d, d))
-    for n in range(m):
-        _edge_hessian(a, b, omega[n], n, atw, btw, hii, hij, hjj)
-        for r in range(d):
-            for c in range(d):
-                out[n, 0, r, c] = hii[r, c]
-                out[n, 1, r, c] = hij[r, c]
-                out[n, 2, r, c] = hij[c, r]
-                out[n, 3, r, c] = hjj[r, c]
-    return out
-
-
-@_jit
-def gradient_blocks(a, b, omega, errors):  # noqa: ANN001, ANN201
-    """Return the per-edge blocks ``(M, 2, d)`` of ``b``."""
-    m, d = a.shape[0], a.shape[1]
-    out = np.empty((m, 2, d))
-    we, gi, gj = np.empty(d), np.empty(d), np.empty(d)
-    for n in range(m):
-        _edge_gradient(a, b, omega[n], errors, n, we, gi, gj)
-        for r in range(d):
-            out[n, 0, r] = gi[r]
-            out[n, 1, r] = gj[r]
-    return out
+    size = m * 2 * d
+    return gradient_values(a, b, omega, np.zeros(0), errors, np.arange(size, dtype=np.int64),
+                           size).reshape(m, 2, d)
 
 
 @_jit
@@ -275,9 +250,20 @@ def expand_pattern(block_row, block_col, per_col, edge_block, diagonal_block,  #
     return indptr, indices, entry_position, diagonal_position, gradient_position
 
 
-KERNELS = (se2_edges, se3_edges, hessian_values, gradient_values, hessian_blocks,
-           gradient_blocks, scatter_add, expand_pattern, weighted_squares, se3_retract)
+KERNELS = (se2_edges, se3_edges, *_HESSIAN_VARIANTS.values(), *_GRADIENT_VARIANTS.values(),
+           scatter_add, expand_pattern, weighted_squares, se3_retract)
 """The entry points, in the order :func:`warm` compiles them."""
+
+
+def _fused_warm_calls() -> list[tuple[Callable, tuple]]:
+    """Return one call of each size variant of the fused ``H`` and ``b`` kernels."""
+    calls = []
+    for size in (*_SIZES, 1):  # 1: the generic kernels
+        jac, info, err = np.zeros((1, size, size)), np.eye(size)[None].copy(), np.zeros((1, size))
+        entries, gradient = np.zeros(4 * size * size, np.int64), np.zeros(2 * size, np.int64)
+        calls += [(hessian_values, (jac, jac, info, np.zeros(0), entries, 1)),
+                  (gradient_values, (jac, jac, info, np.zeros(0), err, gradient, 1))]
+    return calls
 
 
 def _warm_calls() -> list[tuple[Callable, tuple]]:
@@ -285,23 +271,25 @@ def _warm_calls() -> list[tuple[Callable, tuple]]:
     poses3 = np.array([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]])
     poses2 = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1]])
     ei, ej = np.array([0], np.int64), np.array([1], np.int64)
-    jac = np.zeros((1, 6, 6))
-    info = np.eye(6)[None].copy()
-    err = np.zeros((1, 6))
-    no_weights = np.zeros(0)
     entries = np.zeros(4 * 36, np.int64)
-    gradient = np.zeros(12, np.int64)
     return [(se2_edges, (poses2, ei, ej, poses2[1:].copy(), True)),
             (se3_edges, (poses3, ei, ej, poses3[1:].copy(), True)),
-            (hessian_values, (jac, jac, info, no_weights, entries, 1)),
-            (gradient_values, (jac, jac, info, no_weights, err, gradient, 1)),
-            (hessian_blocks, (jac, jac, info)),
-            (gradient_blocks, (jac, jac, info, err)),
+            *_fused_warm_calls(),
             (scatter_add, (entries, np.zeros(entries.shape[0]), 1)),
             (expand_pattern, (ei, ei, np.array([1], np.int64), np.array([0, -1, -1, -1]),
                               ei, np.array([[0, -1]], np.int64), 6)),
-            (weighted_squares, (err, info)),
+            (weighted_squares, (np.zeros((1, 6)), np.eye(6)[None].copy())),
             (se3_retract, (poses3, np.zeros((2, 6))))]
+
+
+def _kernel_name(fn) -> str:  # noqa: ANN001 - a numba dispatcher
+    """Return a kernel's name; a size variant's with its size (``any`` for the generic one)."""
+    for name, variants in (("hessian_values", _HESSIAN_VARIANTS),
+                           ("gradient_values", _GRADIENT_VARIANTS)):
+        for size, variant in variants.items():
+            if variant is fn:
+                return f"{name}_{size or 'any'}"
+    return fn.py_func.__name__
 
 
 def warm() -> dict[str, object]:
@@ -324,7 +312,7 @@ def warm() -> dict[str, object]:
     start = time.perf_counter()
     for fn, args in _warm_calls():
         fn(*args)
-    compiled = [fn.py_func.__name__ for fn in KERNELS if sum(fn.stats.cache_misses.values())]
+    compiled = [_kernel_name(fn) for fn in KERNELS if sum(fn.stats.cache_misses.values())]
     stamp = (not compiled and cache_is_warm(LOCATION)) or write_warm_stamp(LOCATION)
     return {"seconds": time.perf_counter() - start, "compiled": compiled,
             "cache": None if LOCATION.directory is None else str(LOCATION.directory),

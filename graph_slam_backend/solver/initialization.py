@@ -9,6 +9,12 @@ whole initialization is one symbolic analysis and two (2D) or two (3D, three rig
 the rotations) sparse solves. This is the known cure for initial guesses from which plain
 Gauss-Newton diverges (torus, cubicle, sphere with big noise). :meth:`LinearStage.solve`
 accepts per-edge weights, for reweighting schemes over these convex stages.
+
+In 2D both stages run in complex form over the pose graph's own ``N x N`` pattern
+(:class:`PlanarStage`, :mod:`~graph_slam_backend.solver.complex_stage`): the same systems,
+one analysis and two complex factorizations of about half the work of the real ones. The
+translation stage needs every edge's translation information isotropic for that (``s I``,
+as in m3500 and city10000); otherwise it is the real ``d = 2`` :class:`LinearStage`.
 """
 
 from __future__ import annotations
@@ -19,14 +25,15 @@ import numpy as np
 
 from graph_slam_backend.geometry import se2, se3
 from graph_slam_backend.graph.pose_graph import PoseGraph
-from graph_slam_backend.solver.linear_solvers import SparseCholesky
+from graph_slam_backend.solver.complex_stage import ComplexStage
+from graph_slam_backend.solver.linear_solvers import SparseCholesky, make_linear_solver
 from graph_slam_backend.solver.linear_system import (
     BlockStructure,
     block_structure,
-    edge_blocks,
     expand_pattern,
     expand_step,
-    fill,
+    gradient_values,
+    hessian_values,
 )
 from graph_slam_backend.solver.ordering import expand_ordering, node_ordering
 
@@ -87,23 +94,24 @@ class LinearStage:
 
     def solve(self, problem: LinearProblem, weights: np.ndarray | None = None
               ) -> list[np.ndarray]:
-        """Solve a problem (optionally with per-edge weights); return the completed ``u``."""
-        graph, fixed = self.graph, self.fixed
-        info = problem.information if weights is None else (
-            problem.information * weights[:, None, None])
-        out = []
-        for k, u0 in enumerate(problem.known):
-            u0 = np.where(fixed[:, None], u0, 0.0)
-            e0 = (problem.a @ u0[graph.edge_i][:, :, None]
-                  + problem.b @ u0[graph.edge_j][:, :, None])[..., 0]
+        """Solve a problem (optionally with per-edge weights); return the completed ``u``.
+
+        ``H`` is the same for every right side: it is filled and factored once, and the
+        right sides are solved together.
+        """
+        graph, fixed, pattern = self.graph, self.fixed, self.pattern
+        a, b = problem.a, problem.b
+        self.solver.factorize(hessian_values(pattern, a, b, problem.information, weights))
+        known = [np.where(fixed[:, None], u0, 0.0) for u0 in problem.known]
+        grads = []
+        for u0 in known:
+            e0 = (a @ u0[graph.edge_i][:, :, None] + b @ u0[graph.edge_j][:, :, None])[..., 0]
             if problem.offset is not None:
                 e0 = e0 + problem.offset
-            h_data, grad = fill(self.pattern, *edge_blocks(problem.a, problem.b, info, e0))
-            if k == 0:
-                self.solver.factorize(h_data)
-            out.append(u0 + expand_step(self.pattern, self.solver.solve(-grad),
-                                        graph.num_poses))
-        return out
+            grads.append(gradient_values(pattern, a, b, problem.information, e0, weights))
+        steps = self.solver.solve(-np.stack(grads, 1))
+        return [u0 + expand_step(pattern, steps[:, k], graph.num_poses)
+                for k, u0 in enumerate(known)]
 
 
 def project_rotations(m: np.ndarray) -> np.ndarray:
@@ -187,15 +195,74 @@ def poses_from(graph: PoseGraph, fixed: np.ndarray, rotations: np.ndarray,
     return out
 
 
+class PlanarStage:
+    """The 2D chordal stages: complex form, and the real translation stage when needed.
+
+    The complex stage (analyzed once, on ``solver``) serves the rotations always and the
+    translations when their information is isotropic; the real ``d = 2`` translation stage
+    is built on first use, with a solver of its own, so that neither analysis is redone.
+    """
+
+    def __init__(self, graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
+                 blocks: BlockStructure | None = None, order: np.ndarray | None = None
+                 ) -> None:
+        if blocks is None:
+            blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
+        if order is None:
+            order = node_ordering(blocks)
+        self.fixed, self.blocks, self.order, self.solver_name = fixed, blocks, order, solver.name
+        self.complex = ComplexStage(graph.edge_i, graph.edge_j, fixed, solver, blocks, order)
+        self._real: LinearStage | None = None
+
+    def real_stage(self, graph: PoseGraph) -> LinearStage:
+        """Return the real ``d = 2`` stage (for translations with anisotropic information)."""
+        if self._real is None:
+            self._real = LinearStage(graph, self.fixed, 2, make_linear_solver(self.solver_name),
+                                     self.blocks, self.order)
+        return self._real
+
+
+def _complex(real: np.ndarray, imag: np.ndarray) -> np.ndarray:
+    """Return ``real + i imag`` (exactly: the parts are copied, not multiplied)."""
+    out = np.empty(np.shape(real), complex)
+    out.real, out.imag = real, imag
+    return out
+
+
+def isotropic_translation_information(graph: PoseGraph) -> bool:
+    """Tell whether every edge's translation information is ``s I`` (exact comparison)."""
+    d = graph.dim
+    block = graph.information[:, :d, :d]
+    return bool(np.all(block == block[:, :1, :1] * np.eye(d)))
+
+
+def planar_chordal(graph: PoseGraph, stage: PlanarStage) -> np.ndarray:
+    """Return the 2D chordal estimate: headings, then translations, in complex form."""
+    x, z, info, fixed = graph.poses, graph.measurements, graph.information, stage.fixed
+    u = stage.complex.solve(_complex(np.cos(z[:, 2]), np.sin(z[:, 2])), info[:, 2, 2],
+                            _complex(np.cos(x[:, 2]), np.sin(x[:, 2])))
+    headings = np.where(fixed, x[:, 2], np.angle(u))
+    if not isotropic_translation_information(graph):
+        (translations,) = stage.real_stage(graph).solve(translation_problem(graph, headings))
+        return poses_from(graph, fixed, headings, translations)
+    h_i = headings[graph.edge_i]
+    offset = -(_complex(np.cos(h_i), np.sin(h_i)) * _complex(z[:, 0], z[:, 1]))
+    t = stage.complex.solve(np.ones(graph.num_edges, complex), info[:, 0, 0],
+                            _complex(x[:, 0], x[:, 1]), offset)
+    return poses_from(graph, fixed, headings, np.column_stack([t.real, t.imag]))
+
+
 def chordal_stage(graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
                   blocks: BlockStructure | None = None, order: np.ndarray | None = None
-                  ) -> LinearStage:
-    """Return the linear stage of the chordal initialization (``d = 2`` in 2D, 3 in 3D)."""
-    return LinearStage(graph, fixed, 2 if graph.dim == 2 else 3, solver, blocks, order)
+                  ) -> LinearStage | PlanarStage:
+    """Return the linear stages of the chordal initialization (planar in 2D, ``d = 3`` in 3D)."""
+    if graph.dim == 2:
+        return PlanarStage(graph, fixed, solver, blocks, order)
+    return LinearStage(graph, fixed, 3, solver, blocks, order)
 
 
 def chordal_initialization(graph: PoseGraph, fixed: np.ndarray,
-                           solver: SparseCholesky, stage: LinearStage | None = None
+                           solver: SparseCholesky, stage: LinearStage | PlanarStage | None = None
                            ) -> np.ndarray:
     """Return a chordal initial estimate of the graph's poses (2D or 3D).
 
@@ -203,6 +270,8 @@ def chordal_initialization(graph: PoseGraph, fixed: np.ndarray,
     """
     if stage is None:
         stage = chordal_stage(graph, fixed, solver)
+    if isinstance(stage, PlanarStage):
+        return planar_chordal(graph, stage)
     problem, _ = rotation_problem(graph)
     rotations = rotations_from(graph, fixed, stage.solve(problem))
     (translations,) = stage.solve(translation_problem(graph, rotations))

@@ -1,7 +1,9 @@
 """Sparse symmetric positive definite solvers with the symbolic analysis done once.
 
 Two back-ends share one interface (:class:`SparseCholesky`): ``analyze`` once per sparsity
-pattern, then ``factorize`` and ``solve`` with new values every iteration.
+pattern, then ``factorize`` and ``solve`` with new values every iteration. Both take real
+symmetric values, or complex Hermitian ones when analyzed with ``complex_values=True`` (the
+planar chordal stages of :mod:`~graph_slam_backend.solver.complex_stage`).
 
 * ``"scipy"`` (default, always available): scipy has no sparse Cholesky, so this uses
   SuperLU in symmetric mode without pivoting (``diag_pivot_thresh=0``), which on a symmetric
@@ -34,13 +36,14 @@ class SparseCholesky:
 
     name = "abstract"
 
-    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None
-                ) -> None:  # pragma: no cover - interface
+    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None,
+                complex_values: bool = False) -> None:  # pragma: no cover - interface
         """Compute the symbolic structure for this pattern.
 
         ``ordering`` is a fill-reducing permutation of the variables (``ordering[k]`` is
         eliminated ``k``-th, see :mod:`graph_slam_backend.solver.ordering`); without it the
-        back-end computes its own.
+        back-end computes its own. With ``complex_values`` the values (and right sides)
+        are complex and the matrix Hermitian.
         """
         raise NotImplementedError
 
@@ -58,10 +61,12 @@ class ScipyCholesky(SparseCholesky):
 
     name = "scipy"
 
-    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None) -> None:
+    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None,
+                complex_values: bool = False) -> None:
         """Use ``ordering`` (else compute a minimum-degree one) and the map that applies it."""
         n = pattern.num_vars
         self._n = n
+        self._dtype = complex if complex_values else float
         if n == 0:
             return
         if ordering is None:
@@ -87,15 +92,15 @@ class ScipyCholesky(SparseCholesky):
                                  options={"SymmetricMode": True})
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise NotPositiveDefiniteError(str(exc)) from None
-        diag_u = self._lu.U.diagonal()
+        diag_u = self._lu.U.diagonal().real  # Hermitian: the pivots are real
         if not np.all(diag_u > 0.0) or not np.all(np.isfinite(diag_u)):
             raise NotPositiveDefiniteError("matrix is not positive definite")
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """Solve ``A x = rhs``."""
         if self._n == 0:
-            return np.zeros_like(rhs, dtype=float)
-        x = self._lu.solve(np.ascontiguousarray(rhs[self._perm], dtype=float))
+            return np.zeros_like(rhs, dtype=self._dtype)
+        x = self._lu.solve(np.ascontiguousarray(rhs[self._perm], dtype=self._dtype))
         return x[self._inverse_perm]
 
 
@@ -111,7 +116,8 @@ class CholmodCholesky(SparseCholesky):
         self._cvxopt = cvxopt
         self._cholmod = cvxopt.cholmod
 
-    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None) -> None:
+    def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None,
+                complex_values: bool = False) -> None:
         """Build the cvxopt matrix of the lower triangle once and run the symbolic analysis.
 
         The lower triangle's triplets are passed in CSC order, so cvxopt stores the values in
@@ -121,13 +127,15 @@ class CholmodCholesky(SparseCholesky):
         cvxopt = self._cvxopt
         n = pattern.num_vars
         self._n = n
+        self._dtype = complex if complex_values else float
         if n == 0:
             return
         cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr))
         self._lower = np.flatnonzero(pattern.indices >= cols)
         rows_l = pattern.indices[self._lower].astype(np.int64)
         self._matrix = cvxopt.spmatrix(0.0, cvxopt.matrix(rows_l),
-                                       cvxopt.matrix(cols[self._lower]), (n, n))
+                                       cvxopt.matrix(cols[self._lower]), (n, n),
+                                       "z" if complex_values else "d")
         options = self._cholmod.options
         options["supernodal"] = 2
         if ordering is None:
@@ -153,10 +161,10 @@ class CholmodCholesky(SparseCholesky):
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """Solve ``A x = rhs`` in place on a cvxopt copy."""
         if self._n == 0:
-            return np.zeros_like(rhs, dtype=float)
-        b = self._cvxopt.matrix(np.asfortranarray(rhs, dtype=float))
+            return np.zeros_like(rhs, dtype=self._dtype)
+        b = self._cvxopt.matrix(np.asfortranarray(rhs, dtype=self._dtype))
         self._cholmod.solve(self._factor, b)
-        out = np.array(b, dtype=float)
+        out = np.array(b, dtype=self._dtype)
         return out.reshape(rhs.shape)
 
 

@@ -42,6 +42,7 @@ __all__ = [
     "covariance_problem",
     "covariance_problem_3x3",
     "is_clearly_definite_3x3",
+    "is_clearly_definite_6x6",
     "correlation_is_semidefinite",
     "min_principal_minor",
     "zero_variance_cross_terms",
@@ -268,3 +269,40 @@ def is_clearly_definite_3x3(m: list[list[float]]) -> bool:
         return False
     l21 = (r12 - r01 * r02) / math.sqrt(p1)
     return 1.0 - r02 * r02 - l21 * l21 >= _CLEARLY_DEFINITE_PIVOT
+
+
+def is_clearly_definite_6x6(m: list[list[float]]) -> bool:
+    """Whether the reference surely accepts a 6x6 block and converts it to information.
+
+    Exactly the reference's decisions, so never an acceptance the reference would refuse:
+    every entry finite and every variance positive (then neither ``all_zero``,
+    ``negative_variance`` nor a zero-variance cross term), no pair asymmetric by the very
+    formula of :func:`asymmetric_pairs`, and the correlation matrix, built in plain floats
+    with the arithmetic of :func:`correlation_matrix` (so bit for bit the reference's),
+    factored by the same ``np.linalg.cholesky`` with every squared pivot at least
+    ``1e-8``: the fast exit of :func:`correlation_is_semidefinite`, and above the ``1e-10``
+    under which the conversion refuses a factor as ``singular`` (the same call on the same
+    numbers gives the same factor).  ``False`` means only "not surely": the caller then
+    runs the reference.
+    """
+    flat = [v for row in m for v in row]
+    if len(flat) != 36 or not all(math.isfinite(v) for v in flat):
+        return False
+    var = [m[k][k] for k in range(6)]
+    if min(var) <= 0.0:
+        return False
+    std = [math.sqrt(abs(v)) for v in var]
+    corr = [[1.0] * 6 for _ in range(6)]
+    for i in range(6):
+        for j in range(i + 1, 6):
+            a, b = m[i][j], m[j][i]
+            if abs(a - b) > SYMMETRY_RTOL * (std[i] * std[j]) + _FLOOR or \
+                    abs(b - a) > SYMMETRY_RTOL * (std[j] * std[i]) + _FLOOR:
+                return False
+            corr[i][j] = 0.5 * (a + b) / std[i] / std[j]
+            corr[j][i] = 0.5 * (b + a) / std[j] / std[i]
+    try:
+        pivots = np.diagonal(np.linalg.cholesky(np.array(corr))) ** 2
+    except np.linalg.LinAlgError:
+        return False
+    return bool(pivots.min() >= _CLEARLY_DEFINITE_PIVOT)
