@@ -323,6 +323,8 @@ def test_malformed_messages_do_not_crash(client: Client, node_2d: NodeProcess,
     assert stats["odometry_received"] == stats["odometry_messages"] == n + 3, stats
     assert stats.get("odometry_rejected_bad_frame") == 1, stats
     assert stats["keyframes"] == n and stats["odometry_accepted"] == n, stats
+    run_ms = stats["optimization_run_ms"]  # the wall times of the node's optimizations
+    assert run_ms["count"] >= 1 and run_ms["total_ms"] >= run_ms["max_ms"] > 0.0, stats
     node_2d.assert_alive()
     assert "Traceback" not in node_2d.output()
 
