@@ -15,15 +15,18 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import subprocess
 import sys
 import sysconfig
+import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -48,14 +51,50 @@ def pytest_configure(config: pytest.Config) -> None:
     )
 
 
-def session_domain_id(environ: Mapping[str, str]) -> str:
-    """The caller's ``ROS_DOMAIN_ID`` if set, else a per-run one (1..101, from the pid).
+#: The domain this test process claimed, and the open lock file that holds the claim.
+_CLAIMED: list[tuple[int, Any]] = []
 
-    The per-run domain keeps parallel runs on one machine from seeing each other's nodes;
-    a caller who chose a domain (CI, a developer's shell) gets exactly that one.
+
+def domain_lock_path(domain: int) -> Path:
+    """The lock file that a test run on this machine holds while it uses ``domain``."""
+    return Path(tempfile.gettempdir()) / f"graph_slam_backend-ros-domain-{domain}.lock"
+
+
+def _claim_domain(start: int) -> tuple[int, Any]:
+    """Take the first domain of 1..101 from ``start`` that no other test run holds.
+
+    The claim is an exclusive ``flock`` on :func:`domain_lock_path`, held by this process
+    until it exits (two runs whose pids agree modulo 101 once shared a domain: the nodes of
+    one answered the other's services).  If every domain is held, ``start``'s is used.
+    """
+    for k in range(101):
+        domain = 1 + (start + k) % 101
+        try:
+            handle = open(domain_lock_path(domain), "a")  # noqa: SIM115 - held for the run
+        except OSError:  # another user's lock file
+            continue
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        return domain, handle
+    return 1 + start % 101, None
+
+
+def session_domain_id(environ: Mapping[str, str]) -> str:
+    """The caller's ``ROS_DOMAIN_ID`` if set, else one of this run's own (1..101).
+
+    The run's own domain keeps parallel runs on one machine from seeing each other's nodes
+    (:func:`_claim_domain`, starting from the pid); a caller who chose a domain (CI, a
+    developer's shell) gets exactly that one.
     """
     chosen = environ.get("ROS_DOMAIN_ID", "").strip()
-    return chosen if chosen else str(1 + os.getpid() % 101)
+    if chosen:
+        return chosen
+    if not _CLAIMED:
+        _CLAIMED.append(_claim_domain(os.getpid() % 101))
+    return str(_CLAIMED[0][0])
 
 
 @pytest.fixture(scope="session", autouse=True)

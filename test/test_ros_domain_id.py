@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import session_domain_id
+from conftest import domain_lock_path, session_domain_id
 
 REPORT_VARIABLE = "GRAPH_SLAM_DOMAIN_ID_REPORT"
 THIS_FILE = Path(__file__).resolve()
@@ -24,9 +24,18 @@ def test_caller_domain_is_kept() -> None:
     assert session_domain_id({"ROS_DOMAIN_ID": " 7 "}) == "7"
 
 
-def test_without_caller_domain_one_per_run() -> None:
-    for environ in ({}, {"ROS_DOMAIN_ID": ""}):
-        assert session_domain_id(environ) == str(1 + os.getpid() % 101)
+def test_without_caller_domain_one_per_run_held_against_other_runs() -> None:
+    domain = session_domain_id({})
+    assert session_domain_id({"ROS_DOMAIN_ID": ""}) == domain  # the same for the whole run
+    assert 1 <= int(domain) <= 101
+    # another process (a parallel test run) cannot take it: it is locked while this run lives
+    probe = ("import fcntl, sys\n"
+             "f = open(sys.argv[1], 'a')\n"
+             "try:\n    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)\n"
+             "except OSError:\n    sys.exit(3)\n")
+    taken = subprocess.run([sys.executable, "-c", probe, str(domain_lock_path(int(domain)))],
+                           timeout=30)
+    assert taken.returncode == 3
 
 
 def test_session_environment_uses_it(ros_env: dict[str, str]) -> None:
