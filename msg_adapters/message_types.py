@@ -25,7 +25,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SHORT_NAMES", "MessageTypes", "RclpyTypes", "RosbagsTypes", "msgtype_of"]
+__all__ = [
+    "ODOMETRY_TYPE",
+    "POSE_WITH_COVARIANCE_TYPE",
+    "SHORT_NAMES",
+    "MessageTypes",
+    "RclpyTypes",
+    "RosbagsTypes",
+    "msgtype_of",
+]
 
 #: Short attribute name -> full ROS 2 message type name.
 SHORT_NAMES: dict[str, str] = {
@@ -51,6 +59,9 @@ SHORT_NAMES: dict[str, str] = {
     "Clock": "rosgraph_msgs/msg/Clock",
     "TFMessage": "tf2_msgs/msg/TFMessage",
 }
+#: Full names of the two input message types (odometry may be either; closures the first).
+POSE_WITH_COVARIANCE_TYPE = SHORT_NAMES["PoseWithCovarianceStamped"]
+ODOMETRY_TYPE = SHORT_NAMES["Odometry"]
 
 
 def _full_name(name: str) -> str:

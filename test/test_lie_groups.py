@@ -102,7 +102,7 @@ def _hat(eps: np.ndarray) -> np.ndarray:
         (vx, vy, w) = eps
         return np.array([[0.0, -w, vx], [w, 0.0, vy], [0.0, 0.0, 0.0]])
     out = np.zeros((4, 4))
-    out[:3, :3] = se3._skew(eps[3:])
+    out[:3, :3] = se3.skew(eps[3:])
     out[:3, 3] = eps[:3]
     return out
 
@@ -206,7 +206,7 @@ def test_tangent_rotation_se3():
                                atol=1e-12)
     # Ad(T) = [[I, [t]x], [0, I]] diag(R, R)
     shear = np.broadcast_to(np.eye(6), (10, 6, 6)).copy()
-    shear[:, :3, 3:] = se3._skew(poses[:, :3])
+    shear[:, :3, 3:] = se3.skew(poses[:, :3])
     np.testing.assert_allclose(se3.adjoint(poses), shear @ rot, atol=1e-12)
 
 

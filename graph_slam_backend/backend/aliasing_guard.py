@@ -59,17 +59,11 @@ class RejectedClaims:
         edges = np.asarray(edges, dtype=np.int64).reshape(-1)
         if not edges.size:
             return
-        i, j = graph.edge_i[edges], graph.edge_j[edges]
+        older, newer, z = _claims(graph, edges)
         keep = slice(-self.capacity, None)
-        self.older = np.concatenate([self.older, np.minimum(i, j)])[keep]
-        self.newer = np.concatenate([self.newer, np.maximum(i, j)])[keep]
-        z = _older_to_newer(graph, edges)
+        self.older = np.concatenate([self.older, older])[keep]
+        self.newer = np.concatenate([self.newer, newer])[keep]
         self.measurements = np.concatenate([self.measurements, z])[keep]
-
-    def clear(self) -> None:
-        """Forget everything (reset, load)."""
-        self.older, self.newer = np.zeros(0, np.int64), np.zeros(0, np.int64)
-        self.measurements = np.zeros((0, self.pose_size))
 
 
 def _older_to_newer(graph: PoseGraph, edges: np.ndarray) -> np.ndarray:

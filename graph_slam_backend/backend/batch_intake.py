@@ -52,6 +52,8 @@ __all__ = ["DECISION_MARGIN", "BatchedOdometryIntake", "OdometryBatch"]
 #: through the per-message formula.
 DECISION_MARGIN = 1e-9
 _BELOW = 1.0 - DECISION_MARGIN
+#: Rows tested for the next keyframe at once (a window, then the next: linear in the run).
+_KEYFRAME_WINDOW = 256
 
 
 @dataclass
@@ -279,9 +281,12 @@ class BatchedOdometryIntake(OdometryIntake):
         relatives: list[np.ndarray] = []
         s = i
         while s < end:
-            rel = relative_poses(batch.poses[s:end], self._kf_ref, dim)
+            # a window at a time: the next keyframe is usually near, and every row is
+            # computed on its own, so a window gives the rows' values bit for bit
+            stop = min(end, s + _KEYFRAME_WINDOW)
+            rel = relative_poses(batch.poses[s:stop], self._kf_ref, dim)
             distance, angle = magnitudes(rel, dim)
-            elapsed = batch.stamps[s:end] - newest
+            elapsed = batch.stamps[s:stop] - newest
             maybe = (distance >= policy.distance * _BELOW) | (angle >= policy.angle * _BELOW)
             if policy.time_ns > 0:
                 maybe |= elapsed >= policy.time_ns
@@ -290,7 +295,8 @@ class BatchedOdometryIntake(OdometryIntake):
             if found is None:
                 relatives.append(rel)
                 self.rel = rel[-1].copy()
-                break
+                s = stop
+                continue
             relatives.append(rel[:found + 1])
             q = s + found
             ends.append(q - i)

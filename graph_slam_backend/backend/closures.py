@@ -61,7 +61,6 @@ covariance that cannot be inverted, and ``inconsistent`` (the consistency gate, 
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -80,7 +79,7 @@ from graph_slam_backend.backend.measurements import (
 )
 from graph_slam_backend.backend.odometry_history import StampOutOfRange, format_stamp
 from graph_slam_backend.backend.outcomes import ClosureOutcome, ClosureStatus
-from graph_slam_backend.backend.parts import BackendPart, SharedState
+from graph_slam_backend.backend.parts import BackendPart, SharedState, nanoseconds_or_none
 from graph_slam_backend.geometry import group
 from graph_slam_backend.noise.information import InvalidCovarianceError
 from graph_slam_backend.noise.propagation import (
@@ -103,10 +102,6 @@ _CAP_PARAMETERS = {"max_age": "odometry_history_seconds", "max_size": "odometry_
 _CLEARLY_DEFINITE = {2: is_clearly_definite_3x3, 3: is_clearly_definite_6x6}
 
 
-
-def _nanoseconds(seconds: float) -> int | None:
-    """``seconds`` as integer nanoseconds; ``None`` for ``inf`` (no limit)."""
-    return None if math.isinf(seconds) else int(round(seconds * 1e9))
 
 @dataclass
 class PendingClosure:
@@ -153,8 +148,8 @@ class ClosureBook(BackendPart):
         """Take live parameter changes: default covariance, time limits, rejections kept."""
         super().reconfigure(config)
         self._default_cov = stddev_covariance(config.loop_default_stddev, self.dim)
-        self._future_ns = _nanoseconds(config.closure_future_seconds)
-        self._max_gap_ns = _nanoseconds(config.max_interpolation_gap)
+        self._future_ns = nanoseconds_or_none(config.closure_future_seconds)
+        self._max_gap_ns = nanoseconds_or_none(config.max_interpolation_gap)
         if self.rejected.maxlen != config.rejected_closures_kept:
             self.rejected = deque(self.rejected, maxlen=config.rejected_closures_kept)
 
@@ -204,13 +199,12 @@ class ClosureBook(BackendPart):
         checked = self._check(int(stamp_i_ns), int(stamp_j_ns), rel_pose7, cov6, frame_id)
         if isinstance(checked, ClosureOutcome):
             return checked
-        ti, tj = checked.stamp_i, checked.stamp_j
-        early = self._early_stamp_problem(ti, checked.epoch_i)
+        if not self._waits(checked, odometry_stamp):
+            return self.insert(checked)  # which checks the older stamp first
+        early = self._early_stamp_problem(checked.stamp_i, checked.epoch_i)
         if early is not None:
-            return self.reject(early[0], early[1], ti, tj)
-        if self._waits(checked, odometry_stamp):
-            return self._enqueue(checked, odometry_stamp)
-        return self.insert(checked)
+            return self.reject(early[0], early[1], checked.stamp_i, checked.stamp_j)
+        return self._enqueue(checked, odometry_stamp)
 
     def _waits(self, c: PendingClosure, odometry_stamp: int | None) -> bool:
         """Whether a resolved closure must wait: its newer stamp is not covered yet."""
@@ -379,18 +373,10 @@ class ClosureBook(BackendPart):
         return self.reject(exc.reason, str(exc), c.stamp_i, c.stamp_j)
 
     def insert(self, c: PendingClosure) -> ClosureOutcome:
-        """Re-anchor a validated closure between keyframes and add it to the graph."""
+        """Re-anchor a validated, resolved closure (its epochs set) between keyframes; add it."""
         store = self._store
         if not store.size:
             return self.reject(Reason.UNKNOWN_STAMP, "no odometry received yet")
-        if c.epoch_j is None:
-            epochs = self._resolve(c.stamp_i, c.stamp_j)
-            if isinstance(epochs[0], str) or epochs[0] is None:
-                reason, message = epochs if epochs[0] is not None else (
-                    Reason.UNKNOWN_STAMP, "no odometry received yet"
-                )
-                return self.reject(reason, message, c.stamp_i, c.stamp_j)
-            c.epoch_i, c.epoch_j = epochs
         early = self._early_stamp_problem(c.stamp_i, c.epoch_i)
         if early is not None:
             return self.reject(early[0], early[1], c.stamp_i, c.stamp_j)

@@ -56,13 +56,10 @@ from graph_slam_backend.backend.outcomes import (
 )
 from graph_slam_backend.backend.outputs import Outputs
 from graph_slam_backend.backend.parts import SharedState
-from graph_slam_backend.backend.persistence import SIDECAR_FORMAT
-from graph_slam_backend.geometry import group, pose7_to_pose, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
 
 __all__ = [
-    "SIDECAR_FORMAT",
     "Backend",
     "ClosureOutcome",
     "ClosureStatus",
@@ -73,8 +70,6 @@ __all__ = [
     "OptimizationSnapshot",
     "OptimizationStatus",
     "OptimizationSummary",
-    "pose7_to_pose",
-    "pose_to_pose7",
     "run_optimization",
 ]
 
@@ -91,14 +86,9 @@ class Backend:
         Validated configuration.
     """
 
-    #: :func:`run_optimization`, as ``Backend.run_optimization``.
-    run_optimization = staticmethod(run_optimization)
-
     def __init__(self, config: BackendConfig | None = None) -> None:
         self.config = config or BackendConfig()
         self.dim = self.config.dim
-        self.pose_size = group(self.dim).POSE_SIZE
-        self.tangent_size = group(self.dim).TANGENT_SIZE
         self._generation = 0
         self._counters = Counters()
         self._init_state()

@@ -132,12 +132,6 @@ class KeyframeStore:
         self._append(stamp, pose)
         return index
 
-    def add(
-        self, stamp: int, pose: np.ndarray, measurement: np.ndarray, information: np.ndarray
-    ) -> int:
-        """Add a pending keyframe linked to the previous one by an odometry edge."""
-        return self._add_pending(stamp, pose, measurement, information, EdgeKind.ODOMETRY)
-
     def add_with_covariance(
         self, stamp: int, pose: np.ndarray, measurement: np.ndarray, covariance: np.ndarray,
         convert: Converter,

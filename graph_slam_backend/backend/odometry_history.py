@@ -142,17 +142,6 @@ class OdometryHistory:
     def __len__(self) -> int:
         return self._end - self._start
 
-    def clear(self) -> None:
-        """Forget every message, break and epoch."""
-        self._start = self._end = self._base = 0
-        self._breaks.clear()
-        self._epoch_starts = [0]
-        self._first_epoch = 0
-        self._break_pending = self._reset_pending = False
-        self.evicted = 0
-        self.clock_resets = 0
-        self.held_reset = None
-
     @property
     def stamps(self) -> np.ndarray:
         """Kept stamps, ``(n,)`` int64, increasing within each epoch (a view)."""
@@ -353,11 +342,6 @@ class OdometryHistory:
         a, b = self._epoch_slots(epoch)
         after = a + np.searchsorted(self._stamps[a:b], stamps_ns, side="right")
         return np.searchsorted(self._breaks.view(), self._base + after, side="left")
-
-    def contains(self, stamp_ns: int, epoch: int | None = None) -> bool:
-        """Whether ``stamp_ns`` lies within the kept messages of ``epoch`` (default: current)."""
-        a, b = self._epoch_slots(epoch)
-        return b > a and int(self._stamps[a]) <= stamp_ns <= int(self._stamps[b - 1])
 
     # ----------------------------------------------------------------- lookup
     def lookup(

@@ -252,8 +252,7 @@ class OptimizationCycle(BackendPart):
         run, which also refines the last tick's estimate (:meth:`solver_config`).
         """
         graph = self._store.flush()
-        self._screen_aliased(graph)
-        graph = self._store.flush()
+        self._screen_aliased(graph)  # removes edges from ``graph`` itself
         # new closures are judged by the gate at a converged estimate only (judged after a
         # capped iteration, true closures were rejected on sphere2500): no limits then
         judging = 0.0 < self.config.loop_closure_max_error < math.inf and self._closures.unverified

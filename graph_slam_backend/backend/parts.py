@@ -19,7 +19,12 @@ from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group
 from graph_slam_backend.noise.information import CovarianceLimits
 
-__all__ = ["BackendPart", "SharedState"]
+__all__ = ["BackendPart", "SharedState", "nanoseconds_or_none"]
+
+
+def nanoseconds_or_none(seconds: float) -> int | None:
+    """``seconds`` as integer nanoseconds; ``None`` for ``inf`` (no limit)."""
+    return None if math.isinf(seconds) else int(round(seconds * 1e9))
 
 
 @dataclass(frozen=True)
@@ -53,7 +58,7 @@ class SharedState:
         history = OdometryHistory(
             group(config.dim).POSE_SIZE,
             config.odometry_history_size,
-            None if math.isinf(max_age) else int(round(max_age * 1e9)),
+            nanoseconds_or_none(max_age),
         )
         limits = CovarianceLimits(config.min_variance, config.max_variance)
         return cls(config, KeyframeStore(config.dim), history, counters, limits)

@@ -77,11 +77,14 @@ def previous_sidecar_path(path: str | os.PathLike) -> Path:
     return sidecar_path(previous_path(path))
 
 
+def _save_slots(path: str | os.PathLike) -> tuple[Path, Path, Path, Path]:
+    """Return the four files of :func:`save` at ``path``: the current and previous pair."""
+    return (Path(path), sidecar_path(path), previous_path(path), previous_sidecar_path(path))
+
+
 def saved_files(path: str | os.PathLike) -> list[Path]:
     """Return the files of :func:`save` at ``path`` that exist (current and previous pair)."""
-    candidates = (Path(path), sidecar_path(path), previous_path(path),
-                  previous_sidecar_path(path))
-    return [p for p in candidates if p.exists()]
+    return [p for p in _save_slots(path) if p.exists()]
 
 
 def remove_stray_temporaries(path: str | os.PathLike) -> list[Path]:
@@ -90,8 +93,7 @@ def remove_stray_temporaries(path: str | os.PathLike) -> list[Path]:
     Only the temporaries of the four files of :func:`save` are removed (call it before
     saving, e.g. at start-up: a save in progress has its own).
     """
-    stray = [tmp for p in (Path(path), sidecar_path(path), previous_path(path),
-                           previous_sidecar_path(path)) for tmp in stray_temporaries(p)]
+    stray = [tmp for p in _save_slots(path) for tmp in stray_temporaries(p)]
     for tmp in stray:
         tmp.unlink(missing_ok=True)
     return stray
@@ -201,7 +203,7 @@ def save(
         "format": SIDECAR_FORMAT,
         "mode": config.mode,
         "g2o_sha256": hashlib.sha256(g2o_text.encode("utf-8")).hexdigest(),
-        "keyframe_stamps": [int(t) for t in store.stamps.view()],
+        "keyframe_stamps": store.stamps.view().tolist(),
         "keyframe_odometry": store.odometry.view().tolist(),
         "edge_kinds": graph.edge_kind.astype(int).tolist(),
         "fixed": np.flatnonzero(graph.fixed).tolist(),

@@ -22,10 +22,10 @@ from graph_slam_backend.bags.bag_messages import BagMessages, bag_messages
 from graph_slam_backend.bags.make_bag_config import NS, MakeBagConfig
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from msg_adapters import POSE_WITH_COVARIANCE_TYPE
 
 __all__ = ["MakeBagResult", "write_bag"]
 
-_POSE_WITH_COVARIANCE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 # Kinds of the record-time schedule; at equal times they are written in this order.
 _ODOMETRY, _CLOSURE, _TRUTH_POSE, _TRUTH_PATH = range(4)
 
@@ -240,8 +240,8 @@ def _write_messages(
     stamps = messages.odometry_stamps_ns.tolist()
     node_stamps = messages.node_stamps_ns
     with BagWriter(out, typestore=types.typestore, custom_data=custom) as writer:
-        writer.add_topic(cfg.odometry_topic, _POSE_WITH_COVARIANCE)
-        writer.add_topic(cfg.loop_closure_topic, _POSE_WITH_COVARIANCE, make_qos(depth=100))
+        writer.add_topic(cfg.odometry_topic, POSE_WITH_COVARIANCE_TYPE)
+        writer.add_topic(cfg.loop_closure_topic, POSE_WITH_COVARIANCE_TYPE, make_qos(depth=100))
         if truth_format == "poses":
             writer.add_topic(cfg.ground_truth_topic, "geometry_msgs/msg/PoseStamped")
         elif truth_format == "path":

@@ -15,14 +15,12 @@ from typing import Any
 import numpy as np
 
 from graph_slam_backend.bags.typestore import jazzy_typestore
+from msg_adapters import ODOMETRY_TYPE, POSE_WITH_COVARIANCE_TYPE
 
 __all__ = ["POSE_WITH_COVARIANCE_TYPES", "decode_pose_with_covariance", "encode_path"]
 
 #: Type names the fast decoder understands (the pose part of both).
-POSE_WITH_COVARIANCE_TYPES = (
-    "geometry_msgs/msg/PoseWithCovarianceStamped",
-    "nav_msgs/msg/Odometry",
-)
+POSE_WITH_COVARIANCE_TYPES = (POSE_WITH_COVARIANCE_TYPE, ODOMETRY_TYPE)
 
 #: Encapsulation header of little-endian plain CDR.
 _CDR_LE = b"\x00\x01"
@@ -68,7 +66,7 @@ def decode_pose_with_covariance(
         off = 12 + length  # relative to the end of the 4-byte encapsulation header
         frame = buf[16:16 + length - 1].decode()
         child = None
-        if msgtype == "nav_msgs/msg/Odometry":
+        if msgtype == ODOMETRY_TYPE:
             off = (off + 3) & ~3
             (clen,) = _U32.unpack_from(buf, 4 + off)
             child = buf[8 + off:8 + off + clen - 1].decode()

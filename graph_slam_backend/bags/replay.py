@@ -86,6 +86,7 @@ from graph_slam_backend.bags.replay_params import ReplayTopics, load_parameters
 from graph_slam_backend.bags.replay_summary import RunRecord, build_summary
 from graph_slam_backend.bags.replay_truth import accuracy, read_ground_truth
 from graph_slam_backend.validation.reasons import Reason
+from msg_adapters import POSE_WITH_COVARIANCE_TYPE
 
 __all__ = [
     "PUBLISH_MIN_INTERVAL_S",
@@ -102,7 +103,6 @@ __all__ = [
 
 LOG = logging.getLogger(__name__)
 NS = 1_000_000_000
-PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 _PROGRESS_MIN_MESSAGES = 20000
 _PROGRESS_STEP = 4096
 
@@ -483,7 +483,7 @@ def _decode(data: bytes | memoryview, msgtype: str, store: Any, fast: bool) -> t
     from msg_adapters import odometry_to_arrays, pose_with_covariance_to_arrays
 
     msg = store.deserialize_cdr(data, msgtype)
-    if msgtype == PWC:
+    if msgtype == POSE_WITH_COVARIANCE_TYPE:
         stamp, frame, pose7, cov = pose_with_covariance_to_arrays(msg)
         return stamp, frame, None, pose7, cov
     return odometry_to_arrays(msg)

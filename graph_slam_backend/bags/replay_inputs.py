@@ -14,13 +14,13 @@ import numpy as np
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.bags.replay_truth import GROUND_TRUTH_TYPES
+from msg_adapters import ODOMETRY_TYPE, POSE_WITH_COVARIANCE_TYPE
 
 __all__ = ["NoInputMessagesError", "OdometryRun", "input_topics", "stretches", "topics_found"]
 
 #: The bags.replay logger (warnings of a replay come from one logger).
 LOG = logging.getLogger("graph_slam_backend.bags.replay")
-PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
-ODOMETRY_TYPES = (PWC, "nav_msgs/msg/Odometry")
+ODOMETRY_TYPES = (POSE_WITH_COVARIANCE_TYPE, ODOMETRY_TYPE)
 
 
 class NoInputMessagesError(ValueError):
@@ -70,7 +70,8 @@ def input_topics(reader: Any, topics: ReplayTopics, config: BackendConfig) -> di
     if odometry is None or infos[odometry].count == 0:
         damage = reader.damage.describe() if reader.damage is not None else ""
         raise NoInputMessagesError(reader.path, topics.odometry, topics_found(reader), damage)
-    for role, allowed in (("odometry", ODOMETRY_TYPES), ("loop_closure", (PWC,)),
+    for role, allowed in (("odometry", ODOMETRY_TYPES),
+                          ("loop_closure", (POSE_WITH_COVARIANCE_TYPE,)),
                           ("ground_truth", GROUND_TRUTH_TYPES)):
         name = names[role]
         if name is not None and infos[name].msgtype not in allowed:

@@ -25,12 +25,17 @@ import numpy as np
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.geometry import pose_to_pose7
+from msg_adapters import (
+    POSE_WITH_COVARIANCE_TYPE,
+    make_pose_with_covariance_stamped,
+    make_tf_message,
+    make_transform_stamped,
+)
 
 __all__ = ["TF_TOPIC", "GraphRecording", "_Outputs", "absolute", "open_output_bag"]
 
 #: The bags.replay logger (warnings of a replay come from one logger).
 LOG = logging.getLogger("graph_slam_backend.bags.replay")
-PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 TF_TOPIC = "/tf"
 #: ``custom_data['generator']`` of an output bag.
 GENERATOR = "graph_slam_backend.bags.replay"
@@ -122,11 +127,6 @@ class _Outputs:
                 self._write_graph(now_ns, stamp)
             else:
                 self.path_stale = True
-        from msg_adapters import (
-            make_pose_with_covariance_stamped,
-            make_tf_message,
-            make_transform_stamped,
-        )
 
         w, t = self.writer, self.topics
         corrected = b.corrected_pose() if pose else None
@@ -187,7 +187,7 @@ def open_output_bag(
     outputs = [
         (absolute(topics.optimized_path), "nav_msgs/msg/Path", LATCHED_QOS),
         (absolute(topics.graph_markers), "visualization_msgs/msg/MarkerArray", LATCHED_QOS),
-        (absolute(topics.corrected_pose), PWC, None),
+        (absolute(topics.corrected_pose), POSE_WITH_COVARIANCE_TYPE, None),
         (absolute(topics.map_to_odom), "geometry_msgs/msg/TransformStamped", LATCHED_QOS),
     ]
     if config.publish_tf:

@@ -7,15 +7,15 @@ from typing import Any
 import numpy as np
 
 from graph_slam_backend.geometry import pose7_to_pose, pose_to_pose7
+from msg_adapters import ODOMETRY_TYPE, POSE_WITH_COVARIANCE_TYPE
 
 __all__ = ["GROUND_TRUTH_TYPES", "accuracy", "read_ground_truth"]
 
-PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 GROUND_TRUTH_TYPES = (
     "nav_msgs/msg/Path",
     "geometry_msgs/msg/PoseStamped",
-    PWC,
-    "nav_msgs/msg/Odometry",
+    POSE_WITH_COVARIANCE_TYPE,
+    ODOMETRY_TYPE,
 )
 
 

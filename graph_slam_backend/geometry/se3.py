@@ -258,8 +258,8 @@ TANGENT_SIZE = 6
 """Degrees of freedom of one pose, translation first."""
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices ``[v]x``, ``(..., 3, 3)``."""
+def skew(v: np.ndarray) -> np.ndarray:
+    """Return the cross-product matrices ``[v]x`` of vectors ``(..., 3)``, ``(..., 3, 3)``."""
     out = np.zeros(v.shape[:-1] + (3, 3))
     out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
     out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
@@ -276,7 +276,7 @@ def adjoint(a: np.ndarray) -> np.ndarray:
     rot = quat_to_matrix(a[..., 3:])
     out = np.zeros(a.shape[:-1] + (6, 6))
     out[..., :3, :3] = rot
-    out[..., :3, 3:] = _skew(a[..., :3]) @ rot
+    out[..., :3, 3:] = skew(a[..., :3]) @ rot
     out[..., 3:, 3:] = rot
     return out
 

@@ -27,8 +27,7 @@ _NO_LOCK = contextlib.nullcontext()
 
 def pose_limits(config: BackendConfig) -> PoseLimits:
     """Return the readers' acceptance limits for a configuration (its ``max_translation``)."""
-    max_translation = getattr(config, "max_translation", None)
-    return PoseLimits(max_translation=max_translation) if max_translation else PoseLimits()
+    return PoseLimits(max_translation=config.max_translation)
 
 
 def feed_message(

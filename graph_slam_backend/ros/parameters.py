@@ -20,12 +20,10 @@ from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.live_config import read_only_fields
 from graph_slam_backend.backend.parameter_table import parameter_descriptors
 
-__all__ = ["LIVE_CONFIG_FIELDS", "READ_ONLY_FIELDS", "NodeParameters"]
+__all__ = ["READ_ONLY_FIELDS", "NodeParameters"]
 
 #: Configuration fields declared read-only: rclpy refuses to change them while the node runs.
 READ_ONLY_FIELDS = read_only_fields()
-#: Configuration fields that the node applies at once when changed at run time (all others).
-LIVE_CONFIG_FIELDS = frozenset(d.name for d in parameter_descriptors()) - READ_ONLY_FIELDS
 
 
 class NodeParameters:
@@ -42,8 +40,9 @@ class NodeParameters:
 
     def __init__(self, node: Any) -> None:
         self._node = node
-        self.names = [d.name for d in parameter_descriptors()]
-        for d in parameter_descriptors():
+        descriptors = parameter_descriptors()
+        self.names = [d.name for d in descriptors]
+        for d in descriptors:
             node.declare_parameter(d.name, d.default, ParameterDescriptor(
                 description=d.description, dynamic_typing=True,
                 read_only=d.name in READ_ONLY_FIELDS))

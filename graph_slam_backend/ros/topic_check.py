@@ -21,6 +21,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from msg_adapters import ODOMETRY_TYPE, POSE_WITH_COVARIANCE_TYPE
+
 __all__ = [
     "ODOMETRY_TYPES",
     "POSE_WITH_COVARIANCE_TYPE",
@@ -30,12 +32,10 @@ __all__ = [
     "incompatibility",
 ]
 
-#: ROS type name of the loop closures and of the default odometry input.
-POSE_WITH_COVARIANCE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 #: ``odometry_message_type`` -> the ROS type name it subscribes.
 ODOMETRY_TYPES = {
     "pose_with_covariance": POSE_WITH_COVARIANCE_TYPE,
-    "odometry": "nav_msgs/msg/Odometry",
+    "odometry": ODOMETRY_TYPE,
 }
 
 

@@ -61,17 +61,6 @@ class LinearProblem:
     known: list[np.ndarray]
     offset: np.ndarray | None = None
 
-    def residuals(self, solutions: list[np.ndarray], edge_i: np.ndarray, edge_j: np.ndarray
-                  ) -> np.ndarray:
-        """Return ``sum over right sides of r^T Omega r`` per edge, shape ``(M,)``."""
-        total = 0.0
-        for u in solutions:
-            r = (self.a @ u[edge_i][:, :, None] + self.b @ u[edge_j][:, :, None])[..., 0]
-            if self.offset is not None:
-                r = r + self.offset
-            total = total + np.einsum("mi,mij,mj->m", r, self.information, r)
-        return total
-
 
 class LinearStage:
     """The sparse structure and symbolic factorization shared by the linear problems.

@@ -15,7 +15,7 @@ import numpy as np
 
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.solver.linear_solvers import make_linear_solver
-from graph_slam_backend.solver.linear_system import build_pattern, edge_blocks, fill
+from graph_slam_backend.solver.linear_system import build_pattern, hessian_values
 from graph_slam_backend.solver.optimizer import gauge_fixed
 from graph_slam_backend.solver.residuals import linearize
 
@@ -25,9 +25,8 @@ _BATCH_POSES = 256
 
 def _factorized_information(graph: PoseGraph, fixed: np.ndarray, linear_solver: str):
     pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, graph.tangent_size)
-    errors, a, b = linearize(graph)
-    h_blocks, g_blocks = edge_blocks(a, b, graph.information, errors)
-    h_data, _ = fill(pattern, h_blocks, g_blocks)
+    _, a, b = linearize(graph)
+    h_data = hessian_values(pattern, a, b, graph.information)  # H alone: no gradient needed
     solver = make_linear_solver(linear_solver)
     solver.analyze(pattern)
     solver.factorize(h_data)

@@ -338,7 +338,7 @@ class _Iterations:
         """Marquardt's scaling: damp each variable by its own curvature (floored)."""
         return np.maximum(diag, 1e-12 * float(diag.max()) if diag.size else 0.0)
 
-    def _start_damping(self, h_data: np.ndarray) -> None:
+    def _start_damping(self) -> None:
         self.damped = True
         self.damping = self.config.initial_damping
         self.nu = 2.0
@@ -355,7 +355,7 @@ class _Iterations:
         if self.pattern.num_vars == 0 or current.chi2 <= cfg.absolute_tolerance:
             return "converged", "nothing to optimize"
         if self.damped:
-            self._start_damping(current.system()[0])
+            self._start_damping()
         while self.iterations < cfg.max_iterations:
             h_data, grad = self.current.system()
             try:
@@ -364,7 +364,7 @@ class _Iterations:
                 if cfg.algorithm == "gn":
                     return "failed", f"linear system not positive definite: {exc}"
                 if not self.damped:
-                    self._start_damping(h_data)
+                    self._start_damping()
                 else:
                     self.damping *= self.nu
                     self.nu *= 2.0
@@ -434,7 +434,7 @@ class _Iterations:
             self.increases += 1
             return True, True
         self.current = self.best
-        self._start_damping(self.best.system()[0])
+        self._start_damping()
         return False, False
 
     def _converged(self, chi2_old: float, actual: float, predicted: float, dx: np.ndarray

@@ -21,14 +21,6 @@ from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.kernel_dispatch import compiled, kernel_floats, kernel_indices
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Return the cross-product matrices ``[v]x`` of vectors ``(..., 3)``."""
-    z = np.zeros(v.shape[:-1])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1),
-                     np.stack([-y, x, z], -1)], -2)
-
-
 def _se2_terms(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(e, c, s, dx, dy)``: errors and the terms their Jacobians reuse.
@@ -91,10 +83,10 @@ def linearize_se3(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
     a = np.zeros((m, 6, 6))
     b = np.zeros((m, 6, 6))
     b[:, :3, :3] = r_e
-    sv = _skew(v)
+    sv = se3.skew(v)
     b[:, 3:, 3:] = w[:, :, None] * eye + sv
     a[:, :3, :3] = -r_zt
-    a[:, :3, 3:] = 2.0 * (_skew(err_pose[:, :3]) @ r_zt + r_zt @ _skew(z[:, :3]))
+    a[:, :3, 3:] = 2.0 * (se3.skew(err_pose[:, :3]) @ r_zt + r_zt @ se3.skew(z[:, :3]))
     a[:, 3:, 3:] = -(w[:, :, None] * eye - sv) @ r_zt
     return e, a, b
 

@@ -118,15 +118,14 @@ def _all_in_check(optimizer: Optimizer, work: PoseGraph, plain: SolverConfig, th
     graph is solved as a whole (a clean graph reaches the plain optimum).
     """
     candidate = optimizer.optimize(work, None, plain)
-    probe = work.copy()
-    probe.set_poses(candidate.poses)
     if candidate.status != "failed" and np.isfinite(candidate.poses).all() \
-            and _inliers_at(probe, threshold).all():
+            and _inliers_at(work, threshold, candidate.poses).all():
         return candidate, np.ones_like(inliers)
     return final, inliers
 
 
-def _inliers_at(graph: PoseGraph, threshold: float) -> np.ndarray:
-    """Odometry edges and the loop closures whose chi2 at the graph's poses is ``<= threshold``."""
-    squares = weighted_squares(edge_errors(graph), graph.information)
+def _inliers_at(graph: PoseGraph, threshold: float, poses: np.ndarray | None = None
+                ) -> np.ndarray:
+    """Mark odometry edges and closures with chi2 at ``poses`` (the graph's) ``<= threshold``."""
+    squares = weighted_squares(edge_errors(graph, poses), graph.information)
     return (graph.edge_kind != EdgeKind.LOOP_CLOSURE) | (squares <= threshold)

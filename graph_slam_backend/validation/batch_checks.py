@@ -29,11 +29,15 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from graph_slam_backend.validation.covariance import SYMMETRY_RTOL
+from graph_slam_backend.validation.covariance import (
+    CLEARLY_DEFINITE_PIVOT,
+    INDEX_2D_FLAT,
+    SYMMETRY_FLOOR,
+    SYMMETRY_RTOL,
+)
 from graph_slam_backend.validation.pose import QUATERNION_NORM_TOLERANCE
 
 __all__ = [
-    "CLEARLY_DEFINITE_PIVOT",
     "blocks_of",
     "cleared_factors",
     "correlation_matrices",
@@ -43,12 +47,7 @@ __all__ = [
     "symmetric_parts",
 ]
 
-#: Squared Cholesky pivots above this prove a correlation matrix definite (the reference's
-#: fast exit, :func:`~graph_slam_backend.validation.covariance.correlation_is_semidefinite`).
-CLEARLY_DEFINITE_PIVOT = 1e-8
-_FLOOR = 1e-300  # the reference's absolute floor of the symmetry tolerance
 _NORM_MARGIN = 1e-12  # numpy's quaternion norm vs math.hypot: far below this
-_INDEX_2D_FLAT = np.array([0, 1, 5, 6, 7, 11, 30, 31, 35])  # rows/cols (0, 1, 5) of the 6x6
 
 BoolArray = NDArray[np.bool_]
 FloatArray = NDArray[np.float64]
@@ -72,7 +71,7 @@ def poses_cleared(
 def blocks_of(cov36: FloatArray, dim: int) -> FloatArray:
     """Return the used blocks of ``(N, 36)`` ROS covariances (``(N, 3, 3)`` in 2D)."""
     if dim == 2:
-        return cov36[:, _INDEX_2D_FLAT].reshape(-1, 3, 3)
+        return cov36[:, INDEX_2D_FLAT].reshape(-1, 3, 3)
     return cov36.reshape(-1, 6, 6)
 
 
@@ -99,7 +98,7 @@ def definite_by_cholesky(corr: FloatArray) -> tuple[BoolArray, FloatArray | None
     -------
     definite : numpy.ndarray
         ``(N,)``: the Cholesky factorization succeeded with every squared pivot at least
-        :data:`CLEARLY_DEFINITE_PIVOT`.
+        :data:`~graph_slam_backend.validation.covariance.CLEARLY_DEFINITE_PIVOT`.
     factors : numpy.ndarray or None
         The lower factors, ``None`` when one matrix of the batch failed (then no row is
         cleared: the caller takes the per-message path).
@@ -115,7 +114,7 @@ def definite_by_cholesky(corr: FloatArray) -> tuple[BoolArray, FloatArray | None
 def _symmetric(blocks: FloatArray, symmetry_rtol: float) -> BoolArray:
     """Rows with no pair ``|C_ij - C_ji| > rtol * sqrt(C_ii) sqrt(C_jj) + floor``."""
     std = np.sqrt(np.abs(np.diagonal(blocks, axis1=-2, axis2=-1)))
-    bound = symmetry_rtol * (std[:, :, None] * std[:, None, :]) + _FLOOR
+    bound = symmetry_rtol * (std[:, :, None] * std[:, None, :]) + SYMMETRY_FLOOR
     return ~(np.abs(blocks - np.swapaxes(blocks, -1, -2)) > bound).any(axis=(1, 2))
 
 

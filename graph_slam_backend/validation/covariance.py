@@ -33,7 +33,10 @@ import numpy as np
 from graph_slam_backend.validation.reasons import Reason
 
 __all__ = [
+    "CLEARLY_DEFINITE_PIVOT",
+    "INDEX_2D_FLAT",
     "PSD_TOLERANCE",
+    "SYMMETRY_FLOOR",
     "SYMMETRY_RTOL",
     "asymmetric_pairs",
     "clamp_large_variances",
@@ -48,13 +51,17 @@ __all__ = [
     "zero_variance_cross_terms",
 ]
 
-_INDEX_2D_FLAT = np.array([0, 1, 5, 6, 7, 11, 30, 31, 35])  # rows/cols (0, 1, 5) of the 6x6
+#: Flat indices of rows/cols (0, 1, 5) of a row-major 6x6: the 2D block.
+INDEX_2D_FLAT = np.array([0, 1, 5, 6, 7, 11, 30, 31, 35])
 #: Default relative tolerance of the symmetry check (in correlation units).
 SYMMETRY_RTOL = 1e-6
 #: How negative a principal minor of the correlation matrix may be (rounding).
 PSD_TOLERANCE = 1e-9
-_FLOOR = 1e-300  # absolute floor of the symmetry tolerance
-_CLEARLY_DEFINITE_PIVOT = 1e-8  # squared Cholesky pivots above: no rounding doubt
+#: Absolute floor of the symmetry tolerance.
+SYMMETRY_FLOOR = 1e-300
+#: Squared Cholesky pivots above this prove a correlation matrix definite (no rounding
+#: doubt): the fast exit of :func:`correlation_is_semidefinite`.
+CLEARLY_DEFINITE_PIVOT = 1e-8
 
 
 def covariance_block(cov6: Any, dim: int) -> np.ndarray | None:
@@ -81,7 +88,7 @@ def covariance_block(cov6: Any, dim: int) -> np.ndarray | None:
         return None
     if dim == 3:
         return a.reshape(6, 6)
-    block = a[_INDEX_2D_FLAT].reshape(3, 3)
+    block = a[INDEX_2D_FLAT].reshape(3, 3)
     if not np.isfinite(a).all():
         block = np.full((3, 3), np.nan)
     return block
@@ -112,7 +119,7 @@ def _symmetric_part(block: np.ndarray) -> np.ndarray:
 def asymmetric_pairs(block: np.ndarray, symmetry_rtol: float = SYMMETRY_RTOL) -> np.ndarray:
     """Mask of the entries with ``|C_ij - C_ji| > symmetry_rtol * sqrt(|C_ii C_jj|) + floor``."""
     std = np.sqrt(np.abs(block.diagonal()))
-    return np.abs(block - block.T) > symmetry_rtol * (std[:, None] * std) + _FLOOR
+    return np.abs(block - block.T) > symmetry_rtol * (std[:, None] * std) + SYMMETRY_FLOOR
 
 
 def zero_variance_cross_terms(block: np.ndarray) -> np.ndarray:
@@ -177,7 +184,7 @@ def correlation_is_semidefinite(corr: np.ndarray) -> bool:
     """
     try:
         pivots = np.diagonal(np.linalg.cholesky(corr)) ** 2
-        if pivots.min() >= _CLEARLY_DEFINITE_PIVOT:
+        if pivots.min() >= CLEARLY_DEFINITE_PIVOT:
             return True
     except np.linalg.LinAlgError:
         pass
@@ -229,7 +236,7 @@ def covariance_problem_3x3(
     s0, s1, s2 = math.sqrt(d0), math.sqrt(d1), math.sqrt(d2)
     pairs = ((m[0][1], m[1][0], s0, s1), (m[0][2], m[2][0], s0, s2),
              (m[1][2], m[2][1], s1, s2))
-    if any(abs(a - b) > symmetry_rtol * (sa * sb) + _FLOOR for a, b, sa, sb in pairs):
+    if any(abs(a - b) > symmetry_rtol * (sa * sb) + SYMMETRY_FLOOR for a, b, sa, sb in pairs):
         return Reason.NOT_SYMMETRIC
     r = []
     for a, b, sa, sb in pairs:
@@ -265,10 +272,10 @@ def is_clearly_definite_3x3(m: list[list[float]]) -> bool:
     r02 = 0.5 * (m[0][2] + m[2][0]) / s0 / s2
     r12 = 0.5 * (m[1][2] + m[2][1]) / s1 / s2
     p1 = 1.0 - r01 * r01
-    if not p1 >= _CLEARLY_DEFINITE_PIVOT:
+    if not p1 >= CLEARLY_DEFINITE_PIVOT:
         return False
     l21 = (r12 - r01 * r02) / math.sqrt(p1)
-    return 1.0 - r02 * r02 - l21 * l21 >= _CLEARLY_DEFINITE_PIVOT
+    return 1.0 - r02 * r02 - l21 * l21 >= CLEARLY_DEFINITE_PIVOT
 
 
 def is_clearly_definite_6x6(m: list[list[float]]) -> bool:
@@ -296,8 +303,8 @@ def is_clearly_definite_6x6(m: list[list[float]]) -> bool:
     for i in range(6):
         for j in range(i + 1, 6):
             a, b = m[i][j], m[j][i]
-            if abs(a - b) > SYMMETRY_RTOL * (std[i] * std[j]) + _FLOOR or \
-                    abs(b - a) > SYMMETRY_RTOL * (std[j] * std[i]) + _FLOOR:
+            if abs(a - b) > SYMMETRY_RTOL * (std[i] * std[j]) + SYMMETRY_FLOOR or \
+                    abs(b - a) > SYMMETRY_RTOL * (std[j] * std[i]) + SYMMETRY_FLOOR:
                 return False
             corr[i][j] = 0.5 * (a + b) / std[i] / std[j]
             corr[j][i] = 0.5 * (b + a) / std[j] / std[i]
@@ -305,4 +312,4 @@ def is_clearly_definite_6x6(m: list[list[float]]) -> bool:
         pivots = np.diagonal(np.linalg.cholesky(np.array(corr))) ** 2
     except np.linalg.LinAlgError:
         return False
-    return bool(pivots.min() >= _CLEARLY_DEFINITE_PIVOT)
+    return bool(pivots.min() >= CLEARLY_DEFINITE_PIVOT)
