@@ -193,6 +193,12 @@
     # gate has new closures to judge; refined to convergence as for tick_max_iterations. .inf:
     # no budget.
     optimization_time_budget: .inf
+    # Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or 'auto'
+    # (incremental when the compiled kernels are in use). One of: auto, incremental, batch.
+    optimizer: "batch"
+    # Incremental: a keyframe whose correction has a component above this (m, rad) is
+    # relinearized.
+    relinearize_threshold: 0.1
 
     # --- Resume (Backend.load) ------------------------------------------------------------
     # After Backend.load: 'continue' = the odometry continues in the same odom frame as the

@@ -37,6 +37,7 @@ MODES = ("2d", "3d")
 ODOMETRY_COVARIANCE_MODES = ("delta", "absolute", "fixed")
 UNKNOWN_ODOMETRY_POLICIES = ("default", "reject")
 UNKNOWN_LOOP_POLICIES = ("reject", "default")
+OPTIMIZERS = ("auto", "incremental", "batch")
 SOLVER_ALGORITHMS = ("auto", "gn", "lm")
 RESUME_ODOMETRY_MODES = ("continue", "restart")
 ODOMETRY_MESSAGE_TYPES = ("auto", "pose_with_covariance", "odometry")
@@ -340,6 +341,12 @@ class BackendConfig:
         "tick_max_iterations. .inf: no budget.",
         positive=True, allow_inf=True,
     )
+    optimizer: str = _param(
+        "batch", "Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or "
+        "'auto' (incremental when the compiled kernels are in use).", choices=OPTIMIZERS)
+    relinearize_threshold: float = _param(
+        0.1, "Incremental: a keyframe whose correction has a component above this (m, rad) "
+        "is relinearized.", positive=True)
     resume_odometry: str = _param(
         "continue",
         "After Backend.load: 'continue' = the odometry continues in the same odom frame "

@@ -34,6 +34,12 @@ from graph_slam_backend.backend.aliasing_guard import (
 )
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.counters import LOG
+from graph_slam_backend.backend.incremental_link import (
+    SmootherLink,
+    incremental_in_use,
+    run_incremental,
+    smoother_config,
+)
 from graph_slam_backend.backend.outcomes import (
     ACCEPTED_STATUSES,
     OptimizationSnapshot,
@@ -90,6 +96,8 @@ def run_optimization(
             chi2_history=[0.0],
         )
     try:
+        if snapshot.incremental is not None:
+            return run_incremental(snapshot.incremental)
         return gated_optimize(
             graph, config, snapshot.new_closures, snapshot.max_error, snapshot.verify
         )
@@ -200,6 +208,7 @@ class OptimizationCycle(BackendPart):
         self._applied_version = 0  # snapshot version of the last applied result
         self._settled = True  # the last applied result converged, or was a full run
         self._rejected_claims = RejectedClaims(group(self.dim).POSE_SIZE)
+        self._smoother = SmootherLink(self.dim)
 
     @property
     def needs_optimization(self) -> bool:
@@ -257,6 +266,13 @@ class OptimizationCycle(BackendPart):
         # capped iteration, true closures were rejected on sphere2500): no limits then
         judging = 0.0 < self.config.loop_closure_max_error < math.inf and self._closures.unverified
         tick = not full and self.has_new_data
+        new_closures = np.array(sorted(self._closures.unverified), dtype=np.int64)
+        job = None
+        if incremental_in_use(self.config.optimizer):
+            job = self._smoother.job(graph, self._smoother_config(), not tick, new_closures,
+                                     self.config.loop_closure_max_error)
+        else:
+            self._smoother.drop()
         return OptimizationSnapshot(
             graph=graph.copy(),
             solver_config=self.solver_config(tick, limited=tick and not judging),
@@ -264,10 +280,16 @@ class OptimizationCycle(BackendPart):
             num_keyframes=graph.num_poses,
             version=self._store.version,
             generation=self.generation,
-            new_closures=np.array(sorted(self._closures.unverified), dtype=np.int64),
+            new_closures=new_closures,
             max_error=self.config.loop_closure_max_error,
             verify=self.config.loop_closure_verify,
+            incremental=job,
         )
+
+    def _smoother_config(self):  # noqa: ANN202 - a SmootherConfig
+        """Return the incremental optimizer's settings from the configuration."""
+        kernels = self.solver_config().kernels
+        return smoother_config(self.config.relinearize_threshold, kernels)
 
     def _screen_aliased(self, graph: PoseGraph) -> None:
         """Remove the new closures that repeat a rejected claim (:mod:`.aliasing_guard`)."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -171,6 +171,10 @@ class OptimizationSnapshot:
         The gate's threshold (``loop_closure_max_error``; 0 = no gate).
     verify
         The gate's second test (``loop_closure_verify``).
+    incremental
+        With the incremental optimizer: the
+        :class:`~graph_slam_backend.backend.incremental_link.IncrementalJob` to run instead
+        of a batch optimization of ``graph``.
     tick
         A timer optimization on new data, with the per-tick limits (``tick_max_iterations``,
         ``optimization_time_budget``); unless it converges, the next one refines it.
@@ -187,6 +191,7 @@ class OptimizationSnapshot:
     max_error: float = 0.0
     verify: bool = False
     tick: bool = False
+    incremental: Any = None
 
 
 @dataclass

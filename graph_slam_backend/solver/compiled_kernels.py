@@ -47,11 +47,19 @@ from graph_slam_backend.solver.compiled_residuals import (
     se3_retract,
     weighted_squares,
 )
+from graph_slam_backend.solver.compiled_tree import (
+    back_substitute,
+    factor_cliques,
+    find_cliques,
+    postorder,
+    symbolic_structure,
+)
 from graph_slam_backend.solver.jit import AVAILABLE, LOCATION
 from graph_slam_backend.solver.jit import jit as _jit
 from graph_slam_backend.solver.kernel_cache import cache_is_warm, write_warm_stamp
 
-__all__ = ["AVAILABLE", "KERNELS", "expand_pattern", "gradient_blocks", "gradient_values",
+__all__ = ["AVAILABLE", "KERNELS", "back_substitute", "expand_pattern", "factor_cliques",
+           "find_cliques", "postorder", "symbolic_structure", "gradient_blocks", "gradient_values",
            "hessian_blocks", "hessian_values", "main", "scatter_add", "se2_edges", "se3_edges",
            "se3_retract", "warm", "weighted_squares"]
 
@@ -251,7 +259,8 @@ def expand_pattern(block_row, block_col, per_col, edge_block, diagonal_block,  #
 
 
 KERNELS = (se2_edges, se3_edges, *_HESSIAN_VARIANTS.values(), *_GRADIENT_VARIANTS.values(),
-           scatter_add, expand_pattern, weighted_squares, se3_retract)
+           scatter_add, expand_pattern, weighted_squares, se3_retract,
+           symbolic_structure, postorder, find_cliques, factor_cliques, back_substitute)
 """The entry points, in the order :func:`warm` compiles them."""
 
 
@@ -279,7 +288,34 @@ def _warm_calls() -> list[tuple[Callable, tuple]]:
             (expand_pattern, (ei, ei, np.array([1], np.int64), np.array([0, -1, -1, -1]),
                               ei, np.array([[0, -1]], np.int64), 6)),
             (weighted_squares, (np.zeros((1, 6)), np.eye(6)[None].copy())),
-            (se3_retract, (poses3, np.zeros((2, 6))))]
+            (se3_retract, (poses3, np.zeros((2, 6)))),
+            *_tree_warm_calls()]
+
+
+def _tree_warm_calls() -> list[tuple[Callable, tuple]]:
+    """Return one call of each Bayes-tree kernel: one clique of two poses, ``d = 3``."""
+    i64 = np.zeros(0, np.int64)
+    zero, pair = np.zeros(1, np.int64), np.array([0, 1], np.int64)
+    parent = np.array([1, -1], np.int64)
+    blocks = np.stack([2.0 * np.eye(3), 2.0 * np.eye(3), np.eye(3)])
+    factor_args = (3, zero, np.array([1], np.int64), np.zeros(2, np.int64), i64,
+                   np.array([-1], np.int64), np.array([0, 3], np.int64),
+                   np.array([0, 1, 1], np.int64), np.array([0, 1, 0], np.int64), blocks,
+                   np.array([0, 2], np.int64), pair, np.zeros((2, 3)), np.zeros(2, np.int64),
+                   zero, i64, i64, i64, np.zeros(1), zero, 42, zero, 0)
+    pool = np.concatenate([np.eye(6).reshape(-1), np.zeros(6)])
+    return [(symbolic_structure, (2, np.array([0, 1, 1], np.int64), np.array([1], np.int64))),
+            (postorder, (parent,)),
+            (find_cliques, (parent, np.array([1, 0], np.int64), 16, 2)),
+            (factor_cliques, factor_args),
+            (back_substitute, (3, zero, np.array([2], np.int64), zero, zero, zero, zero, pair,
+                               _array_list([pool]), np.zeros((2, 3))))]
+
+
+def _array_list(arrays: list[np.ndarray]):  # noqa: ANN202 - numba's typed List
+    from numba.typed import List
+
+    return List(arrays)
 
 
 def _kernel_name(fn) -> str:  # noqa: ANN001 - a numba dispatcher

@@ -94,3 +94,27 @@ def expand_ordering(order: np.ndarray, tangent_size: int) -> np.ndarray:
     """Return the scalar permutation for ``d x d`` blocks: each pose's variables in a row."""
     d = tangent_size
     return (np.asarray(order, np.int64)[:, None] * d + np.arange(d)).reshape(-1)
+
+
+def pose_ordering(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Return a fill-reducing order of ``n`` poses joined by the pairs ``(rows, cols)``.
+
+    AMD through cvxopt when importable, else SuperLU's minimum degree (as
+    :func:`node_ordering`); pairs may repeat and self-pairs are ignored.
+    """
+    if n <= 2:
+        return np.arange(n, dtype=np.int64)
+    rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+    keep = rows != cols
+    lo = np.minimum(rows[keep], cols[keep])
+    hi = np.maximum(rows[keep], cols[keep])
+    diagonal = np.arange(n, dtype=np.int64)
+    lo, hi = np.concatenate([lo, diagonal]), np.concatenate([hi, diagonal])
+    try:
+        import cvxopt
+        import cvxopt.amd
+    except ImportError:
+        structure = sp.csc_matrix((np.ones(lo.size), (hi, lo)), shape=(n, n))
+        return minimum_degree((structure + structure.T).tocsc())
+    graph = cvxopt.spmatrix(1.0, cvxopt.matrix(hi), cvxopt.matrix(lo), (n, n))
+    return np.asarray(cvxopt.amd.order(graph, uplo="L"), dtype=np.int64).reshape(-1)

@@ -99,6 +99,22 @@ def _compiled_edges(kernels, graph: PoseGraph, poses: np.ndarray,  # noqa: ANN00
               kernel_floats(graph.measurements), jacobians)
 
 
+def edge_terms(dim: int, poses: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray,
+               z: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return errors and (when asked, else empty) Jacobians of edges given as arrays."""
+    kernels = compiled()
+    if kernels is not None:
+        fn = kernels.se2_edges if dim == 2 else kernels.se3_edges
+        return fn(kernel_floats(poses), kernel_indices(edge_i), kernel_indices(edge_j),
+                  kernel_floats(z), jacobians)
+    xi, xj = poses[edge_i], poses[edge_j]
+    if jacobians:
+        return (linearize_se2 if dim == 2 else linearize_se3)(xi, xj, z)
+    d = 3 if dim == 2 else 6
+    return (errors_se2 if dim == 2 else errors_se3)(xi, xj, z), np.zeros((0, d, d)), \
+        np.zeros((0, d, d))
+
+
 def edge_errors(graph: PoseGraph, poses: np.ndarray | None = None) -> np.ndarray:
     """Return the error of every edge at ``poses`` (default: the graph's estimate)."""
     x = graph.poses if poses is None else poses

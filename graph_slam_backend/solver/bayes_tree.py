@@ -1,0 +1,434 @@
+"""A Bayes tree over pose blocks: partial re-elimination of the top, cached subtrees below.
+
+The square-root information ``L`` of a linearized pose graph is stored clique by clique
+(supernodes of consecutive columns, :mod:`~graph_slam_backend.solver.compiled_tree`).  Each
+clique keeps its factor rows ``[L11; L21]``, its forward solution ``y`` and its *update*
+``(U, u)``: the Schur complement of its whole subtree onto its separator, which is what a
+multifrontal factorization passes to the parent.  Every factor (edge) is assembled, whole,
+at the clique of its first-eliminated pose.
+
+:meth:`BayesTree.eliminate` takes the poses whose factors changed (new poses, poses of new
+or removed edges, relinearized poses).  Their cliques and all their ancestors are removed;
+the subtrees hanging below them (*orphans*) are kept, their updates still exact because no
+factor in them changed.  The removed top is re-ordered (AMD, with the constrained poses
+last: those the new edges touched, so the next update stays small), and re-eliminated from
+the factors whose poses all lie in it plus the orphans' cached updates, as iSAM2 does
+(Kaess et al. 2012).  :meth:`BayesTree.solve` back-substitutes the whole tree.
+
+Only values of ``H`` and ``b`` enter; :mod:`~graph_slam_backend.solver.incremental` decides
+what changed and linearizes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graph_slam_backend.solver import compiled_tree
+from graph_slam_backend.solver.clique_chunks import CliqueChunks
+from graph_slam_backend.solver.kernel_dispatch import compiled
+from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
+from graph_slam_backend.solver.ordering import pose_ordering
+from graph_slam_backend.solver.tree_arrays import (
+    FactorBlocks,
+    Growable,
+    TreeStats,
+    csc,
+    depths,
+    group_pointers,
+    lower_blocks,
+    offsets,
+    ranges,
+)
+
+__all__ = ["BayesTree", "tree_kernels"]
+
+_KERNELS = ("symbolic_structure", "postorder", "find_cliques", "factor_cliques",
+            "back_substitute")
+
+
+def tree_kernels() -> dict[str, object]:
+    """Return the tree kernels: compiled when the compiled kernels are in use, else Python."""
+    module = compiled()
+    if module is not None:
+        return {name: getattr(module, name) for name in _KERNELS}
+    return {name: getattr(getattr(compiled_tree, name), "py_func", getattr(compiled_tree, name))
+            for name in _KERNELS}
+
+
+class BayesTree(CliqueChunks):
+    """The cliques of a factored pose graph, for poses ``0..N-1`` with ``d`` scalars each.
+
+    Parameters
+    ----------
+    d
+        Tangent size (3 in 2D, 6 in 3D).
+    max_frontal
+        Most poses per clique (relaxed supernodes along chains of odometry).
+    relax
+        Extra zero rows a merge into a clique may add (see ``find_cliques``).
+    """
+
+    _SLOT_FIELDS = ("parent", "nf", "ns", "var_off", "mat_off", "chunk", "upd_off")
+
+    def __init__(self, d: int, max_frontal: int = 64, relax: int = 2) -> None:
+        self.d = int(d)
+        self.max_frontal = int(max_frontal)
+        self.relax = int(relax)
+        self.kernels = tree_kernels()
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget every clique (the next elimination starts from scratch)."""
+        self.var_clique = np.zeros(0, np.int64)  # per pose: its clique slot, -1: none
+        self.num_slots = 0
+        self.alive = np.zeros(0, bool)
+        for name in self._SLOT_FIELDS:
+            setattr(self, name, np.zeros(0, np.int64))
+        self.var_pool = Growable(np.int64)
+        # per elimination one chunk: its cliques' [L11; L21] then y, and their U then u
+        self.l_chunks: list[np.ndarray] = []
+        self.u_chunks: list[np.ndarray] = []
+        self.chunk_live: list[int] = []  # values of live cliques per chunk
+        self._chunk_live = np.zeros(0, np.int64)
+        self.live_entries = 0
+
+    # ------------------------------------------------------------------ queries
+    def resize(self, num_poses: int) -> None:
+        """Make room for poses up to ``num_poses`` (new ones have no clique yet)."""
+        grow = num_poses - self.var_clique.shape[0]
+        if grow > 0:
+            self.var_clique = np.concatenate([self.var_clique, np.full(grow, -1, np.int64)])
+
+    @property
+    def factor_entries(self) -> int:
+        """Scalars held in the live cliques' ``[L11; L21]`` (the fill of the tree)."""
+        return self.live_entries
+
+    def affected(self, poses: np.ndarray) -> np.ndarray:
+        """Return a mask over slots: the cliques of ``poses`` and all their ancestors."""
+        mask = np.zeros(self.num_slots, bool)
+        slots = np.unique(self.var_clique[poses])
+        stack = slots[slots >= 0].tolist()
+        parent = self.parent
+        while stack:  # walks only the removed top: as many steps as cliques in it
+            s = stack.pop()
+            if mask[s]:
+                continue
+            mask[s] = True
+            p = parent[s]
+            if p >= 0 and not mask[p]:
+                stack.append(int(p))
+        return mask
+
+    def frontal_poses(self, slots: np.ndarray) -> np.ndarray:
+        """Return the frontal poses of ``slots``, concatenated."""
+        return self.var_pool.data[ranges(self.var_off[slots], self.nf[slots])]
+
+    def separator_poses(self, slot: int) -> np.ndarray:
+        """Return the separator poses of one clique."""
+        start = self.var_off[slot] + self.nf[slot]
+        return self.var_pool.data[start:start + self.ns[slot]]
+
+    def root_marginal(self, pose: int) -> np.ndarray | None:
+        """Return the covariance of ``pose`` when it is the last frontal pose of a root."""
+        if pose >= self.var_clique.shape[0]:
+            return None
+        slot = int(self.var_clique[pose])
+        d = self.d
+        if slot < 0 or self.ns[slot] or self.parent[slot] >= 0:
+            return None
+        nf = int(self.nf[slot])
+        if int(self.var_pool.data[self.var_off[slot] + nf - 1]) != pose:
+            return None
+        f = nf * d
+        at = self.mat_off[slot]
+        l11 = self.l_chunks[self.chunk[slot]][at:at + f * f].reshape(f, f)
+        block = l11[f - d:, f - d:]
+        inverse = np.linalg.inv(block)
+        return inverse.T @ inverse
+
+    # -------------------------------------------------------------- elimination
+    def eliminate(self, marked: np.ndarray, free: np.ndarray, factors_in, constrained: np.ndarray
+                  ) -> TreeStats:
+        """Re-eliminate the cliques of ``marked`` poses and their ancestors.
+
+        Parameters
+        ----------
+        marked
+            Free poses whose factors changed (or that are new).
+        free
+            Mask over all poses: not fixed.
+        factors_in
+            ``factors_in(mask) -> FactorBlocks``: the linearized factors whose free poses
+            all lie in ``mask`` (a mask over poses).
+        constrained
+            Poses to order last (those the newest edges touch), the newest last of all.
+        """
+        self.resize(free.shape[0])
+        dead = self.affected(marked)
+        top = np.zeros(free.shape[0], bool)
+        top[self.frontal_poses(np.flatnonzero(dead))] = True
+        top[marked] = True
+        top &= free
+        poses = np.flatnonzero(top)
+        parent = self.parent[:self.num_slots]
+        live = self.alive[:self.num_slots] & ~dead
+        orphans = np.flatnonzero(live & (parent >= 0) & dead[np.maximum(parent, 0)])
+        blocks = factors_in(top)
+        order = self._order(poses, blocks, orphans, constrained)
+        stats = TreeStats(poses=int(poses.size), orphans=int(orphans.size))
+        self._eliminate_top(order, blocks, orphans, dead, stats)
+        return stats
+
+    def _orphan_separators(self, orphans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(ptr, poses)`` of the orphans' separators."""
+        sizes = self.ns[orphans]
+        ptr = np.zeros(orphans.size + 1, np.int64)
+        np.cumsum(sizes, out=ptr[1:])
+        poses = self.var_pool.data[ranges(self.var_off[orphans] + self.nf[orphans], sizes)]
+        return ptr, poses
+
+    def _order(self, poses: np.ndarray, blocks: FactorBlocks, orphans: np.ndarray,
+               constrained: np.ndarray) -> np.ndarray:
+        """Order the top's poses: AMD, then the constrained ones last, the newest at the end."""
+        n = poses.size
+        index = np.full(self.var_clique.shape[0], -1, np.int64)
+        index[poses] = np.arange(n)
+        pair = blocks.pose_j >= 0
+        rows = [index[blocks.pose_i[pair]]]
+        cols = [index[blocks.pose_j[pair]]]
+        ptr, sep = self._orphan_separators(orphans)
+        if sep.size:  # each kept subtree's separator is a clique of the top's graph
+            owner = np.repeat(np.arange(orphans.size), np.diff(ptr))
+            starts = ptr[owner]
+            sizes = np.diff(ptr)[owner]
+            # a star from every separator pose to the others of its separator: the clique
+            mates = ranges(starts, sizes)
+            rows.append(index[np.repeat(sep, sizes)])
+            cols.append(index[sep[mates]])
+        order = pose_ordering(n, np.concatenate(rows), np.concatenate(cols))
+        last = np.zeros(n, bool)
+        cons = index[constrained]
+        last[cons[cons >= 0]] = True
+        ranked = order[np.argsort(last[order], kind="stable")]
+        if cons.size and cons[-1] >= 0:  # the newest pose last of all (root: its marginal)
+            ranked = np.concatenate([ranked[ranked != cons[-1]], cons[-1:]])
+        return poses[ranked]
+
+    def _eliminate_top(self, order: np.ndarray, blocks: FactorBlocks, orphans: np.ndarray,
+                       dead: np.ndarray, stats: TreeStats) -> None:
+        """Symbolic and numeric elimination of the top in ``order``; splice it in."""
+        k = self.kernels
+        d = self.d
+        n = order.size
+        position = np.full(self.var_clique.shape[0], -1, np.int64)
+        position[order] = np.arange(n)
+        pi = position[blocks.pose_i]
+        pj = np.where(blocks.pose_j >= 0, position[np.maximum(blocks.pose_j, 0)], -1)
+        sep_ptr, sep_poses = self._orphan_separators(orphans)
+        sep_pos = position[sep_poses]
+        # the lower pattern of the top: factor pairs and the orphans' separator stars
+        pair = pj >= 0
+        lo = np.concatenate([np.minimum(pi[pair], pj[pair]), self._star_lows(sep_ptr, sep_pos)])
+        hi = np.concatenate([np.maximum(pi[pair], pj[pair]), self._star_highs(sep_ptr, sep_pos)])
+        parent, order, lo, hi, position, pi, pj, sep_pos = self._postordered(
+            n, lo, hi, order, position, pi, pj, sep_pos)
+        ptr, idx = csc(n, lo, hi)
+        parent, sptr, sidx = k["symbolic_structure"](n, ptr, idx)
+        count = np.diff(sptr)
+        clique_of, first = k["find_cliques"](parent, count, self.max_frontal, self.relax)
+        ncl = first.size
+        last = np.append(first[1:], n) - 1
+        cparent = np.where(parent[last] >= 0, clique_of[np.maximum(parent[last], 0)], -1)
+        cl_sep_ptr = sptr[last]
+        cl_sep_len = count[last]
+        csep_ptr = np.zeros(ncl + 1, np.int64)
+        np.cumsum(cl_sep_len, out=csep_ptr[1:])
+        csep_idx = sidx[ranges(cl_sep_ptr, cl_sep_len)]
+        # every factor at the clique of its first-eliminated pose
+        col = np.where(pj >= 0, np.minimum(pi, pj), pi)
+        fclique = clique_of[col]
+        blk_row, blk_col, blk_val, blk_clique = lower_blocks(blocks, pi, pj, fclique)
+        sort = np.argsort(blk_clique, kind="stable")
+        blk_ptr = group_pointers(blk_clique, ncl)
+        vec_pos = np.concatenate([pi, pj[pj >= 0]])
+        vec_val = np.concatenate([-blocks.gi, -blocks.gj[pj >= 0]])
+        vec_clique = np.concatenate([fclique, fclique[pj >= 0]])
+        vsort = np.argsort(vec_clique, kind="stable")
+        # the orphans, each at the clique of its first-eliminated separator pose
+        if orphans.size:
+            first_sep = np.minimum.reduceat(sep_pos, sep_ptr[:-1]) if sep_pos.size else sep_pos
+            oclique = clique_of[first_sep]
+        else:
+            oclique = np.zeros(0, np.int64)
+        osort = np.argsort(oclique, kind="stable")
+        orph_ptr = group_pointers(oclique, ncl)
+        osizes = self.ns[orphans][osort]
+        osep_ptr = np.zeros(orphans.size + 1, np.int64)
+        np.cumsum(osizes, out=osep_ptr[1:])
+        osep_pos = sep_pos[ranges(sep_ptr[:-1][osort], osizes)]
+        nf = last - first + 1
+        f, s = nf * d, cl_sep_len * d
+        l_off, l_size = offsets((f + s) * f + f)
+        u_off, u_size = offsets(s * s + s)
+        orph_off, orph_pool = self._gather_updates(orphans[osort])
+        try:
+            out_l, out_u = k["factor_cliques"](
+                d, first, last, csep_ptr, csep_idx, cparent,
+                blk_ptr, blk_row[sort], blk_col[sort], np.ascontiguousarray(blk_val[sort]),
+                group_pointers(vec_clique, ncl), vec_pos[vsort],
+                np.ascontiguousarray(vec_val[vsort]),
+                orph_ptr, osep_ptr, osep_pos, orph_off, osizes, orph_pool,
+                l_off, l_size, u_off, u_size)
+        except np.linalg.LinAlgError as exc:
+            raise NotPositiveDefiniteError(f"a clique's front is not positive definite: {exc}") \
+                from exc
+        self._splice(order, first, nf, cl_sep_len, csep_idx, cparent, out_l, l_off, out_u, u_off,
+                     orphans[osort], oclique[osort], dead)
+        stats.cliques = int(ncl)
+        stats.factor_entries = int(((f + s) * f).sum())
+
+    @staticmethod
+    def _star_lows(ptr: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """Return the first-eliminated pose of each separator, once per other pose in it."""
+        if not pos.size:
+            return pos
+        low = np.minimum.reduceat(pos, ptr[:-1])
+        return np.repeat(low, np.diff(ptr))
+
+    @staticmethod
+    def _star_highs(ptr: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """Return the separators' poses (paired with :meth:`_star_lows`)."""
+        return pos
+
+    def _postordered(self, n, lo, hi, order, position, pi, pj, sep_pos):  # noqa: ANN001, ANN202
+        """Relabel the top by a postorder of its elimination tree (cliques are runs then)."""
+        keep = lo != hi
+        ptr, idx = csc(n, lo[keep], hi[keep])
+        parent, _, _ = self.kernels["symbolic_structure"](n, ptr, idx)
+        post = self.kernels["postorder"](parent)
+        relabel = np.empty(n, np.int64)
+        relabel[post] = np.arange(n)
+        order = order[post]
+        position = np.full(position.shape[0], -1, np.int64)
+        position[order] = np.arange(n)
+        lo2, hi2 = relabel[lo[keep]], relabel[hi[keep]]
+        pi = relabel[pi]
+        pj = np.where(pj >= 0, relabel[np.maximum(pj, 0)], -1)
+        sep_pos = relabel[sep_pos]
+        return parent, order, np.minimum(lo2, hi2), np.maximum(lo2, hi2), position, pi, pj, \
+            sep_pos
+
+    def _gather_updates(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Copy the cached updates ``U, u`` of ``slots`` into one array; return offsets too."""
+        s = self.ns[slots] * self.d
+        off, size = offsets(s * s + s)
+        pool = np.empty(max(size, 1))
+        for slot, start, length in zip(slots.tolist(), off.tolist(), (s * s + s).tolist(),
+                                       strict=True):  # a copy per kept subtree
+            chunk, at = self.u_chunks[self.chunk[slot]], self.upd_off[slot]
+            pool[start:start + length] = chunk[at:at + length]
+        return off, pool
+
+    def _splice(self, order, first, nf, ns, csep_idx, cparent, out_l, l_off, out_u, u_off,  # noqa: ANN001, PLR0913
+                orphans, oclique, dead) -> None:
+        """Replace the dead cliques by the new ones; hang the orphans below them."""
+        ncl = first.size
+        base = self.num_slots
+        self._grow_slots(ncl)
+        slots = base + np.arange(ncl)
+        frontal = order[ranges(first, nf)]
+        sep = order[csep_idx]
+        # per clique: frontal poses then separator poses
+        counts = nf + ns
+        var_vals = np.empty(int(counts.sum()), np.int64)
+        var_start = np.zeros(ncl, np.int64)
+        np.cumsum(counts[:-1], out=var_start[1:])
+        var_vals[ranges(var_start, nf)] = frontal
+        var_vals[ranges(var_start + nf, ns)] = sep
+        voff = self.var_pool.append(var_vals)
+        self.parent[slots] = np.where(cparent >= 0, base + cparent, -1)
+        self.nf[slots], self.ns[slots] = nf, ns
+        self.var_off[slots] = voff + var_start
+        self.mat_off[slots] = l_off
+        self.upd_off[slots] = u_off
+        self.chunk[slots] = len(self.l_chunks)
+        self.l_chunks.append(out_l)
+        self.u_chunks.append(out_u)
+        self.chunk_live.append(out_l.size + out_u.size)
+        dying = np.flatnonzero(dead)
+        np.subtract.at(self.chunk_live_array(), self.chunk[dying], self._values(dying))
+        self.alive[slots] = True
+        self.alive[np.flatnonzero(dead)] = False
+        self.parent[orphans] = base + oclique
+        self.var_clique[frontal] = np.repeat(slots, nf)
+        self._release_chunks()
+        if self.num_slots > 4 * int(self.alive.sum()) + 1024:
+            self._compact()
+        self.live_entries = int(self._entries()[self.alive].sum())
+
+    def _entries(self) -> np.ndarray:
+        f = self.nf * self.d
+        return (f + self.ns * self.d) * f
+
+    def _grow_slots(self, count: int) -> None:
+        need = self.num_slots + count
+        if need > self.alive.shape[0]:
+            size = max(2 * self.alive.shape[0], need, 64)
+            self.alive = np.concatenate([self.alive, np.zeros(size - self.alive.shape[0], bool)])
+            for name in self._SLOT_FIELDS:
+                old = getattr(self, name)
+                setattr(self, name, np.concatenate([old, np.zeros(size - old.shape[0], np.int64)]))
+        self.num_slots = need
+
+    def _compact(self) -> None:
+        """Drop dead cliques' slots and their pose lists (renumbering the live slots)."""
+        live = np.flatnonzero(self.alive[:self.num_slots])
+        renumber = np.full(self.num_slots, -1, np.int64)
+        renumber[live] = np.arange(live.size)
+        counts = self.nf[live] + self.ns[live]
+        var = self.var_pool.data[ranges(self.var_off[live], counts)]
+        var_off, _ = offsets(counts)
+        kept = {name: getattr(self, name)[live] for name in self._SLOT_FIELDS}
+        var_clique = np.where(self.var_clique >= 0, renumber[np.maximum(self.var_clique, 0)], -1)
+        chunks = (self.l_chunks, self.u_chunks, self.chunk_live)
+        self.clear_slots()
+        self.l_chunks, self.u_chunks, self.chunk_live = chunks
+        self._grow_slots(live.size)
+        for name, values in kept.items():
+            getattr(self, name)[:live.size] = values
+        parent = kept["parent"]
+        self.parent[:live.size] = np.where(parent >= 0, renumber[np.maximum(parent, 0)], -1)
+        self.var_off[:live.size] = var_off
+        self.alive[:live.size] = True
+        self.var_pool.append(var)
+        self.var_clique = var_clique
+
+    def clear_slots(self) -> None:
+        """Empty the slot table and pools, keeping the pose-to-clique map's length."""
+        var_clique = self.var_clique
+        self.clear()
+        self.var_clique = np.full(var_clique.shape[0], -1, np.int64)
+
+    # ----------------------------------------------------------------- solving
+    def top_down(self) -> np.ndarray:
+        """Return the live slots, every parent before its children (by depth)."""
+        live = np.flatnonzero(self.alive[:self.num_slots])
+        depth = depths(self.parent[:self.num_slots])
+        return live[np.argsort(depth[live], kind="stable")]
+
+    def solve(self, num_poses: int) -> np.ndarray:
+        """Back-substitute the whole tree; return ``delta`` ``(num_poses, d)`` (0: fixed)."""
+        delta = np.zeros((num_poses, self.d))
+        order = self.top_down()
+        return self.kernels["back_substitute"](
+            self.d, order, self.nf, self.ns, self.var_off, self.chunk, self.mat_off,
+            self.var_pool.data, self._chunk_list(), delta)
+
+    def _chunk_list(self):  # noqa: ANN202 - a list, or numba's typed List of arrays
+        """Return the ``L`` chunks as the kernels take them."""
+        if compiled() is None:
+            return self.l_chunks
+        from numba.typed import List
+
+        return List(self.l_chunks)

@@ -1,0 +1,296 @@
+"""Kernels of the Bayes tree: symbolic elimination, cliques, multifrontal factorization, solve.
+
+Everything here works on *poses* (one variable of ``d`` scalars each) in elimination
+positions ``0..n-1``; :mod:`~graph_slam_backend.solver.bayes_tree` keeps the tree and calls
+these.  Each kernel is one self-contained loop (no calls between kernels), compiled by numba
+when the compiled kernels are in use (:mod:`~graph_slam_backend.solver.kernel_dispatch`) and
+run as plain Python otherwise (``.py_func``): the same operations in the same order, so the
+two agree to rounding.
+
+Conventions
+-----------
+* A pattern is given as CSC-like ``(ptr, idx)``: the rows ``> j`` adjacent to column ``j``.
+* A clique is a run of consecutive positions ``first..last`` (its frontal variables) and a
+  separator, the rows of column ``last`` of the factor (sorted positions).
+* A clique's *front* is the dense matrix over frontal then separator variables; after its
+  partial factorization the clique keeps ``[L11; L21]`` (``m x f``, row-major), the forward
+  solution ``y = L11^-1 r1`` and the update ``U = F22 - L21 L21^T``, ``u = r2 - L21 y``
+  that it passes to its parent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from graph_slam_backend.solver.jit import jit as _jit
+
+__all__ = ["back_substitute", "factor_cliques", "find_cliques", "postorder",
+           "symbolic_structure"]
+
+
+@_jit
+def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
+    """Return the elimination tree and the row structure of every column of ``L``.
+
+    Parameters are the strictly lower pattern (rows ``> j`` of column ``j``, duplicates
+    allowed).  Returns ``parent`` (``-1`` at roots) and ``(sptr, sidx)``: the sorted rows
+    ``> j`` of column ``j`` of the Cholesky factor.
+    """
+    parent = np.full(n, -1, np.int64)
+    head = np.full(n, -1, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    mark = np.full(n, -1, np.int64)
+    buf = np.empty(max(n, 1), np.int64)
+    cap = max(64, 2 * idx.shape[0] + n)
+    sidx = np.empty(cap, np.int64)
+    sptr = np.zeros(n + 1, np.int64)
+    for j in range(n):
+        cnt = 0
+        mark[j] = j
+        for k in range(ptr[j], ptr[j + 1]):
+            r = idx[k]
+            if mark[r] != j:
+                mark[r] = j
+                buf[cnt] = r
+                cnt += 1
+        c = head[j]
+        while c >= 0:
+            for k in range(sptr[c], sptr[c + 1]):
+                r = sidx[k]
+                if mark[r] != j:
+                    mark[r] = j
+                    buf[cnt] = r
+                    cnt += 1
+            c = nxt[c]
+        rows = np.sort(buf[:cnt])
+        start = sptr[j]
+        if start + cnt > sidx.shape[0]:
+            grown = np.empty(2 * (start + cnt), np.int64)
+            grown[:start] = sidx[:start]
+            sidx = grown
+        sidx[start:start + cnt] = rows
+        sptr[j + 1] = start + cnt
+        if cnt:
+            p = rows[0]
+            parent[j] = p
+            nxt[j] = head[p]
+            head[p] = j
+    return parent, sptr, sidx[:sptr[n]].copy()
+
+
+@_jit
+def postorder(parent):  # noqa: ANN001, ANN201 - compiled
+    """Return a postorder of a forest (``order[k]``: the node visited ``k``-th).
+
+    Children are visited in increasing index order, so an order that already is a
+    postorder comes back unchanged.
+    """
+    n = parent.shape[0]
+    head = np.full(n, -1, np.int64)
+    nxt = np.full(n, -1, np.int64)
+    for j in range(n - 1, -1, -1):
+        p = parent[j]
+        if p >= 0:
+            nxt[j] = head[p]
+            head[p] = j
+    order = np.empty(n, np.int64)
+    stack = np.empty(n, np.int64)
+    k = 0
+    for root in range(n):
+        if parent[root] >= 0:
+            continue
+        top = 0
+        stack[0] = root
+        while top >= 0:
+            node = stack[top]
+            child = head[node]
+            if child < 0:
+                order[k] = node
+                k += 1
+                top -= 1
+            else:
+                head[node] = nxt[child]
+                top += 1
+                stack[top] = child
+    return order
+
+
+@_jit
+def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - compiled
+    """Group postordered columns into cliques; return each column's clique and the firsts.
+
+    Column ``j`` joins the clique of ``j - 1`` when ``j - 1`` is a child of ``j`` (in a
+    postorder the last child comes right before its parent; the other children hang below
+    the merged clique), the clique has fewer than ``max_frontal`` columns, and the merge
+    stores few zero rows: ``count[j] + 1 - count[j - 1]`` at most ``relax`` plus a tenth of
+    ``count[j]`` (``relax = 0`` on a chain of exact fits gives fundamental supernodes).
+    """
+    n = parent.shape[0]
+    clique_of = np.empty(n, np.int64)
+    first = np.empty(n, np.int64)
+    ncl = 0
+    for j in range(n):
+        if (ncl > 0 and parent[j - 1] == j and j - first[ncl - 1] < max_frontal
+                and 10 * (count[j] + 1 - count[j - 1]) <= 10 * relax + count[j]):
+            clique_of[j] = ncl - 1
+        else:
+            first[ncl] = j
+            clique_of[j] = ncl
+            ncl += 1
+    return clique_of, first[:ncl].copy()
+
+
+@_jit
+def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, PLR0913
+    """Add an update ``U`` (``s x s``, row-major at ``pool[base:]``) then ``u`` into a front."""
+    count = sep.shape[0]
+    cs = count * d
+    for ka in range(count):
+        la = loc[sep[ka]]
+        for kb in range(count):
+            lb = loc[sep[kb]]
+            for a in range(d):
+                row = base + (ka * d + a) * cs + kb * d
+                for e in range(d):
+                    front[la + a, lb + e] += pool[row + e]
+    ubase = base + cs * cs
+    for ka in range(count):
+        la = loc[sep[ka]]
+        for a in range(d):
+            rhs[la + a] += pool[ubase + ka * d + a]
+
+
+@_jit
+def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, ANN201, PLR0913
+                   blk_ptr, blk_row, blk_col, blk_val, vec_ptr, vec_pos, vec_val,
+                   orph_ptr, orph_sep_ptr, orph_sep_pos, orph_off, orph_size, orph_pool,
+                   l_off, l_size, u_off, u_size):
+    """Factor cliques ``0..ncl-1`` (postorder) by partial Cholesky of their fronts.
+
+    Per clique ``c``: the blocks ``blk_*[blk_ptr[c]:blk_ptr[c+1]]`` (positions ``row >=
+    col``, each ``d x d``, mirrored when off the diagonal) and the right-hand side pieces
+    ``vec_*`` are added into the front, then the updates of its children in this batch and
+    of the orphans ``orph_ptr[c]:orph_ptr[c+1]`` (subtrees kept from before, whose update
+    ``U, u`` start at ``orph_off`` in ``orph_pool``, over separator positions
+    ``orph_sep_pos``).  Returns two arrays: per clique ``[L11; L21]`` (``m x f``) then ``y``
+    (``f``) at ``l_off[c]`` of the first, ``U`` (``s x s``) then ``u`` (``s``) at
+    ``u_off[c]`` of the second, with ``f = d * nf``, ``s = d * ns``, ``m = f + s``.  A front
+    that is not positive definite raises (``np.linalg.cholesky``).
+    """
+    ncl = first.shape[0]
+    n = last[ncl - 1] + 1 if ncl else 0
+    loc = np.full(n, -1, np.int64)
+    head = np.full(ncl, -1, np.int64)
+    nxt = np.full(ncl, -1, np.int64)
+    for c in range(ncl - 1, -1, -1):
+        p = cparent[c]
+        if p >= 0:
+            nxt[c] = head[p]
+            head[p] = c
+    out_l = np.empty(l_size)
+    out = np.empty(u_size)
+    for c in range(ncl):
+        nf = last[c] - first[c] + 1
+        ns = sep_ptr[c + 1] - sep_ptr[c]
+        f = nf * d
+        s = ns * d
+        m = f + s
+        for k in range(nf):
+            loc[first[c] + k] = k * d
+        for k in range(ns):
+            loc[sep_idx[sep_ptr[c] + k]] = f + k * d
+        front = np.zeros((m, m))
+        rhs = np.zeros(m)
+        for b in range(blk_ptr[c], blk_ptr[c + 1]):
+            lr = loc[blk_row[b]]
+            lc = loc[blk_col[b]]
+            for a in range(d):
+                for e in range(d):
+                    v = blk_val[b, a, e]
+                    front[lr + a, lc + e] += v
+                    if lr != lc:
+                        front[lc + e, lr + a] += v
+        for b in range(vec_ptr[c], vec_ptr[c + 1]):
+            lv = loc[vec_pos[b]]
+            for a in range(d):
+                rhs[lv + a] += vec_val[b, a]
+        # children of this batch, then the kept subtrees attached here: extend-add
+        ch = head[c]
+        while ch >= 0:
+            _extend_add(front, rhs, loc, sep_idx[sep_ptr[ch]:sep_ptr[ch + 1]], d, out, u_off[ch])
+            ch = nxt[ch]
+        for o in range(orph_ptr[c], orph_ptr[c + 1]):
+            sep = orph_sep_pos[orph_sep_ptr[o]:orph_sep_ptr[o] + orph_size[o]]
+            _extend_add(front, rhs, loc, sep, d, orph_pool, orph_off[o])
+        # partial factorization of the front
+        l11 = np.linalg.cholesky(np.ascontiguousarray(front[:f, :f]))
+        l21 = np.linalg.solve(l11, np.ascontiguousarray(front[:f, f:])).T.copy()
+        y = np.empty(f)
+        for k in range(f):
+            acc = rhs[k]
+            for t in range(k):
+                acc -= l11[k, t] * y[t]
+            y[k] = acc / l11[k, k]
+        o0 = l_off[c]
+        for i in range(f):
+            for k in range(f):
+                out_l[o0 + i * f + k] = l11[i, k]
+        for i in range(s):
+            for k in range(f):
+                out_l[o0 + (f + i) * f + k] = l21[i, k]
+        o1 = o0 + m * f
+        for k in range(f):
+            out_l[o1 + k] = y[k]
+        o2 = u_off[c]
+        if s:
+            product = l21 @ np.ascontiguousarray(l21.T)
+            for i in range(s):
+                row = o2 + i * s
+                for k in range(s):
+                    out[row + k] = front[f + i, f + k] - product[i, k]
+            o3 = o2 + s * s
+            for i in range(s):
+                acc = rhs[f + i]
+                for k in range(f):
+                    acc -= l21[i, k] * y[k]
+                out[o3 + i] = acc
+    return out_l, out
+
+
+@_jit
+def back_substitute(d, order, nf, ns, var_off, chunk, mat_off, var_pool, chunks, delta):  # noqa: ANN001, ANN201, PLR0913
+    """Solve ``L^T x = y`` clique by clique, parents first; write ``delta[pose]`` in place.
+
+    ``order``: clique slots, every parent before its children.  Clique ``c`` holds its
+    frontal then separator poses at ``var_pool[var_off[c]:]`` and ``[L11; L21]`` then ``y``
+    at ``chunks[chunk[c]][mat_off[c]:]``.
+    """
+    for c in order:
+        pool = chunks[chunk[c]]
+        f = nf[c] * d
+        s = ns[c] * d
+        m = f + s
+        o = mat_off[c]
+        rhs = np.empty(f)
+        for i in range(f):
+            rhs[i] = pool[o + m * f + i]
+        v0 = var_off[c]
+        for k in range(ns[c]):
+            pose = var_pool[v0 + nf[c] + k]
+            for t in range(d):
+                xs = delta[pose, t]
+                if xs != 0.0:
+                    row = o + (f + k * d + t) * f
+                    for i in range(f):
+                        rhs[i] -= pool[row + i] * xs
+        x = np.empty(f)
+        for i in range(f - 1, -1, -1):
+            acc = rhs[i]
+            for t in range(i + 1, f):
+                acc -= pool[o + t * f + i] * x[t]
+            x[i] = acc / pool[o + i * f + i]
+        for k in range(nf[c]):
+            pose = var_pool[v0 + k]
+            for t in range(d):
+                delta[pose, t] = x[k * d + t]
+    return delta

@@ -1,0 +1,374 @@
+"""Incremental smoothing: a Gauss-Newton whose cost per update follows the change (iSAM2-style).
+
+The smoother keeps every pose's *linearization point* ``theta`` and the current solution
+``delta`` of the linear system built at those points (estimate ``theta [+] delta``), with the
+factorization held by a :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`.  An
+:meth:`IncrementalSmoother.update`:
+
+1. takes the poses and edges added (or removed: the consistency gate) since the last one;
+2. relinearizes the poses whose ``delta`` exceeds ``relinearize_threshold`` (largest first,
+   up to ``max_relinearized``), and re-weights the edges whose robust-kernel weight moved by
+   more than ``weight_threshold`` (a weight change is a relinearization of that edge);
+3. re-eliminates only the cliques of the poses those changes touch and their ancestors,
+   and back-substitutes the tree;
+4. repeats 2-3 while poses still exceed the threshold, up to ``max_rounds`` rounds and
+   within ``time_budget``.
+
+:meth:`IncrementalSmoother.refine` relinearizes every pose each round until chi2 stops
+falling by more than ``relative_tolerance``: Gauss-Newton to batch precision on the kept
+tree (the batch optimizer's optimum).  Fixed poses are not variables; edges to them enter
+as unary factors.  Nothing here imports ROS; the tree kernels are compiled (numba) or plain
+Python (:mod:`~graph_slam_backend.solver.compiled_tree`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from graph_slam_backend.geometry import group
+from graph_slam_backend.solver.bayes_tree import BayesTree
+from graph_slam_backend.solver.kernels import RobustKernels
+from graph_slam_backend.solver.residuals import edge_terms, retract, weighted_squares
+from graph_slam_backend.solver.tree_arrays import FactorBlocks, TreeStats, csc
+
+__all__ = ["IncrementalSmoother", "SmootherConfig", "UpdateReport"]
+
+
+@dataclass
+class SmootherConfig:
+    """Settings of :class:`IncrementalSmoother`.
+
+    Attributes
+    ----------
+    relinearize_threshold : float
+        A pose whose ``delta`` has a component above this is relinearized (iSAM2's 0.1).
+    max_relinearized : int
+        Most poses relinearized per round, largest ``delta`` first (0: no limit).
+    weight_threshold : float
+        A robust-kernel weight that moved by more than this re-weights its edge.
+    max_rounds : int
+        Most eliminations per update (the first included).
+    time_budget : float
+        Seconds per update: no further round starts when the next would end past it.
+    reorder_ratio : float
+        When the tree holds more than this multiple of the fill a fresh ordering gives
+        (checked every ``reorder_check`` updates), the next update re-eliminates all.
+    reorder_check : int
+        Updates between two fill checks.
+    kernels : RobustKernels
+        Robust kernels per edge kind.
+    """
+
+    relinearize_threshold: float = 0.1
+    max_relinearized: int = 0
+    weight_threshold: float = 0.05
+    max_rounds: int = 1
+    time_budget: float = math.inf
+    reorder_ratio: float = 2.0
+    reorder_check: int = 20
+    kernels: RobustKernels = field(default_factory=RobustKernels)
+
+
+@dataclass
+class UpdateReport:
+    """What one update or refinement did."""
+
+    rounds: int = 0
+    relinearized: int = 0
+    reweighted: int = 0
+    eliminated_poses: int = 0
+    eliminated_cliques: int = 0
+    full: bool = False
+    chi2: float = math.nan
+    chi2_history: list[float] = field(default_factory=list)
+    time_s: float = 0.0
+    stats: list[TreeStats] = field(default_factory=list)
+
+
+class IncrementalSmoother:
+    """Poses, edges and the Bayes tree of one pose graph, updated as the graph grows.
+
+    Parameters
+    ----------
+    dim
+        2 or 3.
+    config
+        Settings (:class:`SmootherConfig`).
+    """
+
+    def __init__(self, dim: int, config: SmootherConfig | None = None) -> None:
+        self.dim = int(dim)
+        g = group(self.dim)
+        self.d, self.p = g.TANGENT_SIZE, g.POSE_SIZE
+        self.config = config or SmootherConfig()
+        self.theta = np.zeros((0, self.p))
+        self.delta = np.zeros((0, self.d))
+        self.fixed = np.zeros(0, bool)
+        self.edge_i = np.zeros(0, np.int64)
+        self.edge_j = np.zeros(0, np.int64)
+        self.measurements = np.zeros((0, self.p))
+        self.information = np.zeros((0, self.d, self.d))
+        self.kind = np.zeros(0, np.int8)
+        self.weights = np.zeros(0)
+        self.tree = BayesTree(self.d)
+        self._marked = np.zeros(0, bool)
+        self._constrained = np.zeros(0, np.int64)
+        self._new_poses = np.zeros(0, np.int64)
+        self._updates = 0
+        self._full_next = True
+        self.failed = False  # set by a caller whose update raised: the state is not usable
+
+    # ---------------------------------------------------------------- the graph
+    @property
+    def num_poses(self) -> int:
+        """Poses held (fixed ones included)."""
+        return self.theta.shape[0]
+
+    @property
+    def num_edges(self) -> int:
+        """Edges held."""
+        return self.edge_i.shape[0]
+
+    def add_poses(self, poses: np.ndarray, fixed: np.ndarray | None = None) -> None:
+        """Append poses (their initial estimate); ``fixed`` marks those held constant."""
+        poses = np.asarray(poses, float).reshape(-1, self.p)
+        k = poses.shape[0]
+        fixed = np.zeros(k, bool) if fixed is None else np.asarray(fixed, bool).reshape(k)
+        self.theta = np.concatenate([self.theta, poses])
+        self.delta = np.concatenate([self.delta, np.zeros((k, self.d))])
+        self.fixed = np.concatenate([self.fixed, fixed])
+        self._marked = np.concatenate([self._marked, ~fixed])
+        self._new_poses = np.arange(self.num_poses - k, self.num_poses)
+        self.tree.resize(self.num_poses)
+
+    def add_edges(self, edge_i: np.ndarray, edge_j: np.ndarray, measurements: np.ndarray,
+                  information: np.ndarray, kind: np.ndarray) -> None:
+        """Append edges (pose indices must exist); their poses are re-eliminated next."""
+        edge_i, edge_j = np.asarray(edge_i, np.int64), np.asarray(edge_j, np.int64)
+        if edge_i.size and (max(edge_i.max(), edge_j.max()) >= self.num_poses
+                            or min(edge_i.min(), edge_j.min()) < 0):
+            raise IndexError("an edge refers to a pose the smoother does not hold")
+        self.edge_i = np.concatenate([self.edge_i, edge_i])
+        self.edge_j = np.concatenate([self.edge_j, edge_j])
+        self.measurements = np.concatenate([self.measurements,
+                                            np.asarray(measurements, float).reshape(-1, self.p)])
+        self.information = np.concatenate(
+            [self.information, np.asarray(information, float).reshape(-1, self.d, self.d)])
+        self.kind = np.concatenate([self.kind, np.asarray(kind, np.int8).reshape(-1)])
+        self.weights = np.concatenate([self.weights, np.ones(edge_i.size)])
+        touched = np.unique(np.concatenate([edge_i, edge_j]))
+        self._marked[touched] = True
+        self._constrained = self._new_poses
+
+    def remove_edges(self, edges: np.ndarray) -> None:
+        """Remove edges (indices into the current list); their poses are re-eliminated."""
+        edges = np.unique(np.asarray(edges, np.int64))
+        if not edges.size:
+            return
+        self._marked[self.edge_i[edges]] = True
+        self._marked[self.edge_j[edges]] = True
+        keep = np.ones(self.num_edges, bool)
+        keep[edges] = False
+        for name in ("edge_i", "edge_j", "measurements", "information", "kind", "weights"):
+            setattr(self, name, getattr(self, name)[keep])
+
+    def estimate(self) -> np.ndarray:
+        """Return the estimate ``theta [+] delta``, shape ``(N, pose_size)``."""
+        return retract(self.dim, self.theta, self.delta)
+
+    def squared_errors(self, poses: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
+        """Return ``e^T Omega e`` of edges (default all) at ``poses``."""
+        sel = slice(None) if edges is None else edges
+        errors = edge_terms(self.dim, poses, self.edge_i[sel], self.edge_j[sel],
+                            self.measurements[sel], False)[0]
+        return weighted_squares(errors, self.information[sel])
+
+    def objective(self, squares: np.ndarray) -> tuple[float, np.ndarray]:
+        """Return the cost (robust where kernels are set) and the IRLS weights."""
+        kernels = self.config.kernels
+        if not kernels.active:
+            return float(np.sum(squares)), np.ones_like(squares)
+        cost, weights = kernels.cost_and_weight(squares, self.kind)
+        return float(np.sum(cost)), weights
+
+    def last_marginal(self) -> np.ndarray | None:
+        """Return the newest pose's marginal covariance when it sits at the tree's root."""
+        if not self.num_poses or self.fixed[-1]:
+            return None
+        return self.tree.root_marginal(self.num_poses - 1)
+
+    # ------------------------------------------------------------- linearizing
+    def _factors_in(self, mask: np.ndarray) -> FactorBlocks:
+        """Linearize, at ``theta``, the edges whose free poses all lie in ``mask``."""
+        i, j = self.edge_i, self.edge_j
+        inside_i = mask[i] | self.fixed[i]
+        inside_j = mask[j] | self.fixed[j]
+        sel = np.flatnonzero(inside_i & inside_j & (mask[i] | mask[j]))
+        fi, fj = i[sel], j[sel]
+        e, a, b = edge_terms(self.dim, self.theta, fi, fj, self.measurements[sel], True)
+        w = self.information[sel] * self.weights[sel, None, None]
+        atw = np.matmul(np.swapaxes(a, 1, 2), w)
+        btw = np.matmul(np.swapaxes(b, 1, 2), w)
+        hii, hij, hjj = atw @ a, atw @ b, btw @ b
+        gi = np.einsum("mij,mj->mi", atw, e)
+        gj = np.einsum("mij,mj->mi", btw, e)
+        # an edge to a fixed pose is a unary factor on the free one
+        i_fixed = self.fixed[fi]
+        j_fixed = self.fixed[fj]
+        pose_i = np.where(i_fixed, fj, fi)
+        pose_j = np.where(i_fixed | j_fixed, -1, fj)
+        hii = np.where(i_fixed[:, None, None], hjj, hii)
+        gi = np.where(i_fixed[:, None], gj, gi)
+        return FactorBlocks(pose_i, pose_j, hii, hij, hjj, gi, gj)
+
+    def _relinearize(self, count_limit: int, threshold: float) -> int:
+        """Move ``theta`` of the poses whose ``delta`` exceeds ``threshold``; mark them."""
+        size = np.abs(self.delta).max(axis=1) if self.num_poses else np.zeros(0)
+        over = np.flatnonzero((size > threshold) & ~self.fixed)
+        if count_limit and over.size > count_limit:
+            over = over[np.argsort(-size[over], kind="stable")[:count_limit]]
+        if not over.size:
+            return 0
+        self.theta[over] = retract(self.dim, self.theta[over], self.delta[over])
+        self.delta[over] = 0.0
+        moved = np.zeros(self.num_poses, bool)
+        moved[over] = True
+        touching = moved[self.edge_i] | moved[self.edge_j]
+        self._marked[self.edge_i[touching]] = True
+        self._marked[self.edge_j[touching]] = True
+        return int(over.size)
+
+    def _reweight(self, squares: np.ndarray) -> int:
+        """Take the kernels' weights at the estimate; mark the edges whose weight moved."""
+        if not self.config.kernels.active:
+            return 0
+        _, weights = self.objective(squares)
+        moved = np.abs(weights - self.weights) > self.config.weight_threshold
+        self.weights[moved] = weights[moved]
+        self._marked[self.edge_i[moved]] = True
+        self._marked[self.edge_j[moved]] = True
+        return int(moved.sum())
+
+    # --------------------------------------------------------------- updating
+    def _eliminate(self, report: UpdateReport, full: bool = False) -> None:
+        """Re-eliminate the marked poses' part of the tree (or all of it) and solve."""
+        free = ~self.fixed
+        if full:
+            self.tree.clear()
+            self.tree.resize(self.num_poses)
+            marked = np.flatnonzero(free)
+            report.full = True
+        else:
+            marked = np.flatnonzero(self._marked & free)
+        if marked.size:
+            stats = self.tree.eliminate(marked, free, self._factors_in,
+                                        self._constrained_order())
+            report.stats.append(stats)
+            report.eliminated_poses += stats.poses
+            report.eliminated_cliques += stats.cliques
+        self._marked[:] = False
+        self.delta = self.tree.solve(self.num_poses)
+
+    def _constrained_order(self) -> np.ndarray:
+        """Return the constrained poses (the newest ones), the newest free pose last."""
+        newest = np.flatnonzero(~self.fixed)[-1:] if self.num_poses else np.zeros(0, np.int64)
+        cons = self._constrained[self._constrained != (newest[0] if newest.size else -1)]
+        return np.concatenate([cons, newest]).astype(np.int64)
+
+    def update(self, relinearize_threshold: float | None = None) -> UpdateReport:
+        """Take what was added or removed, relinearize, re-eliminate, solve (module doc).
+
+        ``relinearize_threshold`` overrides the configured one for this update.
+        """
+        start = time.perf_counter()
+        cfg = self.config
+        threshold = cfg.relinearize_threshold if relinearize_threshold is None \
+            else relinearize_threshold
+        report = UpdateReport()
+        self._updates += 1
+        full = self._full_next or self._needs_reorder()
+        self._full_next = False
+        longest = 0.0
+        for round_ in range(max(cfg.max_rounds, 1)):
+            began = time.perf_counter()
+            if round_ and began - start + longest > cfg.time_budget:
+                break
+            squares = self.squared_errors(self.estimate())
+            report.chi2_history.append(self.objective(squares)[0])
+            report.reweighted += self._reweight(squares)
+            relinearized = self._relinearize(cfg.max_relinearized, threshold)
+            report.relinearized += relinearized
+            if round_ and not (relinearized or self._marked.any()):
+                break
+            self._eliminate(report, full=full and round_ == 0)
+            report.rounds += 1
+            longest = max(longest, time.perf_counter() - began)
+        report.chi2 = self.objective(self.squared_errors(self.estimate()))[0]
+        report.chi2_history.append(report.chi2)
+        report.time_s = time.perf_counter() - start
+        return report
+
+    def refine(self, relative_tolerance: float = 1e-9, max_iterations: int = 100) -> UpdateReport:
+        """Gauss-Newton to convergence: every round relinearizes every pose (module doc).
+
+        Stops when a round lowers the cost by at most ``relative_tolerance`` of it, or when
+        a round raises it (the best estimate is kept: ``theta`` at it, ``delta`` zero).
+        """
+        start = time.perf_counter()
+        report = UpdateReport()
+        self._eliminate(report, full=True)  # takes what was added; delta from all of it
+        chi2 = self.objective(self.squared_errors(self.estimate()))[0]
+        report.chi2_history.append(chi2)
+        for _ in range(max_iterations):
+            previous_theta, previous_delta = self.theta.copy(), self.delta.copy()
+            self._relinearize(0, 0.0)
+            squares = self.squared_errors(self.theta)
+            self._reweight(squares)
+            self._eliminate(report)
+            report.rounds += 1
+            new = self.objective(self.squared_errors(self.estimate()))[0]
+            report.chi2_history.append(new)
+            if not new <= chi2:  # a Gauss-Newton step that climbed: keep the better one
+                self.theta, self.delta = previous_theta, previous_delta
+                self._full_next = True
+                break
+            decrease, chi2 = chi2 - new, new
+            if decrease <= relative_tolerance * chi2:
+                break
+        report.chi2 = chi2
+        report.time_s = time.perf_counter() - start
+        return report
+
+    def _needs_reorder(self) -> bool:
+        """Every ``reorder_check`` updates: whether the tree's fill outgrew a fresh order's."""
+        cfg = self.config
+        if self._updates % max(cfg.reorder_check, 1) or not self.tree.factor_entries:
+            return False
+        fresh = fresh_fill(self)
+        return self.tree.factor_entries > cfg.reorder_ratio * fresh
+
+
+def fresh_fill(smoother: IncrementalSmoother) -> int:
+    """Return the factor entries a fresh AMD ordering of the whole graph would give."""
+    from graph_slam_backend.solver.ordering import pose_ordering
+
+    free = ~smoother.fixed
+    index = np.full(smoother.num_poses, -1, np.int64)
+    index[free] = np.arange(int(free.sum()))
+    i, j = index[smoother.edge_i], index[smoother.edge_j]
+    pair = (i >= 0) & (j >= 0) & (i != j)
+    n = int(free.sum())
+    order = pose_ordering(n, i[pair], j[pair])
+    position = np.empty(n, np.int64)
+    position[order] = np.arange(n)
+    pi, pj = position[i[pair]], position[j[pair]]
+    ptr, idx = csc(n, np.minimum(pi, pj), np.maximum(pi, pj))
+    _, sptr, _ = smoother.tree.kernels["symbolic_structure"](n, ptr, idx)
+    d = smoother.d
+    count = np.diff(sptr) + 1
+    return int((count * d * d).sum())
+

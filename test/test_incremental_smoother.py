@@ -1,0 +1,191 @@
+"""The incremental smoother and its Bayes tree against batch Gauss-Newton and direct solves.
+
+* Partial re-elimination is exact: after every update, ``delta`` is the solution of the
+  whole linear system at the linearization points (a dense solve), and the newest pose's
+  root marginal is the inverse of that system's block.
+* After :meth:`refine`, the estimate is batch Gauss-Newton's optimum (chi2 to 1e-6 relative,
+  poses to 1e-6) on 2D and 3D streams, with fixed poses and with a robust kernel.
+* The plain-Python tree kernels (the numpy path) and the compiled ones give the same
+  results.
+* Chunks of dead cliques are released: the tree's memory follows the live tree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.geometry import group
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver import kernel_dispatch
+from graph_slam_backend.solver.incremental import IncrementalSmoother, SmootherConfig
+from graph_slam_backend.solver.jit import AVAILABLE
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
+from graph_slam_backend.solver.residuals import chi2, linearize
+
+
+def _graph(dim: int, num_poses: int = 160, seed: int = 3) -> PoseGraph:
+    scenario = "manhattan" if dim == 2 else "helix"
+    return simulate(SimulationConfig(scenario=scenario, num_poses=num_poses, seed=seed)).graph
+
+
+def _stream(graph: PoseGraph, smoother: IncrementalSmoother, every: int = 25,
+            fixed: np.ndarray | None = None, check=None) -> None:  # noqa: ANN001
+    """Feed ``graph`` pose by pose (dead-reckoned from the smoother), an update per chunk."""
+    g = group(graph.dim)
+    fixed = np.zeros(graph.num_poses, bool) if fixed is None else fixed
+    fixed = fixed.copy()
+    if not fixed.any():
+        fixed[0] = True
+    newer = np.maximum(graph.edge_i, graph.edge_j)
+    smoother.add_poses(graph.poses[:1], fixed[:1])
+    for start in range(1, graph.num_poses, every):
+        stop = min(start + every, graph.num_poses)
+        last = smoother.estimate()[-1]
+        guesses = []
+        for v in range(start, stop):  # a fixed pose is where the graph has it
+            k = np.flatnonzero((graph.edge_i == v - 1) & (graph.edge_j == v))[0]
+            last = graph.poses[v] if fixed[v] else g.compose(last[None],
+                                                             graph.measurements[k][None])[0]
+            guesses.append(last)
+        smoother.add_poses(np.array(guesses), fixed[start:stop])
+        sel = np.flatnonzero((newer >= start) & (newer < stop))
+        smoother.add_edges(graph.edge_i[sel], graph.edge_j[sel], graph.measurements[sel],
+                           graph.information[sel], graph.edge_kind[sel])
+        smoother.update()
+        if check is not None:
+            check(smoother, stop)
+
+
+def _prefix(graph: PoseGraph, n: int) -> PoseGraph:
+    keep = np.flatnonzero(np.maximum(graph.edge_i, graph.edge_j) < n)
+    out = PoseGraph(graph.dim)
+    out.add_poses(graph.poses[:n])
+    out.add_edges(graph.edge_i[keep], graph.edge_j[keep], graph.measurements[keep],
+                  graph.information[keep], graph.edge_kind[keep])
+    return out
+
+
+def _dense_system(sm: IncrementalSmoother) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return ``H``, ``b`` over the free poses at ``theta``, and the free poses."""
+    g = PoseGraph(sm.dim)
+    g.add_poses(sm.theta)
+    g.add_edges(sm.edge_i, sm.edge_j, sm.measurements, sm.information, sm.kind)
+    e, a, b = linearize(g, sm.theta)
+    d = sm.d
+    n = sm.num_poses
+    h = np.zeros((n * d, n * d))
+    grad = np.zeros(n * d)
+    w = sm.information * sm.weights[:, None, None]
+    for k in range(sm.num_edges):  # the reference: one edge at a time
+        i, j = sm.edge_i[k], sm.edge_j[k]
+        jac = np.zeros((d, n * d))
+        jac[:, i * d:(i + 1) * d] = a[k]
+        jac[:, j * d:(j + 1) * d] += b[k]
+        h += jac.T @ w[k] @ jac
+        grad += jac.T @ w[k] @ e[k]
+    free = np.flatnonzero(~sm.fixed)
+    idx = (free[:, None] * d + np.arange(d)).reshape(-1)
+    return h[np.ix_(idx, idx)], grad[idx], free
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_every_update_solves_the_whole_linear_system(dim: int) -> None:
+    graph = _graph(dim, 120)
+    seen = []
+
+    def check(sm: IncrementalSmoother, n: int) -> None:
+        h, grad, free = _dense_system(sm)
+        exact = np.linalg.solve(h, -grad).reshape(-1, sm.d)
+        np.testing.assert_allclose(sm.delta[free], exact, rtol=1e-7, atol=1e-9)
+        marginal = sm.last_marginal()
+        assert marginal is not None  # the newest pose is last in the root clique
+        inverse = np.linalg.inv(h)[-sm.d:, -sm.d:]
+        np.testing.assert_allclose(marginal, inverse, rtol=1e-6, atol=1e-12)
+        seen.append(n)
+
+    _stream(graph, IncrementalSmoother(dim), every=20, check=check)
+    assert seen[-1] == graph.num_poses and len(seen) >= 5
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_refined_estimate_is_the_batch_optimum(dim: int) -> None:
+    graph = _graph(dim, 300)
+    sm = IncrementalSmoother(dim)
+    _stream(graph, sm)
+    report = sm.refine()
+    batch = optimize(graph, SolverConfig(initialization="none"))
+    ours = chi2(graph, sm.estimate())
+    assert abs(ours - batch.chi2_final) <= 1e-6 * batch.chi2_final
+    assert abs(report.chi2 - ours) <= 1e-9 * ours
+    np.testing.assert_allclose(sm.estimate(), batch.poses, atol=1e-6)
+
+
+def test_fixed_poses_stay_and_the_rest_is_the_batch_optimum() -> None:
+    graph = _graph(2, 200)
+    fixed = np.zeros(graph.num_poses, bool)
+    fixed[[0, 57, 130]] = True
+    reference = graph.copy()
+    reference.fixed[:] = fixed
+    sm = IncrementalSmoother(2)
+    _stream(graph, sm, fixed=fixed)
+    sm.refine()
+    batch = optimize(reference, SolverConfig(initialization="none"))
+    np.testing.assert_allclose(sm.estimate(), batch.poses, atol=1e-6)
+    np.testing.assert_array_equal(sm.delta[fixed], 0.0)
+
+
+def test_a_robust_kernel_reaches_a_batch_robust_optimum() -> None:
+    """Robust costs have several minima: the refined estimate is one batch IRLS keeps."""
+    graph = _graph(2, 250)
+    kernels = RobustKernels(loop_closure=RobustKernel("cauchy", 1.0))
+    sm = IncrementalSmoother(2, SmootherConfig(kernels=kernels, weight_threshold=0.0))
+    _stream(graph, sm)
+    report = sm.refine(relative_tolerance=1e-12)
+    start = graph.copy()
+    start.set_poses(sm.estimate())
+    batch = optimize(start, SolverConfig(initialization="none", kernels=kernels,
+                                         relative_tolerance=1e-12))
+    assert abs(report.chi2 - batch.chi2_final) <= 1e-6 * batch.chi2_final
+    np.testing.assert_allclose(sm.estimate(), batch.poses, atol=1e-3)  # a flat valley
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: no compiled path to compare")
+@pytest.mark.parametrize("dim", [2, 3])
+def test_numpy_path_gives_the_compiled_results(dim: int) -> None:
+    graph = _graph(dim, 100)
+    results = {}
+    for mode in ("numpy", "numba"):
+        with kernel_dispatch.using_kernels(mode):
+            sm = IncrementalSmoother(dim)
+            _stream(graph, sm, every=20)
+            middle = sm.estimate()
+            sm.refine()
+            results[mode] = (middle, sm.estimate())
+    np.testing.assert_allclose(results["numpy"][0], results["numba"][0], atol=1e-9)
+    np.testing.assert_allclose(results["numpy"][1], results["numba"][1], atol=1e-9)
+
+
+def test_removing_an_edge_re_eliminates_its_poses_exactly() -> None:
+    graph = _graph(2, 150)
+    sm = IncrementalSmoother(2)
+    _stream(graph, sm)
+    closure = int(np.flatnonzero(np.abs(graph.edge_i - graph.edge_j) > 1)[3])
+    sm.remove_edges([closure])
+    sm.update()
+    h, grad, free = _dense_system(sm)
+    np.testing.assert_allclose(sm.delta[free], np.linalg.solve(h, -grad).reshape(-1, 3),
+                               rtol=1e-7, atol=1e-9)
+
+
+def test_memory_follows_the_live_tree() -> None:
+    graph = _graph(2, 600)
+    sm = IncrementalSmoother(2)
+    _stream(graph, sm, every=10)
+    tree = sm.tree
+    held = sum(a.size + b.size for a, b in zip(tree.l_chunks, tree.u_chunks, strict=True))
+    live = int(np.asarray(tree.chunk_live).sum())
+    assert live > 0 and held <= 4 * live + 1000
+    assert tree.num_slots <= 4 * int(tree.alive.sum()) + 1024
