@@ -33,7 +33,6 @@ from graph_slam_backend.solver.incremental import (
     UpdateReport,
 )
 from graph_slam_backend.solver.kernel_dispatch import compiled
-from graph_slam_backend.solver.kernels import RobustKernels
 from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
 from graph_slam_backend.solver.optimizer import gauge_fixed
 
@@ -74,7 +73,6 @@ class IncrementalJob:
     refine: bool
     new_closures: np.ndarray
     max_error: float
-    rebuilt: bool
 
 
 class SmootherLink:
@@ -103,8 +101,7 @@ class SmootherLink:
             new_closures: np.ndarray, max_error: float) -> IncrementalJob:
         """Copy what the smoother has not seen (call under the back-end's lock)."""
         fixed = gauge_fixed(graph)
-        rebuilt = not self._holds_prefix(graph, fixed)
-        if rebuilt:
+        if not self._holds_prefix(graph, fixed):
             self.smoother = IncrementalSmoother(self.dim, config)
             self.rebuilds += 1
         sm = self.smoother
@@ -116,12 +113,7 @@ class SmootherLink:
             measurements=graph.measurements[m:].copy(),
             information=graph.information[m:].copy(), kind=graph.edge_kind[m:].copy(),
             refine=refine, new_closures=np.asarray(new_closures, np.int64).copy(),
-            max_error=float(max_error), rebuilt=rebuilt)
-
-
-def smoother_config(relinearize_threshold: float, kernels: RobustKernels) -> SmootherConfig:
-    """Return the smoother's settings from the back-end's."""
-    return SmootherConfig(relinearize_threshold=relinearize_threshold, kernels=kernels)
+            max_error=float(max_error))
 
 
 def _result(job: IncrementalJob, chi2_initial: float, history: list[float], rounds: int,

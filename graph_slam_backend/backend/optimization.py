@@ -38,7 +38,6 @@ from graph_slam_backend.backend.incremental_link import (
     SmootherLink,
     incremental_in_use,
     run_incremental,
-    smoother_config,
 )
 from graph_slam_backend.backend.outcomes import (
     ACCEPTED_STATUSES,
@@ -51,6 +50,7 @@ from graph_slam_backend.backend.tick_budget import TimeBudget
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
+from graph_slam_backend.solver.incremental import SmootherConfig
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
 from graph_slam_backend.validation.reasons import Reason
@@ -286,10 +286,10 @@ class OptimizationCycle(BackendPart):
             incremental=job,
         )
 
-    def _smoother_config(self):  # noqa: ANN202 - a SmootherConfig
+    def _smoother_config(self) -> SmootherConfig:
         """Return the incremental optimizer's settings from the configuration."""
-        kernels = self.solver_config().kernels
-        return smoother_config(self.config.relinearize_threshold, kernels)
+        return SmootherConfig(relinearize_threshold=self.config.relinearize_threshold,
+                              kernels=self.solver_config().kernels)
 
     def _screen_aliased(self, graph: PoseGraph) -> None:
         """Remove the new closures that repeat a rejected claim (:mod:`.aliasing_guard`)."""

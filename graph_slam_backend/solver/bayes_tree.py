@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.solver import compiled_tree
 from graph_slam_backend.solver.clique_chunks import CliqueChunks
 from graph_slam_backend.solver.kernel_dispatch import compiled
@@ -30,13 +31,13 @@ from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
 from graph_slam_backend.solver.ordering import pose_ordering
 from graph_slam_backend.solver.tree_arrays import (
     FactorBlocks,
-    Growable,
     TreeStats,
     csc,
     depths,
     group_pointers,
     lower_blocks,
     offsets,
+    pointers,
     ranges,
 )
 
@@ -84,12 +85,8 @@ class BayesTree(CliqueChunks):
         self.alive = np.zeros(0, bool)
         for name in self._SLOT_FIELDS:
             setattr(self, name, np.zeros(0, np.int64))
-        self.var_pool = Growable(np.int64)
-        # per elimination one chunk: its cliques' [L11; L21] then y, and their U then u
-        self.l_chunks: list[np.ndarray] = []
-        self.u_chunks: list[np.ndarray] = []
-        self.chunk_live: list[int] = []  # values of live cliques per chunk
-        self._chunk_live = np.zeros(0, np.int64)
+        self.var_pool = GrowableArray((), np.int64)  # per clique: frontal, separator poses
+        self.clear_chunks()
         self.live_entries = 0
 
     # ------------------------------------------------------------------ queries
@@ -122,12 +119,7 @@ class BayesTree(CliqueChunks):
 
     def frontal_poses(self, slots: np.ndarray) -> np.ndarray:
         """Return the frontal poses of ``slots``, concatenated."""
-        return self.var_pool.data[ranges(self.var_off[slots], self.nf[slots])]
-
-    def separator_poses(self, slot: int) -> np.ndarray:
-        """Return the separator poses of one clique."""
-        start = self.var_off[slot] + self.nf[slot]
-        return self.var_pool.data[start:start + self.ns[slot]]
+        return self.var_pool.view()[ranges(self.var_off[slots], self.nf[slots])]
 
     def root_marginal(self, pose: int) -> np.ndarray | None:
         """Return the covariance of ``pose`` when it is the last frontal pose of a root."""
@@ -138,7 +130,7 @@ class BayesTree(CliqueChunks):
         if slot < 0 or self.ns[slot] or self.parent[slot] >= 0:
             return None
         nf = int(self.nf[slot])
-        if int(self.var_pool.data[self.var_off[slot] + nf - 1]) != pose:
+        if int(self.var_pool.view()[self.var_off[slot] + nf - 1]) != pose:
             return None
         f = nf * d
         at = self.mat_off[slot]
@@ -175,21 +167,21 @@ class BayesTree(CliqueChunks):
         live = self.alive[:self.num_slots] & ~dead
         orphans = np.flatnonzero(live & (parent >= 0) & dead[np.maximum(parent, 0)])
         blocks = factors_in(top)
-        order = self._order(poses, blocks, orphans, constrained)
+        separators = self._orphan_separators(orphans)
+        order = self._order(poses, blocks, separators, constrained)
         stats = TreeStats(poses=int(poses.size), orphans=int(orphans.size))
-        self._eliminate_top(order, blocks, orphans, dead, stats)
+        self._eliminate_top(order, blocks, orphans, separators, dead, stats)
         return stats
 
     def _orphan_separators(self, orphans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(ptr, poses)`` of the orphans' separators."""
         sizes = self.ns[orphans]
-        ptr = np.zeros(orphans.size + 1, np.int64)
-        np.cumsum(sizes, out=ptr[1:])
-        poses = self.var_pool.data[ranges(self.var_off[orphans] + self.nf[orphans], sizes)]
-        return ptr, poses
+        poses = self.var_pool.view()[ranges(self.var_off[orphans] + self.nf[orphans], sizes)]
+        return pointers(sizes), poses
 
-    def _order(self, poses: np.ndarray, blocks: FactorBlocks, orphans: np.ndarray,
-               constrained: np.ndarray) -> np.ndarray:
+    def _order(self, poses: np.ndarray, blocks: FactorBlocks,
+               separators: tuple[np.ndarray, np.ndarray], constrained: np.ndarray
+               ) -> np.ndarray:
         """Order the top's poses: AMD, then the constrained ones last, the newest at the end."""
         n = poses.size
         index = np.full(self.var_clique.shape[0], -1, np.int64)
@@ -197,9 +189,9 @@ class BayesTree(CliqueChunks):
         pair = blocks.pose_j >= 0
         rows = [index[blocks.pose_i[pair]]]
         cols = [index[blocks.pose_j[pair]]]
-        ptr, sep = self._orphan_separators(orphans)
+        ptr, sep = separators
         if sep.size:  # each kept subtree's separator is a clique of the top's graph
-            owner = np.repeat(np.arange(orphans.size), np.diff(ptr))
+            owner = np.repeat(np.arange(ptr.size - 1), np.diff(ptr))
             starts = ptr[owner]
             sizes = np.diff(ptr)[owner]
             # a star from every separator pose to the others of its separator: the clique
@@ -215,8 +207,9 @@ class BayesTree(CliqueChunks):
             ranked = np.concatenate([ranked[ranked != cons[-1]], cons[-1:]])
         return poses[ranked]
 
-    def _eliminate_top(self, order: np.ndarray, blocks: FactorBlocks, orphans: np.ndarray,
-                       dead: np.ndarray, stats: TreeStats) -> None:
+    def _eliminate_top(self, order: np.ndarray, blocks: FactorBlocks, orphans: np.ndarray,  # noqa: PLR0913
+                       separators: tuple[np.ndarray, np.ndarray], dead: np.ndarray,
+                       stats: TreeStats) -> None:
         """Symbolic and numeric elimination of the top in ``order``; splice it in."""
         k = self.kernels
         d = self.d
@@ -225,13 +218,16 @@ class BayesTree(CliqueChunks):
         position[order] = np.arange(n)
         pi = position[blocks.pose_i]
         pj = np.where(blocks.pose_j >= 0, position[np.maximum(blocks.pose_j, 0)], -1)
-        sep_ptr, sep_poses = self._orphan_separators(orphans)
+        sep_ptr, sep_poses = separators
         sep_pos = position[sep_poses]
-        # the lower pattern of the top: factor pairs and the orphans' separator stars
+        sep_sizes = np.diff(sep_ptr)
+        # the lower pattern of the top: factor pairs, and a star from each orphan separator's
+        # first-eliminated pose to the others (its clique, once that pose is eliminated)
         pair = pj >= 0
-        lo = np.concatenate([np.minimum(pi[pair], pj[pair]), self._star_lows(sep_ptr, sep_pos)])
-        hi = np.concatenate([np.maximum(pi[pair], pj[pair]), self._star_highs(sep_ptr, sep_pos)])
-        parent, order, lo, hi, position, pi, pj, sep_pos = self._postordered(
+        lo = np.concatenate([np.minimum(pi[pair], pj[pair]),
+                             np.repeat(_firsts(sep_pos, sep_ptr), sep_sizes)])
+        hi = np.concatenate([np.maximum(pi[pair], pj[pair]), sep_pos])
+        order, lo, hi, position, pi, pj, sep_pos = self._postordered(
             n, lo, hi, order, position, pi, pj, sep_pos)
         ptr, idx = csc(n, lo, hi)
         parent, sptr, sidx = k["symbolic_structure"](n, ptr, idx)
@@ -242,8 +238,7 @@ class BayesTree(CliqueChunks):
         cparent = np.where(parent[last] >= 0, clique_of[np.maximum(parent[last], 0)], -1)
         cl_sep_ptr = sptr[last]
         cl_sep_len = count[last]
-        csep_ptr = np.zeros(ncl + 1, np.int64)
-        np.cumsum(cl_sep_len, out=csep_ptr[1:])
+        csep_ptr = pointers(cl_sep_len)
         csep_idx = sidx[ranges(cl_sep_ptr, cl_sep_len)]
         # every factor at the clique of its first-eliminated pose
         col = np.where(pj >= 0, np.minimum(pi, pj), pi)
@@ -256,16 +251,11 @@ class BayesTree(CliqueChunks):
         vec_clique = np.concatenate([fclique, fclique[pj >= 0]])
         vsort = np.argsort(vec_clique, kind="stable")
         # the orphans, each at the clique of its first-eliminated separator pose
-        if orphans.size:
-            first_sep = np.minimum.reduceat(sep_pos, sep_ptr[:-1]) if sep_pos.size else sep_pos
-            oclique = clique_of[first_sep]
-        else:
-            oclique = np.zeros(0, np.int64)
+        oclique = clique_of[_firsts(sep_pos, sep_ptr)]
         osort = np.argsort(oclique, kind="stable")
         orph_ptr = group_pointers(oclique, ncl)
-        osizes = self.ns[orphans][osort]
-        osep_ptr = np.zeros(orphans.size + 1, np.int64)
-        np.cumsum(osizes, out=osep_ptr[1:])
+        osizes = sep_sizes[osort]
+        osep_ptr = pointers(osizes)
         osep_pos = sep_pos[ranges(sep_ptr[:-1][osort], osizes)]
         nf = last - first + 1
         f, s = nf * d, cl_sep_len * d
@@ -288,19 +278,6 @@ class BayesTree(CliqueChunks):
         stats.cliques = int(ncl)
         stats.factor_entries = int(((f + s) * f).sum())
 
-    @staticmethod
-    def _star_lows(ptr: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        """Return the first-eliminated pose of each separator, once per other pose in it."""
-        if not pos.size:
-            return pos
-        low = np.minimum.reduceat(pos, ptr[:-1])
-        return np.repeat(low, np.diff(ptr))
-
-    @staticmethod
-    def _star_highs(ptr: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        """Return the separators' poses (paired with :meth:`_star_lows`)."""
-        return pos
-
     def _postordered(self, n, lo, hi, order, position, pi, pj, sep_pos):  # noqa: ANN001, ANN202
         """Relabel the top by a postorder of its elimination tree (cliques are runs then)."""
         keep = lo != hi
@@ -315,20 +292,13 @@ class BayesTree(CliqueChunks):
         lo2, hi2 = relabel[lo[keep]], relabel[hi[keep]]
         pi = relabel[pi]
         pj = np.where(pj >= 0, relabel[np.maximum(pj, 0)], -1)
-        sep_pos = relabel[sep_pos]
-        return parent, order, np.minimum(lo2, hi2), np.maximum(lo2, hi2), position, pi, pj, \
-            sep_pos
+        return (order, np.minimum(lo2, hi2), np.maximum(lo2, hi2), position, pi, pj,
+                relabel[sep_pos])
 
     def _gather_updates(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Copy the cached updates ``U, u`` of ``slots`` into one array; return offsets too."""
         s = self.ns[slots] * self.d
-        off, size = offsets(s * s + s)
-        pool = np.empty(max(size, 1))
-        for slot, start, length in zip(slots.tolist(), off.tolist(), (s * s + s).tolist(),
-                                       strict=True):  # a copy per kept subtree
-            chunk, at = self.u_chunks[self.chunk[slot]], self.upd_off[slot]
-            pool[start:start + length] = chunk[at:at + length]
-        return off, pool
+        return self.gather(self.u_chunks, slots, self.upd_off[slots], s * s + s)
 
     def _splice(self, order, first, nf, ns, csep_idx, cparent, out_l, l_off, out_u, u_off,  # noqa: ANN001, PLR0913
                 orphans, oclique, dead) -> None:
@@ -346,20 +316,18 @@ class BayesTree(CliqueChunks):
         np.cumsum(counts[:-1], out=var_start[1:])
         var_vals[ranges(var_start, nf)] = frontal
         var_vals[ranges(var_start + nf, ns)] = sep
-        voff = self.var_pool.append(var_vals)
+        voff = self.var_pool.size
+        self.var_pool.append(var_vals)
         self.parent[slots] = np.where(cparent >= 0, base + cparent, -1)
         self.nf[slots], self.ns[slots] = nf, ns
         self.var_off[slots] = voff + var_start
         self.mat_off[slots] = l_off
         self.upd_off[slots] = u_off
-        self.chunk[slots] = len(self.l_chunks)
-        self.l_chunks.append(out_l)
-        self.u_chunks.append(out_u)
-        self.chunk_live.append(out_l.size + out_u.size)
+        self.chunk[slots] = self.add_chunk(out_l, out_u)
         dying = np.flatnonzero(dead)
-        np.subtract.at(self.chunk_live_array(), self.chunk[dying], self._values(dying))
+        np.subtract.at(self.chunk_live, self.chunk[dying], self._values(dying))
         self.alive[slots] = True
-        self.alive[np.flatnonzero(dead)] = False
+        self.alive[dying] = False
         self.parent[orphans] = base + oclique
         self.var_clique[frontal] = np.repeat(slots, nf)
         self._release_chunks()
@@ -384,31 +352,22 @@ class BayesTree(CliqueChunks):
     def _compact(self) -> None:
         """Drop dead cliques' slots and their pose lists (renumbering the live slots)."""
         live = np.flatnonzero(self.alive[:self.num_slots])
+        n = live.size
         renumber = np.full(self.num_slots, -1, np.int64)
-        renumber[live] = np.arange(live.size)
+        renumber[live] = np.arange(n)
         counts = self.nf[live] + self.ns[live]
-        var = self.var_pool.data[ranges(self.var_off[live], counts)]
-        var_off, _ = offsets(counts)
-        kept = {name: getattr(self, name)[live] for name in self._SLOT_FIELDS}
-        var_clique = np.where(self.var_clique >= 0, renumber[np.maximum(self.var_clique, 0)], -1)
-        chunks = (self.l_chunks, self.u_chunks, self.chunk_live)
-        self.clear_slots()
-        self.l_chunks, self.u_chunks, self.chunk_live = chunks
-        self._grow_slots(live.size)
-        for name, values in kept.items():
-            getattr(self, name)[:live.size] = values
-        parent = kept["parent"]
-        self.parent[:live.size] = np.where(parent >= 0, renumber[np.maximum(parent, 0)], -1)
-        self.var_off[:live.size] = var_off
-        self.alive[:live.size] = True
-        self.var_pool.append(var)
-        self.var_clique = var_clique
-
-    def clear_slots(self) -> None:
-        """Empty the slot table and pools, keeping the pose-to-clique map's length."""
-        var_clique = self.var_clique
-        self.clear()
-        self.var_clique = np.full(var_clique.shape[0], -1, np.int64)
+        self.var_pool.replace(self.var_pool.view()[ranges(self.var_off[live], counts)])
+        for name in self._SLOT_FIELDS:
+            field = getattr(self, name)
+            field[:n] = field[live]
+        self.parent[:n] = np.where(self.parent[:n] >= 0, renumber[np.maximum(self.parent[:n], 0)],
+                                   -1)
+        self.var_off[:n] = offsets(counts)[0]
+        self.alive[:] = False
+        self.alive[:n] = True
+        self.num_slots = n
+        self.var_clique = np.where(self.var_clique >= 0,
+                                   renumber[np.maximum(self.var_clique, 0)], -1)
 
     # ----------------------------------------------------------------- solving
     def top_down(self) -> np.ndarray:
@@ -423,7 +382,7 @@ class BayesTree(CliqueChunks):
         order = self.top_down()
         return self.kernels["back_substitute"](
             self.d, order, self.nf, self.ns, self.var_off, self.chunk, self.mat_off,
-            self.var_pool.data, self._chunk_list(), delta)
+            self.var_pool.view(), self._chunk_list(), delta)
 
     def _chunk_list(self):  # noqa: ANN202 - a list, or numba's typed List of arrays
         """Return the ``L`` chunks as the kernels take them."""
@@ -432,3 +391,8 @@ class BayesTree(CliqueChunks):
         from numba.typed import List
 
         return List(self.l_chunks)
+
+
+def _firsts(positions: np.ndarray, ptr: np.ndarray) -> np.ndarray:
+    """Return the first-eliminated (lowest) position of each run ``ptr[k]:ptr[k+1]``."""
+    return np.minimum.reduceat(positions, ptr[:-1]) if positions.size else positions

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.solver.tree_arrays import EMPTY, offsets
+from graph_slam_backend.solver.tree_arrays import EMPTY, offsets, ranges
 
 __all__ = ["CliqueChunks"]
 
@@ -18,10 +18,36 @@ __all__ = ["CliqueChunks"]
 class CliqueChunks:
     """The chunk bookkeeping of :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`."""
 
-    def chunk_live_array(self) -> np.ndarray:
-        """Return the live values per chunk as an array (written back by the caller)."""
-        self._chunk_live = np.asarray(self.chunk_live, np.int64)
-        return self._chunk_live
+    def clear_chunks(self) -> None:
+        """Forget every chunk."""
+        self.l_chunks: list[np.ndarray] = []
+        self.u_chunks: list[np.ndarray] = []
+        self.chunk_live = np.zeros(0, np.int64)  # floats of live cliques per chunk
+        self.chunk_size = np.zeros(0, np.int64)
+
+    def add_chunk(self, out_l: np.ndarray, out_u: np.ndarray) -> int:
+        """Keep one elimination's arrays (all live); return the chunk's number."""
+        self.l_chunks.append(out_l)
+        self.u_chunks.append(out_u)
+        size = out_l.size + out_u.size
+        self.chunk_live = np.append(self.chunk_live, size)
+        self.chunk_size = np.append(self.chunk_size, size)
+        return len(self.l_chunks) - 1
+
+    def gather(self, chunks: list[np.ndarray], slots: np.ndarray, starts: np.ndarray,
+               sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Copy ``chunks[chunk[slot]][start:start + size]`` of every slot into one array.
+
+        Returns the offset of each slot's values in it, and the array (one gather per
+        chunk involved).
+        """
+        off, total = offsets(sizes)
+        out = np.empty(total)
+        chunk = self.chunk[slots]
+        for c in np.unique(chunk).tolist():
+            sel = np.flatnonzero(chunk == c)
+            out[ranges(off[sel], sizes[sel])] = chunks[c][ranges(starts[sel], sizes[sel])]
+        return off, out
 
     def _values(self, slots: np.ndarray) -> np.ndarray:
         """Return the floats each clique holds in its chunk (``L``, ``y``, ``U``, ``u``)."""
@@ -35,14 +61,11 @@ class CliqueChunks:
         been re-eliminated since) has them copied into one new chunk, so memory stays in
         proportion to the live tree over hours of updates.
         """
-        live = self._chunk_live
-        sizes = np.array([a.size + b.size for a, b in zip(self.l_chunks, self.u_chunks,
-                                                           strict=True)], np.int64)
+        live = self.chunk_live
         for c in np.flatnonzero(live == 0).tolist():
             self.l_chunks[c] = self.u_chunks[c] = EMPTY
-        sparse = np.flatnonzero((live > 0) & (4 * live < sizes))
+        sparse = np.flatnonzero((live > 0) & (4 * live < self.chunk_size))
         sparse = sparse[sparse < len(self.l_chunks) - 1]
-        self.chunk_live = live.tolist()
         if sparse.size:
             self._rehome(sparse)
 
@@ -50,21 +73,11 @@ class CliqueChunks:
         """Copy the live cliques of ``chunks`` into one new chunk; free those chunks."""
         alive = np.flatnonzero(self.alive[:self.num_slots])
         movers = alive[np.isin(self.chunk[alive], chunks)]
-        d = self.d
-        f, s = self.nf[movers] * d, self.ns[movers] * d
-        l_sizes, u_sizes = (f + s) * f + f, s * s + s
-        l_off, l_total = offsets(l_sizes)
-        u_off, u_total = offsets(u_sizes)
-        out_l, out_u = np.empty(l_total), np.empty(u_total)
-        for k, slot in enumerate(movers.tolist()):  # a copy per moved clique
-            c, a, b = self.chunk[slot], self.mat_off[slot], self.upd_off[slot]
-            out_l[l_off[k]:l_off[k] + l_sizes[k]] = self.l_chunks[c][a:a + l_sizes[k]]
-            out_u[u_off[k]:u_off[k] + u_sizes[k]] = self.u_chunks[c][b:b + u_sizes[k]]
+        f, s = self.nf[movers] * self.d, self.ns[movers] * self.d
+        l_off, out_l = self.gather(self.l_chunks, movers, self.mat_off[movers], (f + s) * f + f)
+        u_off, out_u = self.gather(self.u_chunks, movers, self.upd_off[movers], s * s + s)
         for c in chunks.tolist():
             self.l_chunks[c] = self.u_chunks[c] = EMPTY
-            self.chunk_live[c] = 0
-        self.chunk[movers] = len(self.l_chunks)
+        self.chunk_live[chunks] = 0
+        self.chunk[movers] = self.add_chunk(out_l, out_u)
         self.mat_off[movers], self.upd_off[movers] = l_off, u_off
-        self.l_chunks.append(out_l)
-        self.u_chunks.append(out_u)
-        self.chunk_live.append(l_total + u_total)

@@ -59,9 +59,9 @@ from graph_slam_backend.solver.jit import jit as _jit
 from graph_slam_backend.solver.kernel_cache import cache_is_warm, write_warm_stamp
 
 __all__ = ["AVAILABLE", "KERNELS", "back_substitute", "expand_pattern", "factor_cliques",
-           "find_cliques", "postorder", "symbolic_structure", "gradient_blocks", "gradient_values",
-           "hessian_blocks", "hessian_values", "main", "scatter_add", "se2_edges", "se3_edges",
-           "se3_retract", "warm", "weighted_squares"]
+           "find_cliques", "gradient_blocks", "gradient_values", "hessian_blocks",
+           "hessian_values", "main", "postorder", "scatter_add", "se2_edges", "se3_edges",
+           "se3_retract", "symbolic_structure", "warm", "weighted_squares"]
 
 
 def _make_hessian_values(size: int) -> Callable:

@@ -2,10 +2,11 @@
 
 Everything here works on *poses* (one variable of ``d`` scalars each) in elimination
 positions ``0..n-1``; :mod:`~graph_slam_backend.solver.bayes_tree` keeps the tree and calls
-these.  Each kernel is one self-contained loop (no calls between kernels), compiled by numba
-when the compiled kernels are in use (:mod:`~graph_slam_backend.solver.kernel_dispatch`) and
-run as plain Python otherwise (``.py_func``): the same operations in the same order, so the
-two agree to rounding.
+these.  Each kernel is compiled by numba when the compiled kernels are in use
+(:mod:`~graph_slam_backend.solver.kernel_dispatch`) and run as plain Python otherwise
+(``.py_func``): the same operations in the same order, so the two agree to rounding.  The
+two small helpers they call (``_collect_rows``, ``_extend_add``) are compiled whenever numba
+is importable.
 
 Conventions
 -----------
@@ -29,6 +30,17 @@ __all__ = ["back_substitute", "factor_cliques", "find_cliques", "postorder",
 
 
 @_jit
+def _collect_rows(rows, mark, j, buf, cnt):  # noqa: ANN001, ANN202
+    """Append to ``buf[cnt:]`` the ``rows`` not yet marked for column ``j``; return the count."""
+    for r in rows:
+        if mark[r] != j:
+            mark[r] = j
+            buf[cnt] = r
+            cnt += 1
+    return cnt
+
+
+@_jit
 def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
     """Return the elimination tree and the row structure of every column of ``L``.
 
@@ -45,22 +57,11 @@ def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
     sidx = np.empty(cap, np.int64)
     sptr = np.zeros(n + 1, np.int64)
     for j in range(n):
-        cnt = 0
         mark[j] = j
-        for k in range(ptr[j], ptr[j + 1]):
-            r = idx[k]
-            if mark[r] != j:
-                mark[r] = j
-                buf[cnt] = r
-                cnt += 1
+        cnt = _collect_rows(idx[ptr[j]:ptr[j + 1]], mark, j, buf, 0)
         c = head[j]
         while c >= 0:
-            for k in range(sptr[c], sptr[c + 1]):
-                r = sidx[k]
-                if mark[r] != j:
-                    mark[r] = j
-                    buf[cnt] = r
-                    cnt += 1
+            cnt = _collect_rows(sidx[sptr[c]:sptr[c + 1]], mark, j, buf, cnt)
             c = nxt[c]
         rows = np.sort(buf[:cnt])
         start = sptr[j]

@@ -30,8 +30,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from graph_slam_backend.geometry import group
+from graph_slam_backend.graph.growable import GrowableArray
+from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.bayes_tree import BayesTree
 from graph_slam_backend.solver.kernels import RobustKernels
+from graph_slam_backend.solver.ordering import pose_ordering
 from graph_slam_backend.solver.residuals import edge_terms, retract, weighted_squares
 from graph_slam_backend.solver.tree_arrays import FactorBlocks, TreeStats, csc
 
@@ -105,19 +108,12 @@ class IncrementalSmoother:
         g = group(self.dim)
         self.d, self.p = g.TANGENT_SIZE, g.POSE_SIZE
         self.config = config or SmootherConfig()
-        self.theta = np.zeros((0, self.p))
+        self.graph = PoseGraph(self.dim)  # its poses are the linearization points theta
         self.delta = np.zeros((0, self.d))
-        self.fixed = np.zeros(0, bool)
-        self.edge_i = np.zeros(0, np.int64)
-        self.edge_j = np.zeros(0, np.int64)
-        self.measurements = np.zeros((0, self.p))
-        self.information = np.zeros((0, self.d, self.d))
-        self.kind = np.zeros(0, np.int8)
-        self.weights = np.zeros(0)
+        self._weights = GrowableArray((), float)  # per edge, the IRLS weight linearized with
+        self._marked = GrowableArray((), bool)  # per pose: re-eliminate at the next update
         self.tree = BayesTree(self.d)
-        self._marked = np.zeros(0, bool)
-        self._constrained = np.zeros(0, np.int64)
-        self._new_poses = np.zeros(0, np.int64)
+        self._new_poses = np.zeros(0, np.int64)  # ordered last at the next update
         self._updates = 0
         self._full_next = True
         self.failed = False  # set by a caller whose update raised: the state is not usable
@@ -126,55 +122,92 @@ class IncrementalSmoother:
     @property
     def num_poses(self) -> int:
         """Poses held (fixed ones included)."""
-        return self.theta.shape[0]
+        return self.graph.num_poses
 
     @property
     def num_edges(self) -> int:
         """Edges held."""
-        return self.edge_i.shape[0]
+        return self.graph.num_edges
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The linearization points, ``(N, pose_size)`` (a view)."""
+        return self.graph.poses
+
+    @property
+    def fixed(self) -> np.ndarray:
+        """Which poses are held fixed."""
+        return self.graph.fixed
+
+    @property
+    def edge_i(self) -> np.ndarray:
+        """Older pose of every edge."""
+        return self.graph.edge_i
+
+    @property
+    def edge_j(self) -> np.ndarray:
+        """Newer pose of every edge."""
+        return self.graph.edge_j
+
+    @property
+    def measurements(self) -> np.ndarray:
+        """Edge measurements."""
+        return self.graph.measurements
+
+    @property
+    def information(self) -> np.ndarray:
+        """Edge information matrices."""
+        return self.graph.information
+
+    @property
+    def kind(self) -> np.ndarray:
+        """Edge kinds (:class:`~graph_slam_backend.graph.pose_graph.EdgeKind`)."""
+        return self.graph.edge_kind
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Per edge, the robust-kernel weight its linearization used."""
+        return self._weights.view()
 
     def add_poses(self, poses: np.ndarray, fixed: np.ndarray | None = None) -> None:
         """Append poses (their initial estimate); ``fixed`` marks those held constant."""
         poses = np.asarray(poses, float).reshape(-1, self.p)
         k = poses.shape[0]
         fixed = np.zeros(k, bool) if fixed is None else np.asarray(fixed, bool).reshape(k)
-        self.theta = np.concatenate([self.theta, poses])
+        self.graph.add_poses(poses, fixed=fixed)
         self.delta = np.concatenate([self.delta, np.zeros((k, self.d))])
-        self.fixed = np.concatenate([self.fixed, fixed])
-        self._marked = np.concatenate([self._marked, ~fixed])
+        self._marked.append(~fixed)
         self._new_poses = np.arange(self.num_poses - k, self.num_poses)
         self.tree.resize(self.num_poses)
 
     def add_edges(self, edge_i: np.ndarray, edge_j: np.ndarray, measurements: np.ndarray,
                   information: np.ndarray, kind: np.ndarray) -> None:
-        """Append edges (pose indices must exist); their poses are re-eliminated next."""
-        edge_i, edge_j = np.asarray(edge_i, np.int64), np.asarray(edge_j, np.int64)
-        if edge_i.size and (max(edge_i.max(), edge_j.max()) >= self.num_poses
-                            or min(edge_i.min(), edge_j.min()) < 0):
-            raise IndexError("an edge refers to a pose the smoother does not hold")
-        self.edge_i = np.concatenate([self.edge_i, edge_i])
-        self.edge_j = np.concatenate([self.edge_j, edge_j])
-        self.measurements = np.concatenate([self.measurements,
-                                            np.asarray(measurements, float).reshape(-1, self.p)])
-        self.information = np.concatenate(
-            [self.information, np.asarray(information, float).reshape(-1, self.d, self.d)])
-        self.kind = np.concatenate([self.kind, np.asarray(kind, np.int8).reshape(-1)])
-        self.weights = np.concatenate([self.weights, np.ones(edge_i.size)])
-        touched = np.unique(np.concatenate([edge_i, edge_j]))
-        self._marked[touched] = True
-        self._constrained = self._new_poses
+        """Append edges (pose indices must exist); their poses are re-eliminated next.
+
+        The information matrices are taken as they are (the back-end checked them; a g2o
+        file's indefinite ones were repaired or accepted on load).
+        """
+        new = self.graph.add_edges(edge_i, edge_j, measurements, information, kind,
+                                   check_definite=False)
+        self._weights.append(np.ones(new.size))
+        self._mark_edges(new)
 
     def remove_edges(self, edges: np.ndarray) -> None:
         """Remove edges (indices into the current list); their poses are re-eliminated."""
         edges = np.unique(np.asarray(edges, np.int64))
         if not edges.size:
             return
-        self._marked[self.edge_i[edges]] = True
-        self._marked[self.edge_j[edges]] = True
+        self._mark_edges(edges)
         keep = np.ones(self.num_edges, bool)
         keep[edges] = False
-        for name in ("edge_i", "edge_j", "measurements", "information", "kind", "weights"):
-            setattr(self, name, getattr(self, name)[keep])
+        self.graph.remove_edges(edges)
+        self._weights.keep(keep)
+
+    def _mark_edges(self, edges: np.ndarray) -> None:
+        """Mark the poses of ``edges`` (indices or a mask) for re-elimination."""
+        marked = self._marked.view()
+        marked[self.edge_i[edges]] = True
+        marked[self.edge_j[edges]] = True
 
     def estimate(self) -> np.ndarray:
         """Return the estimate ``theta [+] delta``, shape ``(N, pose_size)``."""
@@ -237,9 +270,7 @@ class IncrementalSmoother:
         self.delta[over] = 0.0
         moved = np.zeros(self.num_poses, bool)
         moved[over] = True
-        touching = moved[self.edge_i] | moved[self.edge_j]
-        self._marked[self.edge_i[touching]] = True
-        self._marked[self.edge_j[touching]] = True
+        self._mark_edges(moved[self.edge_i] | moved[self.edge_j])
         return int(over.size)
 
     def _reweight(self, squares: np.ndarray) -> int:
@@ -249,8 +280,7 @@ class IncrementalSmoother:
         _, weights = self.objective(squares)
         moved = np.abs(weights - self.weights) > self.config.weight_threshold
         self.weights[moved] = weights[moved]
-        self._marked[self.edge_i[moved]] = True
-        self._marked[self.edge_j[moved]] = True
+        self._mark_edges(moved)
         return int(moved.sum())
 
     # --------------------------------------------------------------- updating
@@ -263,20 +293,20 @@ class IncrementalSmoother:
             marked = np.flatnonzero(free)
             report.full = True
         else:
-            marked = np.flatnonzero(self._marked & free)
+            marked = np.flatnonzero(self._marked.view() & free)
         if marked.size:
             stats = self.tree.eliminate(marked, free, self._factors_in,
                                         self._constrained_order())
             report.stats.append(stats)
             report.eliminated_poses += stats.poses
             report.eliminated_cliques += stats.cliques
-        self._marked[:] = False
+        self._marked.view()[:] = False
         self.delta = self.tree.solve(self.num_poses)
 
     def _constrained_order(self) -> np.ndarray:
         """Return the constrained poses (the newest ones), the newest free pose last."""
         newest = np.flatnonzero(~self.fixed)[-1:] if self.num_poses else np.zeros(0, np.int64)
-        cons = self._constrained[self._constrained != (newest[0] if newest.size else -1)]
+        cons = self._new_poses[self._new_poses != (newest[0] if newest.size else -1)]
         return np.concatenate([cons, newest]).astype(np.int64)
 
     def update(self, relinearize_threshold: float | None = None) -> UpdateReport:
@@ -302,7 +332,7 @@ class IncrementalSmoother:
             report.reweighted += self._reweight(squares)
             relinearized = self._relinearize(cfg.max_relinearized, threshold)
             report.relinearized += relinearized
-            if round_ and not (relinearized or self._marked.any()):
+            if round_ and not (relinearized or self._marked.view().any()):
                 break
             self._eliminate(report, full=full and round_ == 0)
             report.rounds += 1
@@ -333,7 +363,8 @@ class IncrementalSmoother:
             new = self.objective(self.squared_errors(self.estimate()))[0]
             report.chi2_history.append(new)
             if not new <= chi2:  # a Gauss-Newton step that climbed: keep the better one
-                self.theta, self.delta = previous_theta, previous_delta
+                self.graph.set_poses(previous_theta)
+                self.delta = previous_delta
                 self._full_next = True
                 break
             decrease, chi2 = chi2 - new, new
@@ -354,8 +385,6 @@ class IncrementalSmoother:
 
 def fresh_fill(smoother: IncrementalSmoother) -> int:
     """Return the factor entries a fresh AMD ordering of the whole graph would give."""
-    from graph_slam_backend.solver.ordering import pose_ordering
-
     free = ~smoother.fixed
     index = np.full(smoother.num_poses, -1, np.int64)
     index[free] = np.arange(int(free.sum()))

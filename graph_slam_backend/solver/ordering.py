@@ -25,15 +25,13 @@ def _lower_blocks(blocks: BlockStructure) -> tuple[np.ndarray, np.ndarray]:
     return blocks.block_row[lower].astype(np.int64), blocks.block_col[lower].astype(np.int64)
 
 
-def _amd_order(blocks: BlockStructure) -> np.ndarray | None:
-    """AMD through cvxopt on the node graph, or ``None`` when cvxopt is not importable."""
+def _amd(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
+    """AMD through cvxopt on a lower pattern, or ``None`` when cvxopt is not importable."""
     try:
         import cvxopt
         import cvxopt.amd
     except ImportError:
         return None
-    rows, cols = _lower_blocks(blocks)
-    n = blocks.num_free
     graph = cvxopt.spmatrix(1.0, cvxopt.matrix(rows), cvxopt.matrix(cols), (n, n))
     return np.asarray(cvxopt.amd.order(graph, uplo="L"), dtype=np.int64).reshape(-1)
 
@@ -82,7 +80,7 @@ def node_ordering(blocks: BlockStructure, method: str = "auto") -> np.ndarray:
     if blocks.num_free == 0:
         return np.zeros(0, np.int64)
     if method != "mmd":
-        order = _amd_order(blocks)
+        order = _amd(blocks.num_free, *_lower_blocks(blocks))
         if order is not None:
             return order
         if method == "amd":
@@ -106,15 +104,11 @@ def pose_ordering(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return np.arange(n, dtype=np.int64)
     rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
     keep = rows != cols
-    lo = np.minimum(rows[keep], cols[keep])
-    hi = np.maximum(rows[keep], cols[keep])
     diagonal = np.arange(n, dtype=np.int64)
-    lo, hi = np.concatenate([lo, diagonal]), np.concatenate([hi, diagonal])
-    try:
-        import cvxopt
-        import cvxopt.amd
-    except ImportError:
-        structure = sp.csc_matrix((np.ones(lo.size), (hi, lo)), shape=(n, n))
-        return minimum_degree((structure + structure.T).tocsc())
-    graph = cvxopt.spmatrix(1.0, cvxopt.matrix(hi), cvxopt.matrix(lo), (n, n))
-    return np.asarray(cvxopt.amd.order(graph, uplo="L"), dtype=np.int64).reshape(-1)
+    lo = np.concatenate([np.minimum(rows[keep], cols[keep]), diagonal])
+    hi = np.concatenate([np.maximum(rows[keep], cols[keep]), diagonal])
+    order = _amd(n, hi, lo)
+    if order is not None:
+        return order
+    structure = sp.csc_matrix((np.ones(lo.size), (hi, lo)), shape=(n, n))
+    return minimum_degree((structure + structure.T).tocsc())

@@ -91,14 +91,6 @@ def linearize_se3(xi: np.ndarray, xj: np.ndarray, z: np.ndarray
     return e, a, b
 
 
-def _compiled_edges(kernels, graph: PoseGraph, poses: np.ndarray,  # noqa: ANN001 - a module
-                    jacobians: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Return errors and (or empty) Jacobians of every edge from the compiled kernels."""
-    fn = kernels.se2_edges if graph.dim == 2 else kernels.se3_edges
-    return fn(kernel_floats(poses), kernel_indices(graph.edge_i), kernel_indices(graph.edge_j),
-              kernel_floats(graph.measurements), jacobians)
-
-
 def edge_terms(dim: int, poses: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray,
                z: np.ndarray, jacobians: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return errors and (when asked, else empty) Jacobians of edges given as arrays."""
@@ -118,24 +110,14 @@ def edge_terms(dim: int, poses: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarr
 def edge_errors(graph: PoseGraph, poses: np.ndarray | None = None) -> np.ndarray:
     """Return the error of every edge at ``poses`` (default: the graph's estimate)."""
     x = graph.poses if poses is None else poses
-    kernels = compiled()
-    if kernels is not None:
-        return _compiled_edges(kernels, graph, x, False)[0]
-    xi, xj = x[graph.edge_i], x[graph.edge_j]
-    fn = errors_se2 if graph.dim == 2 else errors_se3
-    return fn(xi, xj, graph.measurements)
+    return edge_terms(graph.dim, x, graph.edge_i, graph.edge_j, graph.measurements, False)[0]
 
 
 def linearize(graph: PoseGraph, poses: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return errors and Jacobians ``A, B`` of every edge at ``poses``."""
     x = graph.poses if poses is None else poses
-    kernels = compiled()
-    if kernels is not None:
-        return _compiled_edges(kernels, graph, x, True)
-    xi, xj = x[graph.edge_i], x[graph.edge_j]
-    fn = linearize_se2 if graph.dim == 2 else linearize_se3
-    return fn(xi, xj, graph.measurements)
+    return edge_terms(graph.dim, x, graph.edge_i, graph.edge_j, graph.measurements, True)
 
 
 def evaluate(graph: PoseGraph, poses: np.ndarray, jacobians: bool = True

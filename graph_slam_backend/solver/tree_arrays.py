@@ -1,4 +1,4 @@
-"""Arrays of the Bayes tree: factor blocks to assemble, growable buffers, index helpers."""
+"""Arrays of the Bayes tree: factor blocks to assemble, reports, index helpers."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EMPTY", "FactorBlocks", "Growable", "TreeStats", "csc", "depths", "group_pointers",
-           "lower_blocks", "offsets", "ranges"]
+__all__ = ["EMPTY", "FactorBlocks", "TreeStats", "csc", "depths", "group_pointers", "lower_blocks",
+           "offsets", "pointers", "ranges"]
 
 
 def ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -48,29 +48,6 @@ class TreeStats:
     factor_entries: int = 0
 
 
-class Growable:
-    """A 1D numpy buffer that grows by doubling (amortized appends)."""
-
-    def __init__(self, dtype: type) -> None:
-        self.data = np.zeros(1024, dtype)
-        self.size = 0
-
-    def append(self, values: np.ndarray) -> int:
-        start = self.size
-        end = start + values.shape[0]
-        if end > self.data.shape[0]:
-            grown = np.zeros(max(2 * self.data.shape[0], end), self.data.dtype)
-            grown[:start] = self.data[:start]
-            self.data = grown
-        self.data[start:end] = values
-        self.size = end
-        return start
-
-    def reserve(self, count: int) -> int:
-        """Make room for ``count`` more values; return where they start."""
-        return self.append(np.zeros(count, self.data.dtype))
-
-
 def depths(parent: np.ndarray) -> np.ndarray:
     """Return each node's depth in a forest by pointer doubling (``log2(depth)`` rounds)."""
     depth = (parent >= 0).astype(np.int64)
@@ -99,16 +76,19 @@ def offsets(sizes: np.ndarray) -> tuple[np.ndarray, int]:
 def csc(n: int, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(ptr, idx)``: for each column ``lo``, its rows ``hi`` (``hi > lo``)."""
     order = np.argsort(lo, kind="stable")
-    ptr = np.zeros(n + 1, np.int64)
-    np.cumsum(np.bincount(lo, minlength=n), out=ptr[1:])
-    return ptr, np.ascontiguousarray(hi[order], dtype=np.int64)
+    return group_pointers(lo, n), np.ascontiguousarray(hi[order], dtype=np.int64)
+
+
+def pointers(sizes: np.ndarray) -> np.ndarray:
+    """Return CSR-style pointers ``(len + 1,)`` of consecutive runs of ``sizes``."""
+    ptr = np.zeros(sizes.shape[0] + 1, np.int64)
+    np.cumsum(sizes, out=ptr[1:])
+    return ptr
 
 
 def group_pointers(groups: np.ndarray, count: int) -> np.ndarray:
     """Return CSR-style pointers of items sorted by ``groups`` (``0..count-1``)."""
-    ptr = np.zeros(count + 1, np.int64)
-    np.cumsum(np.bincount(groups, minlength=count), out=ptr[1:])
-    return ptr
+    return pointers(np.bincount(groups, minlength=count))
 
 
 def lower_blocks(blocks: FactorBlocks, pi: np.ndarray, pj: np.ndarray, clique: np.ndarray
