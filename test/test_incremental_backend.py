@@ -27,7 +27,7 @@ STEP_NS = 100_000_000
 def _stream(wrong: float) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray]]]:
     graph = simulate(SimulationConfig(num_poses=400, seed=5)).graph
     if wrong:
-        graph = add_wrong_closures(graph, wrong, seed=2)
+        graph, _ = add_wrong_closures(graph, wrong, seed=2)
     odometry = np.flatnonzero(graph.edge_kind == EdgeKind.ODOMETRY)
     steps = graph.measurements[odometry[np.argsort(graph.edge_j[odometry])]]
     poses = [np.zeros(3)]
@@ -61,8 +61,6 @@ def _run(optimizer: str, wrong: float, every: int = 25) -> Backend:
 
 
 @pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: auto is the batch optimizer")
-@pytest.mark.xfail(strict=True, reason="known shortfall (issue 11): the refinement ends about "
-                   "2e-6 above the batch chi2 on this stream, poses 1e-4 apart")
 @pytest.mark.parametrize("wrong", [0.0, 0.2])
 def test_incremental_timer_ends_at_the_batch_estimate(wrong: float) -> None:
     batch = _run("batch", wrong)

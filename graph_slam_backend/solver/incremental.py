@@ -273,12 +273,16 @@ class IncrementalSmoother:
         self._mark_edges(moved[self.edge_i] | moved[self.edge_j])
         return int(over.size)
 
-    def _reweight(self, squares: np.ndarray) -> int:
-        """Take the kernels' weights at the estimate; mark the edges whose weight moved."""
+    def _reweight(self, squares: np.ndarray, threshold: float) -> int:
+        """Take the kernels' weights at the estimate; mark the edges whose weight moved.
+
+        Only weights that moved by more than ``threshold`` are taken (``weight_threshold`` in
+        an update; 0 in the refinement, whose fixed point must be the robust optimum).
+        """
         if not self.config.kernels.active:
             return 0
         _, weights = self.objective(squares)
-        moved = np.abs(weights - self.weights) > self.config.weight_threshold
+        moved = np.abs(weights - self.weights) > threshold
         self.weights[moved] = weights[moved]
         self._mark_edges(moved)
         return int(moved.sum())
@@ -329,7 +333,7 @@ class IncrementalSmoother:
                 break
             squares = self.squared_errors(self.estimate())
             report.chi2_history.append(self.objective(squares)[0])
-            report.reweighted += self._reweight(squares)
+            report.reweighted += self._reweight(squares, cfg.weight_threshold)
             relinearized = self._relinearize(cfg.max_relinearized, threshold)
             report.relinearized += relinearized
             if round_ and not (relinearized or self._marked.view().any()):
@@ -357,7 +361,7 @@ class IncrementalSmoother:
             previous_theta, previous_delta = self.theta.copy(), self.delta.copy()
             self._relinearize(0, 0.0)
             squares = self.squared_errors(self.theta)
-            self._reweight(squares)
+            report.reweighted += self._reweight(squares, 0.0)
             self._eliminate(report)
             report.rounds += 1
             new = self.objective(self.squared_errors(self.estimate()))[0]
