@@ -180,7 +180,8 @@
     # (0: up to max_iterations). Not while the consistency gate has new closures to judge (it
     # judges at a converged estimate). The estimate is refined to convergence (up to
     # max_iterations) by the next timer optimization that finds nothing new, and by
-    # ~/optimize.
+    # ~/optimize. Incremental optimizer: update rounds per tick (0: up to 3, a second only
+    # after a correction that spread far), gate or not.
     tick_max_iterations: 0
     # A timer optimization on new data stops once an iteration lowers chi2 by less than this
     # fraction, or the next one is predicted to (1e-9: the solver's own precision at every
@@ -190,12 +191,12 @@
     tick_relative_tolerance: 0.001
     # Wall time (s) per timer optimization while new data keeps arriving: the solver stops
     # after the iteration whose successor would end past it (at least one runs); not while the
-    # gate has new closures to judge; refined to convergence as for tick_max_iterations. .inf:
-    # no budget.
+    # gate has new closures to judge; refined to convergence as for tick_max_iterations; the
+    # incremental optimizer's rounds too. .inf: no budget.
     optimization_time_budget: .inf
     # Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or 'auto'
     # (incremental when the compiled kernels are in use). One of: auto, incremental, batch.
-    optimizer: "batch"
+    optimizer: "auto"
     # Incremental: a keyframe whose correction has a component above this (m, rad) is
     # relinearized.
     relinearize_threshold: 0.1

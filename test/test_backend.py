@@ -797,12 +797,19 @@ def test_outputs_map_to_odom_corrected_pose_segments(dim):
     np.testing.assert_allclose(seg.odometry[0, 1], seg.positions[1])
 
 
+# The incremental optimizer's marginal is its Bayes tree's root at the linearization points,
+# which the refinement leaves within a last Gauss-Newton step of the estimate.
+OPTIMIZER_TOLERANCES = {"batch": (1e-9, 1e-15), "incremental": (1e-6, 1e-9)}  # rtol, atol
+
+
+@pytest.mark.parametrize("optimizer", ["batch", "incremental"])
 @pytest.mark.parametrize("dim", DIMS)
-def test_corrected_pose_covariance_at_a_keyframe_is_the_marginal(dim):
+def test_corrected_pose_covariance_at_a_keyframe_is_the_marginal(dim, optimizer):
     from graph_slam_backend.solver.marginals import marginal_covariances
 
     odom, _, loops, odo_cov, loop_cov = simulated_run(dim, n=160)
-    b = Backend(config(dim, keyframe_distance=0.0))
+    b = Backend(config(dim, keyframe_distance=0.0, optimizer=optimizer))
+    rtol, atol = OPTIMIZER_TOLERANCES[optimizer]
     for m in range(100):
         b.add_odometry(T0 + m * DT, pose_to_pose7(odom[m], dim), to_cov6(odo_cov, dim))
     for i, j, z in loops:
@@ -816,10 +823,11 @@ def test_corrected_pose_covariance_at_a_keyframe_is_the_marginal(dim):
     _, _, cov6 = b.corrected_pose()
     marginal = marginal_covariances(b.graph, [b.num_keyframes - 1])[0]
     if dim == 2:  # 2D marginals are along the map axes already
-        np.testing.assert_allclose(cov6[np.ix_([0, 1, 5], [0, 1, 5])], marginal, rtol=1e-9)
+        np.testing.assert_allclose(cov6[np.ix_([0, 1, 5], [0, 1, 5])], marginal, rtol=rtol,
+                                   atol=atol)
     else:  # body frame, g2o parameterization -> map axes, ROS parameterization
         expected = body_to_parent(g2o_to_ros_covariance(marginal), b.keyframe_poses()[-1], 3)
-        np.testing.assert_allclose(cov6, expected, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(cov6, expected, rtol=rtol, atol=atol)
 
 
 # ----------------------------------------------------------------------------- persistence
@@ -1012,11 +1020,18 @@ def test_defaults_keep_a_wrong_closure_from_wrecking_the_map(dim, caplog):
     assert np.abs(lsq.keyframe_poses()[:, :2] - clean.keyframe_poses()[:, :2]).max() > 0.1
 
 
+# Both optimizers end at the optimum without the closure: batch repeats the reference run,
+# the incremental one reaches it by its own Gauss-Newton path (to the solver's tolerance).
+OPTIMIZER_ATOL = {"batch": 1e-9, "incremental": 1e-6}
+
+
+@pytest.mark.parametrize("optimizer", ["batch", "incremental"])
 @pytest.mark.parametrize("dim", DIMS)
 @pytest.mark.parametrize("kernel", ["none", "dcs"])
-def test_gate_removes_a_contradicting_closure_and_keeps_the_estimate_without_it(dim, kernel):
+def test_gate_removes_a_contradicting_closure_and_keeps_the_estimate_without_it(dim, kernel,
+                                                                               optimizer):
     b, odom = backend_with_loop(dim)
-    b.config = b.config.replace(loop_closure_kernel=kernel)
+    b.apply_config(b.config.replace(loop_closure_kernel=kernel, optimizer=optimizer))
     assert b.optimize_now().accepted
     start = b.keyframe_poses()
     without = b.graph.copy()
@@ -1035,7 +1050,7 @@ def test_gate_removes_a_contradicting_closure_and_keeps_the_estimate_without_it(
     # the estimate is the optimization of the graph without it, from the pre-run estimate
     without.set_poses(start)
     expected = optimize(without, b.solver_config()).poses
-    np.testing.assert_allclose(b.keyframe_poses(), expected, atol=1e-9)
+    np.testing.assert_allclose(b.keyframe_poses(), expected, atol=OPTIMIZER_ATOL[optimizer])
     # the bookkeeping that refers to edges follows the renumbering
     kf_edges = b._keyframes.edge_into.view()[1:]
     assert (b.graph.edge_kind[kf_edges] == EdgeKind.ODOMETRY).all()
@@ -1179,6 +1194,7 @@ def test_save_load_keeps_closure_stamps_and_gate_state(dim, tmp_path):
 @pytest.mark.parametrize("dim", DIMS)
 def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
     b, _ = backend_with_loop(dim)
+    b.apply_config(b.config.replace(optimizer="batch"))  # the faults go into snapshot.graph
     b.optimize_now()
     good = graph_state(b)
     failed = b.counters["optimizations_failed"]
@@ -1247,7 +1263,7 @@ def test_strict_dcs_drops_correct_closures_after_a_long_loop():
     DCS ignores the first closures of a long 3D loop and the gate then removes them."""
     dim = 3
     truth, odom, loops, odo_cov, loop_cov = big_loop(dim)
-    b = Backend(config(dim, loop_closure_kernel_width=1.0))
+    b = Backend(config(dim, loop_closure_kernel_width=1.0, optimizer="batch"))
     at = {j: (i, z) for i, j, z in loops}
     for m in range(odom.shape[0]):
         b.add_odometry(T0 + m * DT, pose_to_pose7(odom[m], dim), to_cov6(odo_cov, dim))

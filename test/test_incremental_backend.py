@@ -39,11 +39,12 @@ def _stream(wrong: float) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray]]
     return np.array(poses), closures
 
 
-def _run(optimizer: str, wrong: float, every: int = 25) -> Backend:
+def _run(optimizer: str, wrong: float, every: int = 25, ticks: list | None = None,
+         **overrides) -> Backend:
     backend = Backend(BackendConfig(keyframe_distance=0.0, keyframe_angle=0.0,
                                     optimizer=optimizer, max_linear_speed=float("inf"),
                                     max_angular_speed=float("inf"),
-                                    max_step_mahalanobis=float("inf")))
+                                    max_step_mahalanobis=float("inf"), **overrides))
     poses, closures = _stream(wrong)
     by_newer: dict[int, list] = {}
     for i, j, z in closures:
@@ -55,7 +56,9 @@ def _run(optimizer: str, wrong: float, every: int = 25) -> Backend:
                                      pose_to_pose7(z, 2), COV)
         if k and k % every == 0:
             snapshot = backend.prepare_optimization(full=False)
-            backend.apply_optimization(snapshot, run_optimization(snapshot))
+            summary = backend.apply_optimization(snapshot, run_optimization(snapshot))
+            if ticks is not None:
+                ticks.append(summary)
     backend.optimize_now()
     return backend
 
@@ -84,3 +87,25 @@ def test_a_removed_closure_outside_the_smoother_rebuilds_it() -> None:
     summary = backend.optimize_now()
     assert summary.accepted and link.rebuilds == rebuilds + 1
     assert link.smoother.num_edges == backend.graph.num_edges
+
+
+def test_corrected_pose_takes_the_root_marginal_of_the_tree() -> None:
+    batch = _run("batch", 0.0)
+    incremental = _run("incremental", 0.0)
+    store = incremental._keyframes
+    assert store.marginal_hint is not None
+    assert store.marginal_hint[0] == (store.estimate_version, store.closure_version)
+    assert store.marginal_hint[1] == incremental.num_keyframes - 1
+    ours, theirs = incremental.corrected_pose(), batch.corrected_pose()
+    np.testing.assert_allclose(ours.pose, theirs.pose, atol=1e-6)
+    np.testing.assert_allclose(ours.covariance, theirs.covariance, rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("limit", [{"tick_max_iterations": 1},
+                                   {"optimization_time_budget": 1e-9}])
+def test_tick_limits_cap_the_rounds_of_an_update(limit: dict) -> None:
+    free, capped = [], []
+    _run("incremental", 0.0, ticks=free, loop_closure_max_error=0.0)
+    _run("incremental", 0.0, ticks=capped, loop_closure_max_error=0.0, **limit)
+    assert max(t.iterations for t in free) > 1  # a loop closing takes a second round
+    assert all(t.accepted and t.iterations == 1 for t in capped)

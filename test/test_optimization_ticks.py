@@ -1,4 +1,7 @@
-"""Timer optimizations with per-tick limits, and the refinement that follows them."""
+"""Timer optimizations of the batch optimizer with per-tick limits, and the refinement after.
+
+The incremental optimizer's ticks are tested in ``test_incremental_backend.py``.
+"""
 
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ def _drifting_loop(backend: Backend, laps: float = 1.0, n: int = 60) -> None:
 
 def _backend(**overrides) -> Backend:
     return Backend(BackendConfig(keyframe_distance=0.0, keyframe_angle=0.0,
-                                 loop_closure_max_error=0.0, **overrides))
+                                 loop_closure_max_error=0.0, optimizer="batch", **overrides))
 
 
 def _tick(backend: Backend, full: bool = False):
@@ -116,7 +119,8 @@ def test_time_budget_predicts_the_next_iteration_from_the_longest():
 
 def test_new_closures_for_the_gate_lift_the_tick_limits():
     backend = Backend(BackendConfig(keyframe_distance=0.0, keyframe_angle=0.0,
-                                    loop_closure_max_error=10.0, tick_max_iterations=1))
+                                    loop_closure_max_error=10.0, tick_max_iterations=1,
+                                    optimizer="batch"))
     _drifting_loop(backend)
     snapshot, summary = _tick(backend)  # the gate judges the 3 closures: no iteration cap
     assert snapshot.tick and snapshot.solver_config.max_iterations > 1

@@ -47,12 +47,11 @@ MIN_AUTOSAVE_PERIOD = 1.0
 KERNELS = ("none", "huber", "cauchy", "dcs")
 
 @dataclass
-class BackendConfig:
-    """All back-end parameters, validated on construction.
+class _StreamParameters:
+    """The first part of the table: frames, problem, keyframes, odometry, closures, robustness.
 
-    Use :func:`dataclasses.replace` (or :meth:`replace`) to derive a modified
-    configuration; it is validated again.  Lists are stored as lists of ``float`` so
-    they map onto ROS ``double[]`` parameters.
+    A base of :class:`BackendConfig` only so that the table stays readable in two classes;
+    its fields come first in :func:`dataclasses.fields` (and in the parameters file).
     """
 
     map_frame: str = _param(
@@ -288,6 +287,19 @@ class BackendConfig:
         "loops when covariances are calibrated; admits wrong closures that the map's "
         "uncertainty cannot yet refute (see graph_slam_backend.solver.consistency).",
     )
+
+
+@dataclass
+class BackendConfig(_StreamParameters):
+    """All back-end parameters, validated on construction.
+
+    The fields are those of the stream part (:class:`_StreamParameters`) then those below
+    (input limits, covariance limits, optimization, resume, ROS node).  Use
+    :func:`dataclasses.replace` (or :meth:`replace`) to derive a modified configuration;
+    it is validated again.  Lists are stored as lists of ``float`` so they map onto ROS
+    ``double[]`` parameters.
+    """
+
     max_translation: float = _param(
         1.0e6,
         "Largest accepted absolute value (m) of any translation component of an input "
@@ -320,7 +332,8 @@ class BackendConfig:
         "arriving (0: up to max_iterations). Not while the consistency gate has new closures "
         "to judge (it judges at a converged estimate). The estimate is refined to "
         "convergence (up to max_iterations) by the next timer optimization that finds "
-        "nothing new, and by ~/optimize.",
+        "nothing new, and by ~/optimize. Incremental optimizer: update rounds per tick (0: "
+        "up to 3, a second only after a correction that spread far), gate or not.",
         minimum=0,
     )
     tick_relative_tolerance: float = _param(
@@ -338,11 +351,11 @@ class BackendConfig:
         "Wall time (s) per timer optimization while new data keeps arriving: the solver "
         "stops after the iteration whose successor would end past it (at least one runs); "
         "not while the gate has new closures to judge; refined to convergence as for "
-        "tick_max_iterations. .inf: no budget.",
+        "tick_max_iterations; the incremental optimizer's rounds too. .inf: no budget.",
         positive=True, allow_inf=True,
     )
     optimizer: str = _param(
-        "batch", "Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or "
+        "auto", "Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or "
         "'auto' (incremental when the compiled kernels are in use).", choices=OPTIMIZERS)
     relinearize_threshold: float = _param(
         0.1, "Incremental: a keyframe whose correction has a component above this (m, rad) "

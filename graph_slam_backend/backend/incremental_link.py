@@ -131,7 +131,7 @@ def _result(job: IncrementalJob, chi2_initial: float, history: list[float], roun
         linear_solver="bayes_tree", checked_edges=job.new_closures,
         rejected_edges=np.asarray(rejected, np.int64)[order],
         rejected_distances=np.asarray(distances, float)[order],
-        gate_solves=0)
+        gate_solves=0, last_marginal=sm.last_marginal())
 
 
 def _distances(sm: IncrementalSmoother, local: np.ndarray) -> np.ndarray:

@@ -75,6 +75,10 @@ class KeyframeStore:
         Changes whenever the set of loop closures changes.
     removal_version
         :attr:`version` at the last edge removal (older snapshots are stale).
+    marginal_hint
+        ``((estimate_version, closure_version), keyframe, covariance)`` from the
+        incremental optimizer (the root of its Bayes tree), or ``None``; valid while the
+        versions match.
     newest_stamp
         Stamp of the last keyframe as a plain int (``None``: no keyframe yet), for the
         per-message path.
@@ -107,6 +111,7 @@ class KeyframeStore:
         self.estimate_version = 0
         self.closure_version = 0
         self.removal_version = 0
+        self.marginal_hint: tuple[tuple[int, int], int, np.ndarray] | None = None
         self.newest_stamp: int | None = None
 
     # ----------------------------------------------------------------- keyframes

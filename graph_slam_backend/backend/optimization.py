@@ -287,8 +287,16 @@ class OptimizationCycle(BackendPart):
         )
 
     def _smoother_config(self) -> SmootherConfig:
-        """Return the incremental optimizer's settings from the configuration."""
-        return SmootherConfig(relinearize_threshold=self.config.relinearize_threshold,
+        """Return the incremental optimizer's settings from the configuration.
+
+        ``tick_max_iterations`` (when set) caps its rounds per update and
+        ``optimization_time_budget`` their time, gate or not: the gate re-judges a failing
+        closure after confirming updates (:mod:`.incremental_link`).
+        """
+        cfg = self.config
+        return SmootherConfig(relinearize_threshold=cfg.relinearize_threshold,
+                              max_rounds=cfg.tick_max_iterations or SmootherConfig.max_rounds,
+                              time_budget=cfg.optimization_time_budget,
                               kernels=self.solver_config().kernels)
 
     def _screen_aliased(self, graph: PoseGraph) -> None:
@@ -353,6 +361,11 @@ class OptimizationCycle(BackendPart):
             return summary
         summary.edges = snapshot.graph.num_edges - int(rejected.size)
         summary.rebased = self._store.set_estimate(poses)
+        marginal = getattr(result, "last_marginal", None)
+        store = self._store
+        store.marginal_hint = None if marginal is None else (
+            (store.estimate_version, store.closure_version), snapshot.num_keyframes - 1,
+            np.asarray(marginal, float))
         summary.accepted = True
         self._counters.count("optimizations")
         LOG.info(

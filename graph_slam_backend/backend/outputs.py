@@ -58,12 +58,22 @@ class Outputs:
 
     # ----------------------------------------------------------------- covariance
     def _marginal_body(self, index: int) -> np.ndarray:
-        """Marginal covariance of keyframe ``index`` from the graph, body frame, ROS order."""
+        """Marginal covariance of keyframe ``index`` from the graph, body frame, ROS order.
+
+        The incremental optimizer's root marginal (:attr:`KeyframeStore.marginal_hint`) is
+        taken when it is for this keyframe and estimate; else the graph is factored.
+        """
         from graph_slam_backend.solver.marginals import marginal_covariances
 
-        graph = self._store.flush()
+        store = self._store
+        graph = store.flush()
+        hint = store.marginal_hint
+        key = (store.estimate_version, store.closure_version)
         try:
-            cov = np.asarray(marginal_covariances(graph, [index])[0], dtype=float)
+            if hint is not None and hint[0] == key and hint[1] == index:
+                cov = hint[2]
+            else:
+                cov = np.asarray(marginal_covariances(graph, [index])[0], dtype=float)
         except Exception as exc:  # numerical trouble must not stop the pose output
             LOG.warning("marginal covariance of keyframe %d failed: %s", index, exc)
             d = group(self.dim).TANGENT_SIZE

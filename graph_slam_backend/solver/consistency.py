@@ -87,6 +87,9 @@ class GatedOptimizationResult(OptimizationResult):
         Candidates flagged by the first test but kept after the second.
     gate_solves
         Solves the gate added to the first one (0: every candidate passed at once).
+    last_marginal
+        The newest pose's marginal covariance when the solver had it at no cost (the
+        incremental optimizer's root), else ``None``.
     """
 
     checked_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -94,6 +97,7 @@ class GatedOptimizationResult(OptimizationResult):
     rejected_distances: np.ndarray = field(default_factory=lambda: np.zeros(0))
     verified_edges: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     gate_solves: int = 0
+    last_marginal: np.ndarray | None = None
 
 
 def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray) -> np.ndarray:

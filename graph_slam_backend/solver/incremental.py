@@ -11,8 +11,8 @@ factorization held by a :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`
    more than ``weight_threshold`` (a weight change is a relinearization of that edge);
 3. re-eliminates only the cliques of the poses those changes touch and their ancestors,
    and back-substitutes the tree;
-4. repeats 2-3 while poses still exceed the threshold, up to ``max_rounds`` rounds and
-   within ``time_budget``.
+4. repeats 2-3 while many poses still exceed the threshold (``more_rounds_above``), up to
+   ``max_rounds`` rounds and within ``time_budget``.
 
 :meth:`IncrementalSmoother.refine` relinearizes every pose each round until chi2 stops
 falling by more than ``relative_tolerance``: Gauss-Newton to batch precision on the kept
@@ -55,6 +55,12 @@ class SmootherConfig:
         A robust-kernel weight that moved by more than this re-weights its edge.
     max_rounds : int
         Most eliminations per update (the first included).
+    more_rounds_above : float
+        A further round runs only while more poses than this multiple of the update's new
+        poses have a ``delta`` above ``relinearize_threshold`` (a correction that spread
+        far: a loop closed).  Streaming city10000 (a round per 100 poses), one round left
+        9 ticks more than 10 % above the converged chi2 (+226 % at 1601 keyframes); with
+        ``3`` rounds above ``4`` every tick was within 3 %, for about 15 % more time.
     time_budget : float
         Seconds per update: no further round starts when the next would end past it.
     reorder_ratio : float
@@ -69,7 +75,8 @@ class SmootherConfig:
     relinearize_threshold: float = 0.1
     max_relinearized: int = 0
     weight_threshold: float = 0.05
-    max_rounds: int = 1
+    max_rounds: int = 3
+    more_rounds_above: float = 4.0
     time_budget: float = math.inf
     reorder_ratio: float = 2.0
     reorder_check: int = 20
@@ -258,6 +265,12 @@ class IncrementalSmoother:
         gi = np.where(i_fixed[:, None], gj, gi)
         return FactorBlocks(pose_i, pose_j, hii, hij, hjj, gi, gj)
 
+    def _over_threshold(self, threshold: float) -> int:
+        """Return how many poses have a ``delta`` component above ``threshold``."""
+        if not self.delta.size:
+            return 0
+        return int(((np.abs(self.delta).max(axis=1) > threshold) & ~self.fixed).sum())
+
     def _relinearize(self, count_limit: int, threshold: float) -> int:
         """Move ``theta`` of the poses whose ``delta`` exceeds ``threshold``; mark them."""
         size = np.abs(self.delta).max(axis=1) if self.num_poses else np.zeros(0)
@@ -329,7 +342,9 @@ class IncrementalSmoother:
         longest = 0.0
         for round_ in range(max(cfg.max_rounds, 1)):
             began = time.perf_counter()
-            if round_ and began - start + longest > cfg.time_budget:
+            if round_ and (began - start + longest > cfg.time_budget
+                           or self._over_threshold(threshold)
+                           <= cfg.more_rounds_above * max(self._new_poses.size, 1)):
                 break
             squares = self.squared_errors(self.estimate())
             report.chi2_history.append(self.objective(squares)[0])
