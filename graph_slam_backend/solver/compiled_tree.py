@@ -123,8 +123,10 @@ def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - c
     Column ``j`` joins the clique of ``j - 1`` when ``j - 1`` is a child of ``j`` (in a
     postorder the last child comes right before its parent; the other children hang below
     the merged clique), the clique has fewer than ``max_frontal`` columns, and the merge
-    stores few zero rows: ``count[j] + 1 - count[j - 1]`` at most ``relax`` plus a tenth of
+    stores few zero rows: ``count[j] + 1 - count[j - 1]`` at most ``relax`` plus a quarter of
     ``count[j]`` (``relax = 0`` on a chain of exact fits gives fundamental supernodes).
+    A quarter rather than a tenth: streaming sphere2500 with the default rounds took 2.5 s
+    instead of 3.0 s (fewer one-pose cliques passing wide updates), city10000 the same.
     """
     n = parent.shape[0]
     clique_of = np.empty(n, np.int64)
@@ -132,7 +134,7 @@ def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - c
     ncl = 0
     for j in range(n):
         if (ncl > 0 and parent[j - 1] == j and j - first[ncl - 1] < max_frontal
-                and 10 * (count[j] + 1 - count[j - 1]) <= 10 * relax + count[j]):
+                and 4 * (count[j] + 1 - count[j - 1]) <= 4 * relax + count[j]):
             clique_of[j] = ncl - 1
         else:
             first[ncl] = j
