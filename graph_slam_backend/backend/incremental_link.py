@@ -49,13 +49,17 @@ still fails.  A tick's estimate after a long loop is not converged, and judged t
 closures of city10000 were rejected."""
 
 
-def incremental_in_use(optimizer: str) -> bool:
+def incremental_in_use(optimizer: str, dim: int) -> bool:
     """Tell whether ``optimizer`` (``auto``, ``incremental``, ``batch``) means the smoother.
 
-    ``auto`` takes it when the compiled kernels are in use: without them its per-clique
-    loops run as plain Python, correct but slower than the batch solver.
+    ``auto`` takes it in 2D when the compiled kernels are in use.  Without them its
+    per-clique loops run as plain Python, correct but slower than the batch solver; in 3D
+    its fronts are four times the size, and streaming sphere2500 (a tick per 100 poses)
+    took 3.2 s with it against 1.7 s with batch ticks (``bench/bench_incremental.py``).
     """
-    return optimizer == "incremental" or (optimizer == "auto" and compiled() is not None)
+    if optimizer == "auto":
+        return dim == 2 and compiled() is not None
+    return optimizer == "incremental"
 
 
 @dataclass

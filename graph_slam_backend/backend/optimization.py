@@ -268,7 +268,7 @@ class OptimizationCycle(BackendPart):
         tick = not full and self.has_new_data
         new_closures = np.array(sorted(self._closures.unverified), dtype=np.int64)
         job = None
-        if incremental_in_use(self.config.optimizer):
+        if incremental_in_use(self.config.optimizer, self.dim):
             job = self._smoother.job(graph, self._smoother_config(), not tick, new_closures,
                                      self.config.loop_closure_max_error)
         else:
