@@ -5,8 +5,8 @@ positions ``0..n-1``; :mod:`~graph_slam_backend.solver.bayes_tree` keeps the tre
 these.  Each kernel is compiled by numba when the compiled kernels are in use
 (:mod:`~graph_slam_backend.solver.kernel_dispatch`) and run as plain Python otherwise
 (``.py_func``): the same operations in the same order, so the two agree to rounding.  The
-two small helpers they call (``_collect_rows``, ``_extend_add``) are compiled whenever numba
-is importable.
+small helpers they call (``_collect_rows``, ``_children``, ``_extend_add``) are compiled
+whenever numba is importable.
 
 Conventions
 -----------
@@ -80,11 +80,10 @@ def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
 
 
 @_jit
-def postorder(parent):  # noqa: ANN001, ANN201 - compiled
-    """Return a postorder of a forest (``order[k]``: the node visited ``k``-th).
+def _children(parent):  # noqa: ANN001, ANN202
+    """Return child lists of a forest: ``head[p]`` the first child, ``nxt[c]`` the next one.
 
-    Children are visited in increasing index order, so an order that already is a
-    postorder comes back unchanged.
+    Children come in increasing index order.
     """
     n = parent.shape[0]
     head = np.full(n, -1, np.int64)
@@ -94,6 +93,18 @@ def postorder(parent):  # noqa: ANN001, ANN201 - compiled
         if p >= 0:
             nxt[j] = head[p]
             head[p] = j
+    return head, nxt
+
+
+@_jit
+def postorder(parent):  # noqa: ANN001, ANN201 - compiled
+    """Return a postorder of a forest (``order[k]``: the node visited ``k``-th).
+
+    Children are visited in increasing index order, so an order that already is a
+    postorder comes back unchanged.
+    """
+    n = parent.shape[0]
+    head, nxt = _children(parent)
     order = np.empty(n, np.int64)
     stack = np.empty(n, np.int64)
     k = 0
@@ -183,13 +194,7 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
     ncl = first.shape[0]
     n = last[ncl - 1] + 1 if ncl else 0
     loc = np.full(n, -1, np.int64)
-    head = np.full(ncl, -1, np.int64)
-    nxt = np.full(ncl, -1, np.int64)
-    for c in range(ncl - 1, -1, -1):
-        p = cparent[c]
-        if p >= 0:
-            nxt[c] = head[p]
-            head[p] = c
+    head, nxt = _children(cparent)
     out_l = np.empty(l_size)
     out = np.empty(u_size)
     for c in range(ncl):
