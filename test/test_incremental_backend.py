@@ -1,6 +1,6 @@
 """The back-end's timer on the incremental optimizer against the batch one.
 
-A simulated 2D stream (odometry with drift, true and wrong loop closures) goes into two
+A simulated 2D or 3D stream (odometry with drift, true and wrong loop closures) goes into two
 back-ends that differ only in ``optimizer``; both tick every 25 keyframes with the
 consistency gate on.  After the refinement (``optimize_now``), the incremental one holds
 batch Gauss-Newton's estimate (1e-6) and rejected the same closures; a gate removal and a
@@ -15,24 +15,32 @@ import pytest
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, run_optimization
 from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
-from graph_slam_backend.geometry import pose_to_pose7, se2
+from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.solver.jit import AVAILABLE
+from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.residuals import chi2
 
-COV = np.diag([2.5e-3, 2.5e-3, 1e6, 1e6, 1e6, 1e-4]).tolist()
+# Without numba the tree's kernels run as plain Python: right, but minutes for these streams.
+pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: the tree's "
+                                "plain-Python kernels are too slow for these streams")
+
+COV = {2: np.diag([2.5e-3, 2.5e-3, 1e6, 1e6, 1e6, 1e-4]).tolist(),
+       3: np.diag([2.5e-3, 2.5e-3, 2.5e-3, 1e-4, 1e-4, 1e-4]).tolist()}
 STEP_NS = 100_000_000
 
 
-def _stream(wrong: float) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray]]]:
-    graph = simulate(SimulationConfig(num_poses=400, seed=5)).graph
+def _stream(wrong: float, dim: int = 2) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray]]]:
+    scenario = "manhattan" if dim == 2 else "helix"
+    graph = simulate(SimulationConfig(scenario=scenario, num_poses=400, seed=5)).graph
     if wrong:
         graph, _ = add_wrong_closures(graph, wrong, seed=2)
     odometry = np.flatnonzero(graph.edge_kind == EdgeKind.ODOMETRY)
     steps = graph.measurements[odometry[np.argsort(graph.edge_j[odometry])]]
-    poses = [np.zeros(3)]
+    g = group(dim)
+    poses = [graph.poses[0]]
     for z in steps:
-        poses.append(se2.compose(poses[-1][None], z[None])[0])
+        poses.append(g.compose(poses[-1][None], z[None])[0])
     closures = [(int(i), int(j), graph.measurements[k]) for k, (i, j) in
                 enumerate(zip(graph.edge_i, graph.edge_j, strict=True))
                 if graph.edge_kind[k] == EdgeKind.LOOP_CLOSURE]
@@ -40,20 +48,20 @@ def _stream(wrong: float) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray]]
 
 
 def _run(optimizer: str, wrong: float, every: int = 25, ticks: list | None = None,
-         **overrides) -> Backend:
-    backend = Backend(BackendConfig(keyframe_distance=0.0, keyframe_angle=0.0,
+         dim: int = 2, **overrides) -> Backend:
+    backend = Backend(BackendConfig(mode=f"{dim}d", keyframe_distance=0.0, keyframe_angle=0.0,
                                     optimizer=optimizer, max_linear_speed=float("inf"),
                                     max_angular_speed=float("inf"),
                                     max_step_mahalanobis=float("inf"), **overrides))
-    poses, closures = _stream(wrong)
+    poses, closures = _stream(wrong, dim)
     by_newer: dict[int, list] = {}
     for i, j, z in closures:
         by_newer.setdefault(max(i, j), []).append((i, j, z))
     for k, pose in enumerate(poses):
-        backend.add_odometry(1_000_000_000 + k * STEP_NS, pose_to_pose7(pose, 2), COV)
+        backend.add_odometry(1_000_000_000 + k * STEP_NS, pose_to_pose7(pose, dim), COV[dim])
         for i, j, z in by_newer.get(k, []):
             backend.add_loop_closure(1_000_000_000 + i * STEP_NS, 1_000_000_000 + j * STEP_NS,
-                                     pose_to_pose7(z, 2), COV)
+                                     pose_to_pose7(z, dim), COV[dim])
         if k and k % every == 0:
             snapshot = backend.prepare_optimization(full=False)
             summary = backend.apply_optimization(snapshot, run_optimization(snapshot))
@@ -63,19 +71,47 @@ def _run(optimizer: str, wrong: float, every: int = 25, ticks: list | None = Non
     return backend
 
 
-@pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: auto is the batch optimizer")
+def _wrong_pairs(wrong: float, dim: int) -> set[tuple[int, int]]:
+    scenario = "manhattan" if dim == 2 else "helix"
+    graph = simulate(SimulationConfig(scenario=scenario, num_poses=400, seed=5)).graph
+    if not wrong:
+        return set()
+    graph, bad = add_wrong_closures(graph, wrong, seed=2)
+    return set(zip(graph.edge_i[bad].tolist(), graph.edge_j[bad].tolist(), strict=True))
+
+
+def _pairs(backend: Backend) -> set[tuple[int, int]]:
+    g = backend.graph
+    return set(zip(g.edge_i.tolist(), g.edge_j.tolist(), strict=True))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("wrong", [0.0, 0.2])
-def test_incremental_timer_ends_at_the_batch_estimate(wrong: float) -> None:
-    batch = _run("batch", wrong)
-    incremental = _run("incremental", wrong)
-    assert incremental.graph.num_edges == batch.graph.num_edges
-    np.testing.assert_array_equal(incremental.graph.edge_i, batch.graph.edge_i)
-    np.testing.assert_array_equal(incremental.graph.edge_j, batch.graph.edge_j)
-    ours, theirs = chi2(incremental.graph), chi2(batch.graph)
-    assert abs(ours - theirs) <= 1e-6 * theirs
-    np.testing.assert_allclose(incremental.keyframe_poses(), batch.keyframe_poses(), atol=1e-6)
+def test_incremental_timer_ends_at_the_batch_estimate(wrong: float, dim: int) -> None:
+    """Least squares (one optimum; a robust kernel's flat valley has many points within its
+    tolerance, the smoother's tests check it as a batch fixed point), gate on.
+
+    Both gates remove every wrong closure; they may disagree on a true one they judge at
+    different estimates (3D, 20 % wrong: the incremental gate kept one the batch gate
+    removed).  The refined estimate is batch Gauss-Newton's on the graph it kept, started
+    from the batch back-end's estimate.
+    """
+    batch = _run("batch", wrong, dim=dim, loop_closure_kernel="none")
+    incremental = _run("incremental", wrong, dim=dim, loop_closure_kernel="none")
+    bad = _wrong_pairs(wrong, dim)
+    assert not bad & _pairs(batch) and not bad & _pairs(incremental)
     if wrong:
-        assert incremental.counters["closures_rejected_inconsistent"] > 0
+        assert incremental.counters["closures_rejected_inconsistent"] >= len(bad)
+    graph = incremental.graph.copy()
+    if _pairs(batch) == _pairs(incremental):
+        graph.set_poses(batch.keyframe_poses())
+    reference = optimize(graph, SolverConfig(initialization="none"))
+    ours = chi2(incremental.graph)
+    assert abs(ours - reference.chi2_final) <= 1e-6 * reference.chi2_final
+    np.testing.assert_allclose(incremental.keyframe_poses(), reference.poses, atol=1e-6)
+    if _pairs(batch) == _pairs(incremental):
+        np.testing.assert_allclose(incremental.keyframe_poses(), batch.keyframe_poses(),
+                                   atol=1e-6)
 
 
 def test_a_removed_closure_outside_the_smoother_rebuilds_it() -> None:
