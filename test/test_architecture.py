@@ -159,10 +159,11 @@ def test_the_node_module_is_thin_and_the_root_small():
 
 #: Third-party packages each ROS-free tier may import. The solver's optional accelerators
 #: (imported inside ``try``, never required) are named here one by one: cvxopt (CHOLMOD),
-#: threadpoolctl (BLAS pools) and numba (the compiled kernels).
+#: threadpoolctl (BLAS pools), numba (the compiled kernels) and its llvmlite (which binds the
+#: LAPACK routines the compiled fronts call, ``solver/front_lapack.py``).
 THIRD_PARTY = {
     "geometry": {"numpy"}, "validation": {"numpy"}, "noise": {"numpy"}, "graph": {"numpy"},
-    "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl", "numba"},
+    "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl", "numba", "llvmlite"},
     "io": {"numpy"}, "eval": {"numpy", "matplotlib"}, "backend": {"numpy", "yaml"},
 }
 

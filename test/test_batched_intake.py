@@ -196,10 +196,11 @@ def test_batched_intake_takes_most_messages_in_bulk(monkeypatch):
     assert b.num_keyframes > 3
 
 
-def test_closures_between_flushes_give_the_graph_of_a_flush_per_closure():
+@pytest.mark.parametrize("dim", [2, 3])
+def test_closures_between_flushes_give_the_graph_of_a_flush_per_closure(dim):
     """Pending closures (no flush each) give the graph that flushing at every closure gives."""
-    config = BackendConfig(mode="3d")
-    messages, closures = stream(3)
+    config = BackendConfig(mode=f"{dim}d")
+    messages, closures = stream(dim)
     a, b = Backend(config), Backend(config)
     after = dict(closures)
     for i, m in enumerate(messages):

@@ -123,9 +123,10 @@ class SmootherLink:
 def _result(job: IncrementalJob, chi2_initial: float, history: list[float], rounds: int,
             time_s: float, rejected: list[int], distances: list[float]
             ) -> GatedOptimizationResult:
+    """Return the run's result; the last of ``history`` is the chi2 at the estimate now."""
     sm = job.smoother
     poses = sm.estimate()
-    chi2_final = sm.objective(sm.squared_errors(poses))[0]
+    chi2_final = history[-1]
     order = np.argsort(np.asarray(rejected, np.int64))
     return GatedOptimizationResult(
         poses=poses, status=OptimizationStatus.CONVERGED,
@@ -185,13 +186,16 @@ def run_incremental(job: IncrementalJob) -> GatedOptimizationResult:
     sm = job.smoother
     sm.add_poses(job.poses, job.fixed)
     sm.add_edges(job.edge_i, job.edge_j, job.measurements, job.information, job.kind)
-    chi2_initial = sm.objective(sm.squared_errors(sm.estimate()))[0]
+    # an update's first chi2 is taken before it changes anything; a refinement's is not
+    chi2_initial = sm.objective(sm.squared_errors(sm.estimate()))[0] if job.refine else math.nan
     step = sm.refine if job.refine else sm.update
     removed: list[int] = []
     distances: list[float] = []
     start = time.perf_counter()
     try:
         first = step()
+        if not job.refine:
+            chi2_initial = first.chi2_history[0]
         total = UpdateReport(rounds=first.rounds, chi2_history=list(first.chi2_history))
         for _ in range(GATE_ROUNDS):
             if not _gate(job, removed, distances, total):

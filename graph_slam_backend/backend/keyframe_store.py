@@ -254,6 +254,8 @@ class KeyframeStore:
     def _pending_poses(self, base: int) -> np.ndarray:
         """Return the pending keyframes' initial poses: chained from ``base``, piece by piece."""
         graph, stop = self._graph, self.size
+        if not any(base < b < stop for b in self.segment_starts):
+            return self._pending_in_one_segment(base)
         anchor, start, pieces = graph.poses[base], base, []
         for b in [*self._pieces, stop]:
             if b <= start + 1:
@@ -264,6 +266,35 @@ class KeyframeStore:
             pieces.append(piece)
             anchor, start = piece[-1], b - 1
         return np.concatenate(pieces)
+
+    def _pending_in_one_segment(self, base: int) -> np.ndarray:
+        """:meth:`_pending_poses` when no segment starts among them, all pieces at once.
+
+        Piece ``p`` (keyframes after ``start_p`` up to its boundary) hangs off its anchor
+        ``A_p``, the last pose of the piece before: ``A_p * between(O_start_p, O_m)``.  The
+        anchors are chained one composition each; then one vectorised composition gives
+        every pose, row for row the operations of the piece-by-piece loop.
+        """
+        odom, g = self.odometry.view(), group(self.dim)
+        starts, start = [], base  # each non-empty piece's start keyframe, as the loop skips
+        for b in [*self._pieces, self.size]:
+            if b > start + 1:
+                starts.append(start)
+                start = b - 1
+        starts = np.asarray(starts, np.int64)
+        steps = g.between(odom[starts[:-1]], odom[starts[1:]])
+        anchors = np.empty((starts.size, odom.shape[1]))
+        anchors[0] = self._graph.poses[base]
+        for p in range(1, starts.size):
+            anchors[p] = g.compose(anchors[p - 1], steps[p - 1])
+            if self.dim == 3:  # as the graph stores it, where the next piece starts
+                anchors[p, 3:] = se3.renormalize_quat(anchors[p, 3:])
+        keyframes = np.arange(base + 1, self.size)
+        piece = np.searchsorted(starts, keyframes) - 1  # the last start before each
+        poses = g.compose(anchors[piece], g.between(odom[starts[piece]], odom[keyframes]))
+        if self.dim == 3:
+            poses[:, 3:] = se3.renormalize_quat(poses[:, 3:])
+        return poses
 
     def flush(self) -> PoseGraph:
         """Put the pending keyframes and edges into the graph; return it.

@@ -43,8 +43,8 @@ from graph_slam_backend.solver.tree_arrays import (
 
 __all__ = ["BayesTree", "tree_kernels"]
 
-_KERNELS = ("symbolic_structure", "postorder", "find_cliques", "factor_cliques",
-            "back_substitute")
+_KERNELS = ("symbolic_structure", "elimination_tree", "postorder", "find_cliques",
+            "factor_cliques", "back_substitute", "copy_runs")
 
 
 def tree_kernels() -> dict[str, object]:
@@ -281,9 +281,8 @@ class BayesTree(CliqueChunks):
     def _postordered(self, n, lo, hi, order, position, pi, pj, sep_pos):  # noqa: ANN001, ANN202
         """Relabel the top by a postorder of its elimination tree (cliques are runs then)."""
         keep = lo != hi
-        ptr, idx = csc(n, lo[keep], hi[keep])
-        parent, _, _ = self.kernels["symbolic_structure"](n, ptr, idx)
-        post = self.kernels["postorder"](parent)
+        ptr, idx = csc(n, hi[keep], lo[keep])  # by rows: what elimination_tree takes
+        post = self.kernels["postorder"](self.kernels["elimination_tree"](n, ptr, idx))
         relabel = np.empty(n, np.int64)
         relabel[post] = np.arange(n)
         order = order[post]

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.solver.tree_arrays import EMPTY, offsets, ranges
+from graph_slam_backend.solver.tree_arrays import EMPTY, offsets
 
 __all__ = ["CliqueChunks"]
 
@@ -44,9 +44,10 @@ class CliqueChunks:
         off, total = offsets(sizes)
         out = np.empty(total)
         chunk = self.chunk[slots]
+        copy_runs = self.kernels["copy_runs"]
         for c in np.unique(chunk).tolist():
             sel = np.flatnonzero(chunk == c)
-            out[ranges(off[sel], sizes[sel])] = chunks[c][ranges(starts[sel], sizes[sel])]
+            copy_runs(out, off[sel], chunks[c], starts[sel], sizes[sel])
         return off, out
 
     def _values(self, slots: np.ndarray) -> np.ndarray:

@@ -49,6 +49,8 @@ from graph_slam_backend.solver.compiled_residuals import (
 )
 from graph_slam_backend.solver.compiled_tree import (
     back_substitute,
+    copy_runs,
+    elimination_tree,
     factor_cliques,
     find_cliques,
     postorder,
@@ -58,7 +60,8 @@ from graph_slam_backend.solver.jit import AVAILABLE, LOCATION
 from graph_slam_backend.solver.jit import jit as _jit
 from graph_slam_backend.solver.kernel_cache import cache_is_warm, write_warm_stamp
 
-__all__ = ["AVAILABLE", "KERNELS", "back_substitute", "expand_pattern", "factor_cliques",
+__all__ = ["AVAILABLE", "KERNELS", "back_substitute", "copy_runs", "elimination_tree",
+           "expand_pattern", "factor_cliques",
            "find_cliques", "gradient_blocks", "gradient_values", "hessian_blocks",
            "hessian_values", "main", "postorder", "scatter_add", "se2_edges", "se3_edges",
            "se3_retract", "symbolic_structure", "warm", "weighted_squares"]
@@ -260,7 +263,8 @@ def expand_pattern(block_row, block_col, per_col, edge_block, diagonal_block,  #
 
 KERNELS = (se2_edges, se3_edges, *_HESSIAN_VARIANTS.values(), *_GRADIENT_VARIANTS.values(),
            scatter_add, expand_pattern, weighted_squares, se3_retract,
-           symbolic_structure, postorder, find_cliques, factor_cliques, back_substitute)
+           symbolic_structure, elimination_tree, postorder, find_cliques, factor_cliques,
+           back_substitute, copy_runs)
 """The entry points, in the order :func:`warm` compiles them."""
 
 
@@ -305,11 +309,13 @@ def _tree_warm_calls() -> list[tuple[Callable, tuple]]:
                    zero, i64, i64, i64, np.zeros(1), zero, 42, zero, 0)
     pool = np.concatenate([np.eye(6).reshape(-1), np.zeros(6)])
     return [(symbolic_structure, (2, np.array([0, 1, 1], np.int64), np.array([1], np.int64))),
+            (elimination_tree, (2, np.array([0, 0, 1], np.int64), np.array([0], np.int64))),
             (postorder, (parent,)),
             (find_cliques, (parent, np.array([1, 0], np.int64), 16, 2)),
             (factor_cliques, factor_args),
             (back_substitute, (3, zero, np.array([2], np.int64), zero, zero, zero, zero, pair,
-                               _array_list([pool]), np.zeros((2, 3))))]
+                               _array_list([pool]), np.zeros((2, 3)))),
+            (copy_runs, (np.zeros(2), zero, pool, zero, zero))]
 
 
 def _array_list(arrays: list[np.ndarray]):  # noqa: ANN202 - numba's typed List

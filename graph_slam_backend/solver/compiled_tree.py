@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from graph_slam_backend.solver.front_lapack import partial_cholesky
 from graph_slam_backend.solver.jit import jit as _jit
 
-__all__ = ["back_substitute", "factor_cliques", "find_cliques", "postorder",
-           "symbolic_structure"]
+__all__ = ["back_substitute", "copy_runs", "elimination_tree", "factor_cliques", "find_cliques",
+           "postorder", "symbolic_structure"]
 
 
 @_jit
@@ -77,6 +78,37 @@ def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
             nxt[j] = head[p]
             head[p] = j
     return parent, sptr, sidx[:sptr[n]].copy()
+
+
+@_jit
+def elimination_tree(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
+    """Return the elimination tree alone (``parent``, ``-1`` at roots), by Liu's algorithm.
+
+    Takes the pattern transposed: ``idx[ptr[i]:ptr[i + 1]]`` the columns ``k < i`` of row
+    ``i`` (duplicates allowed).  With path compression through ``ancestor``, near-linear in
+    the entries; :func:`symbolic_structure` gives the same tree and every column's rows.
+    """
+    parent = np.full(n, -1, np.int64)
+    ancestor = np.full(n, -1, np.int64)
+    for i in range(n):
+        for t in range(ptr[i], ptr[i + 1]):
+            k = idx[t]
+            while k != -1 and k < i:
+                up = ancestor[k]
+                ancestor[k] = i
+                if up == -1:
+                    parent[k] = i
+                k = up
+    return parent
+
+
+@_jit
+def copy_runs(dst, dst_start, src, src_start, sizes):  # noqa: ANN001, ANN201 - compiled
+    """Copy ``src[src_start[k]:][:sizes[k]]`` to ``dst[dst_start[k]:]`` for every ``k``."""
+    for k in range(sizes.shape[0]):
+        a, b = dst_start[k], src_start[k]
+        dst[a:a + sizes[k]] = src[b:b + sizes[k]]
+    return dst
 
 
 @_jit
@@ -156,17 +188,29 @@ def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - c
 
 @_jit
 def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, PLR0913
-    """Add an update ``U`` (``s x s``, row-major at ``pool[base:]``) then ``u`` into a front."""
+    """Add an update ``U`` (``s x s`` at ``pool[base:]``, lower triangle) then ``u`` into a front.
+
+    Only lower triangles are read and written: a block whose rows land left of its columns
+    in the front (orphans' separators keep their old order) goes in transposed.
+    """
     count = sep.shape[0]
     cs = count * d
     for ka in range(count):
         la = loc[sep[ka]]
-        for kb in range(count):
+        for a in range(d):  # the diagonal block: its lower triangle
+            row = base + (ka * d + a) * cs + ka * d
+            for e in range(a + 1):
+                front[la + a, la + e] += pool[row + e]
+        for kb in range(ka):
             lb = loc[sep[kb]]
             for a in range(d):
                 row = base + (ka * d + a) * cs + kb * d
-                for e in range(d):
-                    front[la + a, lb + e] += pool[row + e]
+                if la > lb:
+                    for e in range(d):
+                        front[la + a, lb + e] += pool[row + e]
+                else:
+                    for e in range(d):
+                        front[lb + e, la + a] += pool[row + e]
     ubase = base + cs * cs
     for ka in range(count):
         la = loc[sep[ka]]
@@ -197,6 +241,10 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
     head, nxt = _children(cparent)
     out_l = np.empty(l_size)
     out = np.empty(u_size)
+    widest = 0
+    for c in range(ncl):
+        widest = max(widest, (last[c] - first[c] + 1 + sep_ptr[c + 1] - sep_ptr[c]) * d)
+    buf = np.empty(widest * widest)
     for c in range(ncl):
         nf = last[c] - first[c] + 1
         ns = sep_ptr[c + 1] - sep_ptr[c]
@@ -207,7 +255,9 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
             loc[first[c] + k] = k * d
         for k in range(ns):
             loc[sep_idx[sep_ptr[c] + k]] = f + k * d
-        front = np.zeros((m, m))
+        flat = buf[:m * m]
+        flat[:] = 0.0
+        front = flat.reshape(m, m)  # lower triangle only (front_lapack)
         rhs = np.zeros(m)
         for b in range(blk_ptr[c], blk_ptr[c + 1]):
             lr = loc[blk_row[b]]
@@ -215,8 +265,9 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
             for a in range(d):
                 for e in range(d):
                     v = blk_val[b, a, e]
-                    front[lr + a, lc + e] += v
-                    if lr != lc:
+                    if lr > lc or (lr == lc and a >= e):
+                        front[lr + a, lc + e] += v
+                    elif lr < lc:
                         front[lc + e, lr + a] += v
         for b in range(vec_ptr[c], vec_ptr[c + 1]):
             lv = loc[vec_pos[b]]
@@ -230,37 +281,24 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
         for o in range(orph_ptr[c], orph_ptr[c + 1]):
             sep = orph_sep_pos[orph_sep_ptr[o]:orph_sep_ptr[o] + orph_size[o]]
             _extend_add(front, rhs, loc, sep, d, orph_pool, orph_off[o])
-        # partial factorization of the front
-        l11 = np.linalg.cholesky(np.ascontiguousarray(front[:f, :f]))
-        l21 = np.linalg.solve(l11, np.ascontiguousarray(front[:f, f:])).T.copy()
-        y = np.empty(f)
-        for k in range(f):
+        if partial_cholesky(flat, f, s):
+            raise np.linalg.LinAlgError("Matrix is not positive definite.")
+        o0 = l_off[c]
+        out_l[o0:o0 + m * f].reshape(m, f)[:, :] = front[:, :f]
+        o1 = o0 + m * f
+        for k in range(f):  # y = L11^-1 r1
             acc = rhs[k]
             for t in range(k):
-                acc -= l11[k, t] * y[t]
-            y[k] = acc / l11[k, k]
-        o0 = l_off[c]
-        for i in range(f):
-            for k in range(f):
-                out_l[o0 + i * f + k] = l11[i, k]
-        for i in range(s):
-            for k in range(f):
-                out_l[o0 + (f + i) * f + k] = l21[i, k]
-        o1 = o0 + m * f
-        for k in range(f):
-            out_l[o1 + k] = y[k]
-        o2 = u_off[c]
+                acc -= front[k, t] * out_l[o1 + t]
+            out_l[o1 + k] = acc / front[k, k]
         if s:
-            product = l21 @ np.ascontiguousarray(l21.T)
-            for i in range(s):
-                row = o2 + i * s
-                for k in range(s):
-                    out[row + k] = front[f + i, f + k] - product[i, k]
+            o2 = u_off[c]
+            out[o2:o2 + s * s].reshape(s, s)[:, :] = front[f:, f:]
             o3 = o2 + s * s
-            for i in range(s):
+            for i in range(s):  # u = r2 - L21 y
                 acc = rhs[f + i]
                 for k in range(f):
-                    acc -= l21[i, k] * y[k]
+                    acc -= front[f + i, k] * out_l[o1 + k]
                 out[o3 + i] = acc
     return out_l, out
 

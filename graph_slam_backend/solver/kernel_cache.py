@@ -33,7 +33,7 @@ from pathlib import Path
 KERNEL_SOURCE = Path(__file__).with_name("compiled_kernels.py")
 KERNEL_SOURCES = tuple(Path(__file__).with_name(name) for name in
                        ("compiled_kernels.py", "compiled_residuals.py", "compiled_tree.py",
-                        "jit.py"))
+                        "front_lapack.py", "jit.py"))
 """The modules whose numba functions the cache holds (their hash is part of the stamp)."""
 STAMP_NAME = "graph_slam_backend_kernels.json"
 
