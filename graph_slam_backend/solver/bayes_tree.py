@@ -11,9 +11,9 @@ at the clique of its first-eliminated pose.
 or removed edges, relinearized poses).  Their cliques and all their ancestors are removed;
 the subtrees hanging below them (*orphans*) are kept, their updates still exact because no
 factor in them changed.  The removed top is re-ordered (AMD, with the constrained poses
-last: those the new edges touched, so the next update stays small), and re-eliminated from
-the factors whose poses all lie in it plus the orphans' cached updates, as iSAM2 does
-(Kaess et al. 2012).  :meth:`BayesTree.solve` back-substitutes the whole tree.
+last: the smoother names only the newest, whose root clique holds its marginal), and
+re-eliminated from the factors whose poses all lie in it plus the orphans' cached updates,
+as iSAM2 does (Kaess et al. 2012).  :meth:`BayesTree.solve` back-substitutes the whole tree.
 
 Only values of ``H`` and ``b`` enter; :mod:`~graph_slam_backend.solver.incremental` decides
 what changed and linearizes.

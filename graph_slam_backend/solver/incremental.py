@@ -120,7 +120,7 @@ class IncrementalSmoother:
         self._weights = GrowableArray((), float)  # per edge, the IRLS weight linearized with
         self._marked = GrowableArray((), bool)  # per pose: re-eliminate at the next update
         self.tree = BayesTree(self.d)
-        self._new_poses = np.zeros(0, np.int64)  # ordered last at the next update
+        self._new_poses = np.zeros(0, np.int64)  # the last add_poses call's (see more_rounds_above)
         self._updates = 0
         self._full_next = True
         self.failed = False  # set by a caller whose update raised: the state is not usable
@@ -321,10 +321,15 @@ class IncrementalSmoother:
         self.delta = self.tree.solve(self.num_poses)
 
     def _constrained_order(self) -> np.ndarray:
-        """Return the constrained poses (the newest ones), the newest free pose last."""
-        newest = np.flatnonzero(~self.fixed)[-1:] if self.num_poses else np.zeros(0, np.int64)
-        cons = self._new_poses[self._new_poses != (newest[0] if newest.size else -1)]
-        return np.concatenate([cons, newest]).astype(np.int64)
+        """Return the poses to order last in a re-eliminated top: the newest free one.
+
+        iSAM2 orders all the poses new edges touch last, so that the next update's top
+        stays small.  Here that cost more than it saved: streaming sphere2500 (a tick per
+        100 poses) took 1.70 s with the 100 new poses last, 1.27 s with the newest alone,
+        city10000 2.89 s against 2.45 s (``bench/bench_incremental.py``).  The newest pose
+        stays last of all: its root clique gives its marginal (:meth:`last_marginal`).
+        """
+        return np.flatnonzero(~self.fixed)[-1:].astype(np.int64)
 
     def update(self, relinearize_threshold: float | None = None) -> UpdateReport:
         """Take what was added or removed, relinearize, re-eliminate, solve (module doc).
