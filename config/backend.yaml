@@ -195,8 +195,8 @@
     # incremental optimizer's rounds too. .inf: no budget.
     optimization_time_budget: .inf
     # Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or 'auto'
-    # (incremental in 2D when the compiled kernels are in use, else batch: in 3D batch ticks
-    # measured faster). One of: auto, incremental, batch.
+    # (incremental when the compiled kernels are in use, else batch). One of: auto,
+    # incremental, batch.
     optimizer: "auto"
     # Incremental: a keyframe whose correction has a component above this (m, rad) is
     # relinearized.

@@ -147,10 +147,10 @@ def test_tick_limits_cap_the_rounds_of_an_update(limit: dict) -> None:
     assert all(t.accepted and t.iterations == 1 for t in capped)
 
 
-def test_auto_means_incremental_in_2d_with_the_compiled_kernels_only() -> None:
+def test_auto_means_incremental_with_the_compiled_kernels_only() -> None:
     from graph_slam_backend.backend.incremental_link import incremental_in_use
     from graph_slam_backend.solver.kernel_dispatch import compiled
 
     assert incremental_in_use("auto", 2) == (compiled() is not None)
-    assert not incremental_in_use("auto", 3)
+    assert incremental_in_use("auto", 3) == (compiled() is not None)
     assert incremental_in_use("incremental", 3) and not incremental_in_use("batch", 2)

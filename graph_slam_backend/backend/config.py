@@ -356,8 +356,8 @@ class BackendConfig(_StreamParameters):
     )
     optimizer: str = _param(
         "auto", "Timer optimizations: 'incremental' (Bayes tree, iSAM2-style), 'batch', or "
-        "'auto' (incremental in 2D when the compiled kernels are in use, else batch: in 3D "
-        "batch ticks measured faster).", choices=OPTIMIZERS)
+        "'auto' (incremental when the compiled kernels are in use, else batch).",
+        choices=OPTIMIZERS)
     relinearize_threshold: float = _param(
         0.1, "Incremental: a keyframe whose correction has a component above this (m, rad) "
         "is relinearized.", positive=True)

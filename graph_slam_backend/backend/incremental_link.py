@@ -52,13 +52,13 @@ closures of city10000 were rejected."""
 def incremental_in_use(optimizer: str, dim: int) -> bool:
     """Tell whether ``optimizer`` (``auto``, ``incremental``, ``batch``) means the smoother.
 
-    ``auto`` takes it in 2D when the compiled kernels are in use.  Without them its
-    per-clique loops run as plain Python, correct but slower than the batch solver; in 3D
-    its fronts are four times the size, and streaming sphere2500 (a tick per 100 poses)
-    took 3.2 s with it against 1.7 s with batch ticks (``bench/bench_incremental.py``).
+    ``auto`` takes it when the compiled kernels are in use, in 2D and 3D.  Without them its
+    per-clique loops run as plain Python, correct but slower than the batch solver.
+    Streamed a tick per 100 poses (``bench/bench_incremental.py``), it took 1.1 s on
+    sphere2500 against 1.8 s with batch ticks, 2.2 s on city10000 against about 10 s.
     """
     if optimizer == "auto":
-        return dim == 2 and compiled() is not None
+        return compiled() is not None
     return optimizer == "incremental"
 
 

@@ -60,7 +60,9 @@ class SmootherConfig:
         poses have a ``delta`` above ``relinearize_threshold`` (a correction that spread
         far: a loop closed).  Streaming city10000 (a round per 100 poses), one round left
         9 ticks more than 10 % above the converged chi2 (+226 % at 1601 keyframes); with
-        ``3`` rounds above ``4`` every tick was within 3 %, for about 15 % more time.
+        ``2`` rounds above ``4`` every tick was within 3 %, for about 15 % more time.  A
+        third round changed no tick's chi2 by more than rounding there and cost 10 % more
+        (sphere2500: 15 %).
     time_budget : float
         Seconds per update: no further round starts when the next would end past it.
     reorder_ratio : float
@@ -75,7 +77,7 @@ class SmootherConfig:
     relinearize_threshold: float = 0.1
     max_relinearized: int = 0
     weight_threshold: float = 0.05
-    max_rounds: int = 3
+    max_rounds: int = 2
     more_rounds_above: float = 4.0
     time_budget: float = math.inf
     reorder_ratio: float = 2.0
