@@ -190,32 +190,36 @@ def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - c
 def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, PLR0913
     """Add an update ``U`` (``s x s`` at ``pool[base:]``, lower triangle) then ``u`` into a front.
 
-    Only lower triangles are read and written: a block whose rows land left of its columns
-    in the front (orphans' separators keep their old order) goes in transposed.
+    Only lower triangles are read and written, row by row of ``U``: a block whose rows land
+    left of its columns in the front (orphans' separators keep their old order) goes in
+    transposed.
     """
     count = sep.shape[0]
     cs = count * d
+    at = np.empty(count, np.int64)
+    for k in range(count):
+        at[k] = loc[sep[k]]
     for ka in range(count):
-        la = loc[sep[ka]]
-        for a in range(d):  # the diagonal block: its lower triangle
-            row = base + (ka * d + a) * cs + ka * d
-            for e in range(a + 1):
-                front[la + a, la + e] += pool[row + e]
-        for kb in range(ka):
-            lb = loc[sep[kb]]
-            for a in range(d):
-                row = base + (ka * d + a) * cs + kb * d
+        la = at[ka]
+        for a in range(d):
+            row = base + (ka * d + a) * cs
+            target = la + a
+            for kb in range(ka):
+                lb = at[kb]
+                src = row + kb * d
                 if la > lb:
                     for e in range(d):
-                        front[la + a, lb + e] += pool[row + e]
+                        front[target, lb + e] += pool[src + e]
                 else:
                     for e in range(d):
-                        front[lb + e, la + a] += pool[row + e]
+                        front[lb + e, target] += pool[src + e]
+            src = row + ka * d  # the diagonal block: its lower triangle
+            for e in range(a + 1):
+                front[target, la + e] += pool[src + e]
     ubase = base + cs * cs
     for ka in range(count):
-        la = loc[sep[ka]]
         for a in range(d):
-            rhs[la + a] += pool[ubase + ka * d + a]
+            rhs[at[ka] + a] += pool[ubase + ka * d + a]
 
 
 @_jit
@@ -256,8 +260,9 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
         for k in range(ns):
             loc[sep_idx[sep_ptr[c] + k]] = f + k * d
         flat = buf[:m * m]
-        flat[:] = 0.0
-        front = flat.reshape(m, m)  # lower triangle only (front_lapack)
+        for i in range(m):  # the lower triangle alone is assembled and read (front_lapack)
+            flat[i * m:i * m + i + 1] = 0.0
+        front = flat.reshape(m, m)
         rhs = np.zeros(m)
         for b in range(blk_ptr[c], blk_ptr[c + 1]):
             lr = loc[blk_row[b]]
@@ -284,7 +289,10 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
         if partial_cholesky(flat, f, s):
             raise np.linalg.LinAlgError("Matrix is not positive definite.")
         o0 = l_off[c]
-        out_l[o0:o0 + m * f].reshape(m, f)[:, :] = front[:, :f]
+        for i in range(f):  # L11 with zeros above its diagonal, then L21
+            out_l[o0 + i * f:o0 + i * f + i + 1] = front[i, :i + 1]
+            out_l[o0 + i * f + i + 1:o0 + (i + 1) * f] = 0.0
+        out_l[o0 + f * f:o0 + m * f].reshape(s, f)[:, :] = front[f:, :f]
         o1 = o0 + m * f
         for k in range(f):  # y = L11^-1 r1
             acc = rhs[k]
@@ -293,7 +301,8 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
             out_l[o1 + k] = acc / front[k, k]
         if s:
             o2 = u_off[c]
-            out[o2:o2 + s * s].reshape(s, s)[:, :] = front[f:, f:]
+            for i in range(s):  # U's lower triangle (above it: never read)
+                out[o2 + i * s:o2 + i * s + i + 1] = front[f + i, f:f + i + 1]
             o3 = o2 + s * s
             for i in range(s):  # u = r2 - L21 y
                 acc = rhs[f + i]
@@ -330,11 +339,11 @@ def back_substitute(d, order, nf, ns, var_off, chunk, mat_off, var_pool, chunks,
                     for i in range(f):
                         rhs[i] -= pool[row + i] * xs
         x = np.empty(f)
-        for i in range(f - 1, -1, -1):
-            acc = rhs[i]
-            for t in range(i + 1, f):
-                acc -= pool[o + t * f + i] * x[t]
-            x[i] = acc / pool[o + i * f + i]
+        for t in range(f - 1, -1, -1):  # L11^T x = rhs, by rows of L11 (contiguous)
+            x[t] = rhs[t] / pool[o + t * f + t]
+            row = o + t * f
+            for i in range(t):
+                rhs[i] -= pool[row + i] * x[t]
         for k in range(nf[c]):
             pose = var_pool[v0 + k]
             for t in range(d):
