@@ -63,7 +63,8 @@ class SmootherConfig:
         9 ticks more than 10 % above the converged chi2 (+226 % at 1601 keyframes); with
         ``2`` rounds above ``4`` every tick was within 3 %, for about 15 % more time.  A
         third round changed no tick's chi2 by more than rounding there and cost 10 % more
-        (sphere2500: 15 %).
+        (sphere2500: 15 %).  With the new poses placed first (``place_iterations``) one
+        round leaves city10000 at +4.3 % at worst, two at +0.03 %.
     time_budget : float
         Seconds per update: no further round starts when the next would end past it.
     reorder_ratio : float
@@ -77,7 +78,8 @@ class SmootherConfig:
         reach held at the estimate (:mod:`~graph_slam_backend.solver.placement`); 0: as
         given.  Streaming city10000 and sphere2500 (a tick per 100 poses), every tick then
         ended within 0.05 % of the converged chi2 (before: +2.5 % and +330 % at worst), in
-        less time in all, the second rounds mostly gone.
+        less time in all: sphere2500 needed no second round.  Two iterations placed as well
+        as three or ten, a little faster; one left +1.7 % at a sphere2500 tick.
     kernels : RobustKernels
         Robust kernels per edge kind.
     """
@@ -90,7 +92,7 @@ class SmootherConfig:
     time_budget: float = math.inf
     reorder_ratio: float = 2.0
     reorder_check: int = 20
-    place_iterations: int = 3
+    place_iterations: int = 2
     kernels: RobustKernels = field(default_factory=RobustKernels)
 
 
