@@ -180,7 +180,7 @@
     # (0: up to max_iterations). Not while the consistency gate has new closures to judge (it
     # judges at a converged estimate). The estimate is refined to convergence (up to
     # max_iterations) by the next timer optimization that finds nothing new, and by
-    # ~/optimize. Incremental optimizer: update rounds per tick (0: up to 3, a second only
+    # ~/optimize. Incremental optimizer: update rounds per tick (0: up to 2, the second only
     # after a correction that spread far), gate or not.
     tick_max_iterations: 0
     # A timer optimization on new data stops once an iteration lowers chi2 by less than this

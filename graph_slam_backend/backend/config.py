@@ -333,7 +333,7 @@ class BackendConfig(_StreamParameters):
         "to judge (it judges at a converged estimate). The estimate is refined to "
         "convergence (up to max_iterations) by the next timer optimization that finds "
         "nothing new, and by ~/optimize. Incremental optimizer: update rounds per tick (0: "
-        "up to 3, a second only after a correction that spread far), gate or not.",
+        "up to 2, the second only after a correction that spread far), gate or not.",
         minimum=0,
     )
     tick_relative_tolerance: float = _param(

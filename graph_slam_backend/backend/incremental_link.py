@@ -54,8 +54,9 @@ def incremental_in_use(optimizer: str, dim: int) -> bool:
 
     ``auto`` takes it when the compiled kernels are in use, in 2D and 3D.  Without them its
     per-clique loops run as plain Python, correct but slower than the batch solver.
-    Streamed a tick per 100 poses (``bench/bench_incremental.py``), it took 1.1 s on
-    sphere2500 against 1.8 s with batch ticks, 2.2 s on city10000 against about 10 s.
+    Streamed a tick per 100 poses (``bench/bench_incremental.py``), it took 0.77 s on
+    sphere2500 against 1.8 s with batch ticks, 2.3 s on city10000 against 6.5 s for a batch
+    re-solve per tick.
     """
     if optimizer == "auto":
         return compiled() is not None

@@ -15,8 +15,8 @@ Conventions
   separator, the rows of column ``last`` of the factor (sorted positions).
 * A clique's *front* is the dense matrix over frontal then separator variables; after its
   partial factorization the clique keeps ``[L11; L21]`` (``m x f``, row-major), the forward
-  solution ``y = L11^-1 r1`` and the update ``U = F22 - L21 L21^T``, ``u = r2 - L21 y``
-  that it passes to its parent.
+  solution ``y = L11^-1 r1`` and the update ``U = F22 - L21 L21^T`` (lower triangle),
+  ``u = r2 - L21 y`` that it passes to its parent.
 """
 
 from __future__ import annotations
@@ -234,10 +234,13 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
     ``vec_*`` are added into the front, then the updates of its children in this batch and
     of the orphans ``orph_ptr[c]:orph_ptr[c+1]`` (subtrees kept from before, whose update
     ``U, u`` start at ``orph_off`` in ``orph_pool``, over separator positions
-    ``orph_sep_pos``).  Returns two arrays: per clique ``[L11; L21]`` (``m x f``) then ``y``
-    (``f``) at ``l_off[c]`` of the first, ``U`` (``s x s``) then ``u`` (``s``) at
-    ``u_off[c]`` of the second, with ``f = d * nf``, ``s = d * ns``, ``m = f + s``.  A front
-    that is not positive definite raises (``np.linalg.cholesky``).
+    ``orph_sep_pos``).  Returns two arrays: per clique ``[L11; L21]`` (``m x f``, zeros above
+    ``L11``'s diagonal) then ``y`` (``f``) at ``l_off[c]`` of the first, ``U`` (``s x s``,
+    its lower triangle only: nothing reads above it) then ``u`` (``s``) at ``u_off[c]`` of
+    the second, with ``f = d * nf``, ``s = d * ns``, ``m = f + s``.  Fronts are assembled
+    in their lower triangles and factored in place by
+    :func:`~graph_slam_backend.solver.front_lapack.partial_cholesky`; one that is not
+    positive definite raises ``np.linalg.LinAlgError``.
     """
     ncl = first.shape[0]
     n = last[ncl - 1] + 1 if ncl else 0
