@@ -19,7 +19,11 @@ from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver import kernel_dispatch
-from graph_slam_backend.solver.incremental import IncrementalSmoother, SmootherConfig
+from graph_slam_backend.solver.incremental import (
+    CLIMB_TOLERANCE,
+    IncrementalSmoother,
+    SmootherConfig,
+)
 from graph_slam_backend.solver.jit import AVAILABLE
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
@@ -189,3 +193,26 @@ def test_memory_follows_the_live_tree() -> None:
     live = int(np.asarray(tree.chunk_live).sum())
     assert live > 0 and held <= 4 * live + 1000
     assert tree.num_slots <= 4 * int(tree.alive.sum()) + 1024
+
+
+def test_an_update_that_climbs_relinearizes_until_it_does_not() -> None:
+    """Stale linearization points can raise chi2 near the optimum; the update takes it back.
+
+    On this stream (manhattan, seed 3, an update per 20 poses) the update ending at 61
+    poses rose from 22.3466 to 22.3523 before the climb rounds existed.
+    """
+    graph = simulate(SimulationConfig(scenario="manhattan", num_poses=400, seed=3)).graph
+    reports = []
+    sm = IncrementalSmoother(2)
+    original = sm.update
+
+    def recorded(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        reports.append(original(*args, **kwargs))
+        return reports[-1]
+
+    sm.update = recorded
+    _stream(graph, sm, every=20)
+    assert any(r.climbs for r in reports)
+    for r in reports:
+        start = r.chi2_history[0]
+        assert r.chi2 <= start + CLIMB_TOLERANCE * abs(start) + 1e-12, r.chi2_history

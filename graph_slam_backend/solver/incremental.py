@@ -39,7 +39,15 @@ from graph_slam_backend.solver.placement import place_new_poses
 from graph_slam_backend.solver.residuals import edge_terms, retract, weighted_squares
 from graph_slam_backend.solver.tree_arrays import FactorBlocks, TreeStats, csc
 
-__all__ = ["IncrementalSmoother", "SmootherConfig", "UpdateReport"]
+__all__ = ["CLIMB_FRACTIONS", "CLIMB_TOLERANCE", "IncrementalSmoother", "SmootherConfig",
+           "UpdateReport"]
+
+CLIMB_FRACTIONS = (0.1, 0.0)
+"""Fractions of ``relinearize_threshold`` of the rounds that stop an update's climb."""
+CLIMB_TOLERANCE = 1e-7
+"""A rise of chi2 by more than this fraction (plus 1e-12) is a climb; less is rounding
+(a chain without closures has chi2 near 1e-27), well inside the back-end's 1e-6 for
+refusing a result."""
 
 
 @dataclass
@@ -101,6 +109,7 @@ class UpdateReport:
     """What one update or refinement did."""
 
     rounds: int = 0
+    climbs: int = 0
     placed: int = 0
     relinearized: int = 0
     reweighted: int = 0
@@ -380,9 +389,29 @@ class IncrementalSmoother:
             longest = max(longest, time.perf_counter() - began)
         report.chi2 = self.objective(self.squared_errors(self.estimate()))[0]
         report.chi2_history.append(report.chi2)
+        self._stop_a_climb(report, threshold)
         report.time_s = time.perf_counter() - start
         self._first_new = self.num_poses
         return report
+
+    def _stop_a_climb(self, report: UpdateReport, threshold: float) -> None:
+        """After an update that raised the cost, relinearize more until it does not.
+
+        Near the optimum, a step solved at linearization points of different ages can rise
+        a little (city10000 streamed: once in 100 ticks, +1.8e-4 of chi2, after a tick
+        without closures); a round at a tenth of the threshold, then one at every pose
+        (Gauss-Newton's own step), takes it down again.
+        """
+        start = report.chi2_history[0]
+        for fraction in CLIMB_FRACTIONS:
+            if report.chi2 <= start + CLIMB_TOLERANCE * abs(start) + 1e-12:
+                return
+            report.relinearized += self._relinearize(0, fraction * threshold)
+            self._eliminate(report)
+            report.rounds += 1
+            report.climbs += 1
+            report.chi2 = self.objective(self.squared_errors(self.estimate()))[0]
+            report.chi2_history.append(report.chi2)
 
     def _place_new_poses(self, report: UpdateReport) -> float:
         """Place the poses added since the last update (``place_iterations``); return the drop.
