@@ -63,7 +63,8 @@ class SmootherConfig:
     weight_threshold : float
         A robust-kernel weight that moved by more than this re-weights its edge.
     max_rounds : int
-        Most eliminations per update (the first included).
+        Most eliminations per update (the first included), not counting those that stop
+        a climb (:data:`CLIMB_FRACTIONS`).
     more_rounds_above : float
         A further round runs only while more poses than this multiple of the update's new
         poses have a ``delta`` above ``relinearize_threshold`` (a correction that spread
