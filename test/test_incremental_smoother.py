@@ -76,15 +76,16 @@ def _dense_system(sm: IncrementalSmoother) -> tuple[np.ndarray, np.ndarray, np.n
     """Return ``H``, ``b`` over the free poses at ``theta``, and the free poses."""
     g = PoseGraph(sm.dim)
     g.add_poses(sm.theta)
-    g.add_edges(sm.edge_i, sm.edge_j, sm.measurements, sm.information, sm.kind)
+    g.add_edges(sm.graph.edge_i, sm.graph.edge_j, sm.graph.measurements, sm.graph.information,
+                sm.graph.edge_kind)
     e, a, b = linearize(g, sm.theta)
     d = sm.d
     n = sm.num_poses
     h = np.zeros((n * d, n * d))
     grad = np.zeros(n * d)
-    w = sm.information * sm.weights[:, None, None]
+    w = sm.graph.information * sm.weights[:, None, None]
     for k in range(sm.num_edges):  # the reference: one edge at a time
-        i, j = sm.edge_i[k], sm.edge_j[k]
+        i, j = sm.graph.edge_i[k], sm.graph.edge_j[k]
         jac = np.zeros((d, n * d))
         jac[:, i * d:(i + 1) * d] = a[k]
         jac[:, j * d:(j + 1) * d] += b[k]

@@ -98,8 +98,8 @@ class SmootherLink:
                 or sm.num_edges > graph.num_edges):
             return False
         n, m = sm.num_poses, sm.num_edges
-        return (np.array_equal(sm.edge_i, graph.edge_i[:m])
-                and np.array_equal(sm.edge_j, graph.edge_j[:m])
+        return (np.array_equal(sm.graph.edge_i, graph.edge_i[:m])
+                and np.array_equal(sm.graph.edge_j, graph.edge_j[:m])
                 and np.array_equal(sm.fixed, fixed[:n]))
 
     def job(self, graph: PoseGraph, config: SmootherConfig, refine: bool,
@@ -188,7 +188,7 @@ def run_incremental(job: IncrementalJob) -> GatedOptimizationResult:
     sm.add_poses(job.poses, job.fixed)
     sm.add_edges(job.edge_i, job.edge_j, job.measurements, job.information, job.kind)
     # an update's first chi2 is taken before it changes anything; a refinement's is not
-    chi2_initial = sm.objective(sm.squared_errors(sm.estimate()))[0] if job.refine else math.nan
+    chi2_initial = sm.cost() if job.refine else math.nan
     step = sm.refine if job.refine else sm.update
     removed: list[int] = []
     distances: list[float] = []

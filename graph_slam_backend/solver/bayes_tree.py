@@ -154,7 +154,8 @@ class BayesTree(CliqueChunks):
             ``factors_in(mask) -> FactorBlocks``: the linearized factors whose free poses
             all lie in ``mask`` (a mask over poses).
         constrained
-            Poses to order last (those the newest edges touch), the newest last of all.
+            Poses to order last, in this order (the smoother's newest pose: its clique is
+            then a root, which holds its marginal).
         """
         self.resize(free.shape[0])
         dead = self.affected(marked)
@@ -182,7 +183,7 @@ class BayesTree(CliqueChunks):
     def _order(self, poses: np.ndarray, blocks: FactorBlocks,
                separators: tuple[np.ndarray, np.ndarray], constrained: np.ndarray
                ) -> np.ndarray:
-        """Order the top's poses: AMD, then the constrained ones last, the newest at the end."""
+        """Order the top's poses: AMD, then the constrained ones last, in their own order."""
         n = poses.size
         index = np.full(self.var_clique.shape[0], -1, np.int64)
         index[poses] = np.arange(n)
@@ -199,13 +200,11 @@ class BayesTree(CliqueChunks):
             rows.append(index[np.repeat(sep, sizes)])
             cols.append(index[sep[mates]])
         order = pose_ordering(n, np.concatenate(rows), np.concatenate(cols))
-        last = np.zeros(n, bool)
         cons = index[constrained]
-        last[cons[cons >= 0]] = True
-        ranked = order[np.argsort(last[order], kind="stable")]
-        if cons.size and cons[-1] >= 0:  # the newest pose last of all (root: its marginal)
-            ranked = np.concatenate([ranked[ranked != cons[-1]], cons[-1:]])
-        return poses[ranked]
+        cons = cons[cons >= 0]
+        last = np.zeros(n, bool)
+        last[cons] = True
+        return poses[np.concatenate([order[~last[order]], cons])]
 
     def _eliminate_top(self, order: np.ndarray, blocks: FactorBlocks, orphans: np.ndarray,  # noqa: PLR0913
                        separators: tuple[np.ndarray, np.ndarray], dead: np.ndarray,

@@ -34,6 +34,7 @@ from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.bayes_tree import BayesTree
 from graph_slam_backend.solver.kernels import RobustKernels
+from graph_slam_backend.solver.linear_system import edge_blocks
 from graph_slam_backend.solver.ordering import pose_ordering
 from graph_slam_backend.solver.placement import place_new_poses
 from graph_slam_backend.solver.residuals import edge_terms, retract, weighted_squares
@@ -172,31 +173,6 @@ class IncrementalSmoother:
         return self.graph.fixed
 
     @property
-    def edge_i(self) -> np.ndarray:
-        """Older pose of every edge."""
-        return self.graph.edge_i
-
-    @property
-    def edge_j(self) -> np.ndarray:
-        """Newer pose of every edge."""
-        return self.graph.edge_j
-
-    @property
-    def measurements(self) -> np.ndarray:
-        """Edge measurements."""
-        return self.graph.measurements
-
-    @property
-    def information(self) -> np.ndarray:
-        """Edge information matrices."""
-        return self.graph.information
-
-    @property
-    def kind(self) -> np.ndarray:
-        """Edge kinds (:class:`~graph_slam_backend.graph.pose_graph.EdgeKind`)."""
-        return self.graph.edge_kind
-
-    @property
     def weights(self) -> np.ndarray:
         """Per edge, the robust-kernel weight its linearization used."""
         return self._weights.view()
@@ -238,8 +214,8 @@ class IncrementalSmoother:
     def _mark_edges(self, edges: np.ndarray) -> None:
         """Mark the poses of ``edges`` (indices or a mask) for re-elimination."""
         marked = self._marked.view()
-        marked[self.edge_i[edges]] = True
-        marked[self.edge_j[edges]] = True
+        marked[self.graph.edge_i[edges]] = True
+        marked[self.graph.edge_j[edges]] = True
 
     def estimate(self) -> np.ndarray:
         """Return the estimate ``theta [+] delta``, shape ``(N, pose_size)``."""
@@ -248,16 +224,20 @@ class IncrementalSmoother:
     def squared_errors(self, poses: np.ndarray, edges: np.ndarray | None = None) -> np.ndarray:
         """Return ``e^T Omega e`` of edges (default all) at ``poses``."""
         sel = slice(None) if edges is None else edges
-        errors = edge_terms(self.dim, poses, self.edge_i[sel], self.edge_j[sel],
-                            self.measurements[sel], False)[0]
-        return weighted_squares(errors, self.information[sel])
+        errors = edge_terms(self.dim, poses, self.graph.edge_i[sel], self.graph.edge_j[sel],
+                            self.graph.measurements[sel], False)[0]
+        return weighted_squares(errors, self.graph.information[sel])
+
+    def cost(self) -> float:
+        """Return the cost at the estimate (:meth:`objective` of every edge)."""
+        return self.objective(self.squared_errors(self.estimate()))[0]
 
     def objective(self, squares: np.ndarray) -> tuple[float, np.ndarray]:
         """Return the cost (robust where kernels are set) and the IRLS weights."""
         kernels = self.config.kernels
         if not kernels.active:
             return float(np.sum(squares)), np.ones_like(squares)
-        cost, weights = kernels.cost_and_weight(squares, self.kind)
+        cost, weights = kernels.cost_and_weight(squares, self.graph.edge_kind)
         return float(np.sum(cost)), weights
 
     def last_marginal(self) -> np.ndarray | None:
@@ -269,18 +249,16 @@ class IncrementalSmoother:
     # ------------------------------------------------------------- linearizing
     def _factors_in(self, mask: np.ndarray) -> FactorBlocks:
         """Linearize, at ``theta``, the edges whose free poses all lie in ``mask``."""
-        i, j = self.edge_i, self.edge_j
+        i, j = self.graph.edge_i, self.graph.edge_j
         inside_i = mask[i] | self.fixed[i]
         inside_j = mask[j] | self.fixed[j]
         sel = np.flatnonzero(inside_i & inside_j & (mask[i] | mask[j]))
         fi, fj = i[sel], j[sel]
-        e, a, b = edge_terms(self.dim, self.theta, fi, fj, self.measurements[sel], True)
-        w = self.information[sel] * self.weights[sel, None, None]
-        atw = np.matmul(np.swapaxes(a, 1, 2), w)
-        btw = np.matmul(np.swapaxes(b, 1, 2), w)
-        hii, hij, hjj = atw @ a, atw @ b, btw @ b
-        gi = np.einsum("mij,mj->mi", atw, e)
-        gj = np.einsum("mij,mj->mi", btw, e)
+        graph = self.graph
+        e, a, b = edge_terms(self.dim, self.theta, fi, fj, graph.measurements[sel], True)
+        h, g = edge_blocks(a, b, graph.information[sel], e, self.weights[sel])
+        hii, hij, hjj = h[:, 0], h[:, 1], h[:, 3]
+        gi, gj = g[:, 0], g[:, 1]
         # an edge to a fixed pose is a unary factor on the free one
         i_fixed = self.fixed[fi]
         j_fixed = self.fixed[fj]
@@ -290,25 +268,27 @@ class IncrementalSmoother:
         gi = np.where(i_fixed[:, None], gj, gi)
         return FactorBlocks(pose_i, pose_j, hii, hij, hjj, gi, gj)
 
+    def _over(self, threshold: float) -> np.ndarray:
+        """Return a mask over poses: free, with a ``delta`` component above ``threshold``."""
+        return (np.abs(self.delta).max(axis=1, initial=0.0) > threshold) & ~self.fixed
+
     def _over_threshold(self, threshold: float) -> int:
         """Return how many poses have a ``delta`` component above ``threshold``."""
-        if not self.delta.size:
-            return 0
-        return int(((np.abs(self.delta).max(axis=1) > threshold) & ~self.fixed).sum())
+        return int(self._over(threshold).sum())
 
     def _relinearize(self, count_limit: int, threshold: float) -> int:
         """Move ``theta`` of the poses whose ``delta`` exceeds ``threshold``; mark them."""
-        size = np.abs(self.delta).max(axis=1) if self.num_poses else np.zeros(0)
-        over = np.flatnonzero((size > threshold) & ~self.fixed)
+        over = np.flatnonzero(self._over(threshold))
         if count_limit and over.size > count_limit:
-            over = over[np.argsort(-size[over], kind="stable")[:count_limit]]
+            size = np.abs(self.delta[over]).max(axis=1)
+            over = over[np.argsort(-size, kind="stable")[:count_limit]]
         if not over.size:
             return 0
         self.theta[over] = retract(self.dim, self.theta[over], self.delta[over])
         self.delta[over] = 0.0
         moved = np.zeros(self.num_poses, bool)
         moved[over] = True
-        self._mark_edges(moved[self.edge_i] | moved[self.edge_j])
+        self._mark_edges(moved[self.graph.edge_i] | moved[self.graph.edge_j])
         return int(over.size)
 
     def _reweight(self, squares: np.ndarray, threshold: float) -> int:
@@ -388,7 +368,7 @@ class IncrementalSmoother:
             self._eliminate(report, full=full and round_ == 0)
             report.rounds += 1
             longest = max(longest, time.perf_counter() - began)
-        report.chi2 = self.objective(self.squared_errors(self.estimate()))[0]
+        report.chi2 = self.cost()
         report.chi2_history.append(report.chi2)
         self._stop_a_climb(report, threshold)
         report.time_s = time.perf_counter() - start
@@ -411,7 +391,7 @@ class IncrementalSmoother:
             self._eliminate(report)
             report.rounds += 1
             report.climbs += 1
-            report.chi2 = self.objective(self.squared_errors(self.estimate()))[0]
+            report.chi2 = self.cost()
             report.chi2_history.append(report.chi2)
 
     def _place_new_poses(self, report: UpdateReport) -> float:
@@ -442,7 +422,7 @@ class IncrementalSmoother:
         start = time.perf_counter()
         report = UpdateReport()
         self._eliminate(report, full=True)  # takes what was added; delta from all of it
-        chi2 = self.objective(self.squared_errors(self.estimate()))[0]
+        chi2 = self.cost()
         report.chi2_history.append(chi2)
         for _ in range(max_iterations):
             previous_theta, previous_delta = self.theta.copy(), self.delta.copy()
@@ -451,7 +431,7 @@ class IncrementalSmoother:
             report.reweighted += self._reweight(squares, 0.0)
             self._eliminate(report)
             report.rounds += 1
-            new = self.objective(self.squared_errors(self.estimate()))[0]
+            new = self.cost()
             report.chi2_history.append(new)
             if not new <= chi2:  # a Gauss-Newton step that climbed: keep the better one
                 self.graph.set_poses(previous_theta)
@@ -480,7 +460,7 @@ def fresh_fill(smoother: IncrementalSmoother) -> int:
     free = ~smoother.fixed
     index = np.full(smoother.num_poses, -1, np.int64)
     index[free] = np.arange(int(free.sum()))
-    i, j = index[smoother.edge_i], index[smoother.edge_j]
+    i, j = index[smoother.graph.edge_i], index[smoother.graph.edge_j]
     pair = (i >= 0) & (j >= 0) & (i != j)
     n = int(free.sum())
     order = pose_ordering(n, i[pair], j[pair])
