@@ -47,6 +47,7 @@ class StreamOutcome:
     true_total: int
     optimizations: int
     seconds: float
+    run_ms: dict
 
 
 def _parse_stamp(frame_id: str) -> int:
@@ -94,7 +95,8 @@ def stream_graph(graph: PoseGraph, truth: np.ndarray, wrong: np.ndarray | None =
         poses=poses, ate=float(ate), counters=counters,
         wrong_rejected=int((hit & wrong).sum()), wrong_total=int(wrong.sum()),
         true_rejected=int((hit & loops & ~wrong).sum()), true_total=int((loops & ~wrong).sum()),
-        optimizations=optimizations, seconds=time.perf_counter() - start)
+        optimizations=optimizations, seconds=time.perf_counter() - start,
+        run_ms=session.stats()["optimization_run_ms"])
 
 
 def _kept_pairs(graph: PoseGraph) -> set[tuple[int, int]]:

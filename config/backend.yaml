@@ -150,12 +150,13 @@
     # mutually consistent wrong closures cannot win by number. Short: the odometry that
     # carries a claim across the window must add little drift. 0 disables.
     loop_closure_group_window: 10
-    # Consistency gate: before removing a closure, test it again at full weight against the
-    # rest of the graph (its innovation under its covariance plus the graph's uncertainty,
-    # same threshold) and keep it if it passes. Helps close long loops when covariances are
-    # calibrated; admits wrong closures that the map's uncertainty cannot yet refute (see
-    # graph_slam_backend.solver.consistency).
-    loop_closure_verify: false
+    # Consistency gate: before removing a closure, test its innovation against the rest of the
+    # graph: its error at the optimum without it, under its covariance plus the map's
+    # uncertainty of its two keyframes (the rise of chi2 it would bring, to first order; same
+    # threshold), and keep it if it passes. A long loop's first closures are far off in their
+    # own covariance, never in this test (see graph_slam_backend.solver.innovation). false:
+    # the kernel's verdict alone.
+    loop_closure_verify: true
 
     # --- Input limits ---------------------------------------------------------------------
     # Largest accepted absolute value (m) of any translation component of an input pose

@@ -164,7 +164,7 @@ def test_the_node_module_is_thin_and_the_root_small():
 THIRD_PARTY = {
     "geometry": {"numpy"}, "validation": {"numpy"}, "noise": {"numpy"}, "graph": {"numpy"},
     "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl", "numba", "llvmlite"},
-    "io": {"numpy"}, "eval": {"numpy", "matplotlib"}, "backend": {"numpy", "yaml"},
+    "io": {"numpy"}, "eval": {"numpy", "scipy", "matplotlib"}, "backend": {"numpy", "yaml"},
 }
 
 

@@ -1099,13 +1099,14 @@ def big_loop(dim, n_loop=240, laps=1.5, seed=3):
 
 
 @pytest.mark.parametrize("dim", DIMS)
-@pytest.mark.parametrize("setting", ["defaults", "verify"])
+@pytest.mark.parametrize("setting", ["defaults", "kernel_alone"])
 def test_gate_keeps_the_closures_of_a_big_loop(dim, setting):
     """The first closures after a long loop are far off in their own metric (drift): the
-    default kernel follows them, the gate keeps them, and the map matches least squares."""
+    default kernel follows them (or the innovation test keeps them), the gate keeps them,
+    and the map matches least squares."""
     truth, odom, loops, odo_cov, loop_cov = big_loop(dim)
     results = {}
-    chosen = {"defaults": {}, "verify": {"loop_closure_verify": True}}[setting]
+    chosen = {"defaults": {}, "kernel_alone": {"loop_closure_verify": False}}[setting]
     for name, kw in {"verify": chosen, "lsq": {"loop_closure_kernel": "none",
                                                "loop_closure_max_error": 0.0}}.items():
         b = Backend(config(dim, **kw))
@@ -1258,12 +1259,14 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
     assert b.optimize_now().accepted  # and the next good result is taken
 
 
-def test_strict_dcs_drops_correct_closures_after_a_long_loop():
-    """Why the default width is not 1 (documents loop_closure_kernel_width): with phi = 1,
-    DCS ignores the first closures of a long 3D loop and the gate then removes them."""
+@pytest.mark.parametrize("verify", [False, True])
+def test_strict_dcs_and_the_closures_after_a_long_loop(verify):
+    """With phi = 1 DCS ignores the first closures of a long 3D loop: judged by the kernel
+    alone the gate removes them; the innovation test (the default) keeps every one."""
     dim = 3
     truth, odom, loops, odo_cov, loop_cov = big_loop(dim)
-    b = Backend(config(dim, loop_closure_kernel_width=1.0, optimizer="batch"))
+    b = Backend(config(dim, loop_closure_kernel_width=1.0, optimizer="batch",
+                       loop_closure_verify=verify))
     at = {j: (i, z) for i, j, z in loops}
     for m in range(odom.shape[0]):
         b.add_odometry(T0 + m * DT, pose_to_pose7(odom[m], dim), to_cov6(odo_cov, dim))
@@ -1273,7 +1276,11 @@ def test_strict_dcs_drops_correct_closures_after_a_long_loop():
                                to_cov6(loop_cov, dim))
         if m % 20 == 19:
             b.optimize_now()
-    assert b.counters["closures_rejected_inconsistent"] >= len(loops) // 4
+    rejected = b.counters["closures_rejected_inconsistent"]
+    if verify:
+        assert rejected == 0 and len(b.loop_closure_stamps()) == len(loops)
+    else:
+        assert rejected >= len(loops) // 4
 
 
 @pytest.mark.parametrize("dim", DIMS)

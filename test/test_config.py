@@ -31,7 +31,7 @@ def test_defaults_are_valid():
     assert config.unknown_covariance_odometry == "default"
     assert (config.loop_closure_kernel, config.loop_closure_kernel_width) == ("dcs", 10.0)
     assert config.odometry_kernel == "none"
-    assert config.loop_closure_max_error > 0 and not config.loop_closure_verify
+    assert config.loop_closure_max_error > 0 and config.loop_closure_verify
 
 
 def test_kernel_choices_match_the_solver():

@@ -91,17 +91,18 @@ def test_incremental_timer_ends_at_the_batch_estimate(wrong: float, dim: int) ->
     """Least squares (one optimum; a robust kernel's flat valley has many points within its
     tolerance, the smoother's tests check it as a batch fixed point), gate on.
 
-    Both gates remove every wrong closure; they may disagree on a true one they judge at
-    different estimates (3D, 20 % wrong: the incremental gate kept one the batch gate
-    removed).  The refined estimate is batch Gauss-Newton's on the graph it kept, started
-    from the batch back-end's estimate.
+    Both gates remove every wrong closure and keep every true one (the wrong closures whose
+    older stamp is the newer are refused on arrival).  The refined estimate is batch
+    Gauss-Newton's on the graph it kept, started from the batch back-end's estimate.
     """
     batch = _run("batch", wrong, dim=dim, loop_closure_kernel="none")
     incremental = _run("incremental", wrong, dim=dim, loop_closure_kernel="none")
     bad = _wrong_pairs(wrong, dim)
     assert not bad & _pairs(batch) and not bad & _pairs(incremental)
-    if wrong:
-        assert incremental.counters["closures_rejected_inconsistent"] >= len(bad)
+    assert _pairs(batch) == _pairs(incremental)
+    for b in (batch, incremental):
+        assert (b.counters["closures_rejected_inconsistent"]
+                + b.counters.get("closures_rejected_stamp_order", 0)) == len(bad)
     graph = incremental.graph.copy()
     if _pairs(batch) == _pairs(incremental):
         graph.set_poses(batch.keyframe_poses())

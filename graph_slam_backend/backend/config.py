@@ -280,12 +280,13 @@ class _StreamParameters:
         minimum=0,
     )
     loop_closure_verify: bool = _param(
-        False,
-        "Consistency gate: before removing a closure, test it again at full weight "
-        "against the rest of the graph (its innovation under its covariance plus the "
-        "graph's uncertainty, same threshold) and keep it if it passes. Helps close long "
-        "loops when covariances are calibrated; admits wrong closures that the map's "
-        "uncertainty cannot yet refute (see graph_slam_backend.solver.consistency).",
+        True,
+        "Consistency gate: before removing a closure, test its innovation against the "
+        "rest of the graph: its error at the optimum without it, under its covariance plus "
+        "the map's uncertainty of its two keyframes (the rise of chi2 it would bring, to "
+        "first order; same threshold), and keep it if it passes. A long loop's first "
+        "closures are far off in their own covariance, never in this test (see "
+        "graph_slam_backend.solver.innovation). false: the kernel's verdict alone.",
     )
 
 

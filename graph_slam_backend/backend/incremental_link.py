@@ -11,13 +11,21 @@ is rebuilt from the graph, and that run re-eliminates everything.
 
 :func:`run_incremental` (outside the lock) adds the new data, runs one update (a tick) or
 the refinement to batch precision (a full run: idle timer, ``~/optimize``, save), and gates
-the new closures on the result: those off by more than ``loop_closure_max_error`` are
-removed from the smoother (their poses re-eliminated, no graph copy, no run from scratch)
-and the update is repeated, at most :data:`GATE_ROUNDS` times.
+the new closures on the result with the decisions of
+:func:`~graph_slam_backend.solver.consistency.gated_optimize`: those off by more than
+``loop_closure_max_error`` (after confirming updates) are taken out of the smoother (their
+poses re-eliminated, no graph copy, no run from scratch), the smoother is updated without
+them (the baseline) and their innovation is tested there
+(:func:`~graph_slam_backend.solver.innovation.innovation_distances`, one factorization of
+the smoother's graph); those that pass go back in, followed at full weight first, the
+others are rejected; the update is repeated, at most :data:`GATE_ROUNDS` times.  A closure
+that went back in is last in the smoother's edges, so unless it was last already the next
+job rebuilds the smoother from the graph (a whole elimination, once after such a tick).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -32,7 +40,9 @@ from graph_slam_backend.solver.incremental import (
     SmootherConfig,
     UpdateReport,
 )
+from graph_slam_backend.solver.innovation import innovation_distances
 from graph_slam_backend.solver.kernel_dispatch import compiled
+from graph_slam_backend.solver.kernels import RobustKernels
 from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
 from graph_slam_backend.solver.optimizer import gauge_fixed
 
@@ -47,6 +57,11 @@ CONFIRM_THRESHOLDS = (0.1, 0.01, 0.0)
 (0: every pose) move the estimate closer to convergence; the closure is rejected only if it
 still fails.  A tick's estimate after a long loop is not converged, and judged there, true
 closures of city10000 were rejected."""
+
+
+UNSURE = (0.5, 4.0)
+"""An innovation distance between these multiples of ``max_error`` is re-taken nearer the
+optimum (:func:`_innovations`)."""
 
 
 def incremental_in_use(optimizer: str, dim: int) -> bool:
@@ -78,6 +93,7 @@ class IncrementalJob:
     refine: bool
     new_closures: np.ndarray
     max_error: float
+    verify: bool = True
 
 
 class SmootherLink:
@@ -100,10 +116,12 @@ class SmootherLink:
         n, m = sm.num_poses, sm.num_edges
         return (np.array_equal(sm.graph.edge_i, graph.edge_i[:m])
                 and np.array_equal(sm.graph.edge_j, graph.edge_j[:m])
+                and np.array_equal(sm.graph.measurements, graph.measurements[:m])
                 and np.array_equal(sm.fixed, fixed[:n]))
 
     def job(self, graph: PoseGraph, config: SmootherConfig, refine: bool,
-            new_closures: np.ndarray, max_error: float) -> IncrementalJob:
+            new_closures: np.ndarray, max_error: float, verify: bool = True
+            ) -> IncrementalJob:
         """Copy what the smoother has not seen (call under the back-end's lock)."""
         fixed = gauge_fixed(graph)
         if not self._holds_prefix(graph, fixed):
@@ -118,7 +136,7 @@ class SmootherLink:
             measurements=graph.measurements[m:].copy(),
             information=graph.information[m:].copy(), kind=graph.edge_kind[m:].copy(),
             refine=refine, new_closures=np.asarray(new_closures, np.int64).copy(),
-            max_error=float(max_error))
+            max_error=float(max_error), verify=bool(verify))
 
 
 def _result(job: IncrementalJob, chi2_initial: float, history: list[float], rounds: int,
@@ -146,35 +164,159 @@ def _distances(sm: IncrementalSmoother, local: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _gate(job: IncrementalJob, removed: list[int], distances: list[float],
-          report: UpdateReport) -> bool:
-    """Remove the new closures off by more than ``max_error``; tell whether any was.
+@dataclass
+class _GateState:
+    """One run's gate bookkeeping: the smoother's edges in the graph's numbering, decisions.
 
-    Failing closures are first re-judged after the confirming updates of
-    :data:`CONFIRM_THRESHOLDS` (each counted in ``report``).
+    ``graph_edge[k]`` is the graph index of the smoother's edge ``k`` (the identity while
+    nothing was removed or re-added); ``rejected`` and ``distances`` are the closures
+    removed for good and their test statistics; ``decided`` every closure the gate judged;
+    ``verified`` those kept by the innovation test; ``restart`` the cost at the start of
+    the last solve after the gate changed the graph (``nan``: it changed nothing).
+    """
+
+    graph_edge: np.ndarray
+    rejected: list[int]
+    distances: list[float]
+    decided: set[int]
+    verified: list[int]
+    restart: float = math.nan
+
+    def local(self, edges: np.ndarray) -> np.ndarray:
+        """Smoother indices of graph ``edges`` (all held by the smoother)."""
+        order = np.argsort(self.graph_edge, kind="stable")
+        return order[np.searchsorted(self.graph_edge, edges, sorter=order)]
+
+    def remove(self, sm: IncrementalSmoother, local: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Remove smoother edges ``local``; return them (graph index, then their data)."""
+        g = sm.graph
+        taken = (self.graph_edge[local].copy(), g.edge_i[local].copy(), g.edge_j[local].copy(),
+                 g.measurements[local].copy(), g.information[local].copy(),
+                 g.edge_kind[local].copy())
+        keep = np.ones(self.graph_edge.size, bool)
+        keep[local] = False
+        sm.remove_edges(local)
+        self.graph_edge = self.graph_edge[keep]
+        return taken
+
+    def readd(self, sm: IncrementalSmoother, taken: tuple[np.ndarray, ...]) -> None:
+        """Append edges taken by :meth:`remove` to the smoother again."""
+        sm.add_edges(*taken[1:])
+        self.graph_edge = np.concatenate([self.graph_edge, taken[0]])
+
+
+def _seed(sm: IncrementalSmoother, report: UpdateReport) -> None:
+    """Follow the closures just re-added at full weight: one update with the kernels off.
+
+    Their kernel weight at the baseline, where they are far off, would be near zero and the
+    update would not follow them; the other edges keep the weights of their last
+    linearization (frozen), as :func:`~graph_slam_backend.solver.consistency.gated_optimize`
+    seeds the batch solve.
+    """
+    config = sm.config
+    sm.config = dataclasses.replace(config, kernels=RobustKernels())
+    try:
+        seed = sm.update()
+    finally:
+        sm.config = config
+    report.rounds += seed.rounds
+
+
+def _gate(job: IncrementalJob, state: _GateState, report: UpdateReport, step) -> bool:  # noqa: ANN001
+    """Judge the undecided new closures; tell whether the graph changed (another step is due).
+
+    Closures off by more than ``max_error`` are first re-judged after the confirming
+    updates of :func:`_confirmed_distances` (each counted in ``report``); those still off
+    are taken out, the smoother updated without them (the baseline) and, with ``verify``,
+    those whose innovation passes there are added again and followed (:func:`_seed`); the
+    rest are rejected.
     """
     sm = job.smoother
-    candidates = np.setdiff1d(job.new_closures, np.asarray(removed, np.int64))
+    candidates = np.setdiff1d(job.new_closures, np.fromiter(state.decided, np.int64))
     if not (0.0 < job.max_error < math.inf and candidates.size):
         return False
-    # graph numbering -> the smoother's, which has the closures removed so far taken out
-    shift = np.searchsorted(np.sort(np.asarray(removed, np.int64)), candidates)
-    local = candidates - shift
-    d = _distances(sm, local)
-    for fraction in () if job.refine else CONFIRM_THRESHOLDS:
-        if not (d > job.max_error).any():
-            return False
-        confirm = sm.update(fraction * sm.config.relinearize_threshold)
-        report.rounds += confirm.rounds
-        report.chi2_history += confirm.chi2_history
-        d = _distances(sm, local)
+    d = _confirmed_distances(job, state.local(candidates), report)
     bad = d > job.max_error
     if not bad.any():
         return False
-    sm.remove_edges(local[bad])
-    removed.extend(candidates[bad].tolist())
-    distances.extend(d[bad].tolist())
+    taken = state.remove(sm, state.local(candidates[bad]))
+    score = d[bad]
+    if job.verify:
+        _add(report, step())
+        score = _innovations(job, taken, report)
+    ok = job.verify & (score <= job.max_error)
+    state.decided.update(taken[0].tolist())
+    state.rejected.extend(taken[0][~ok].tolist())
+    state.distances.extend(score[~ok].tolist())
+    if ok.any():
+        state.readd(sm, tuple(a[ok] for a in taken))
+        state.verified.extend(taken[0][ok].tolist())
+        _seed(sm, report)
     return True
+
+
+def _confirmed_distances(job: IncrementalJob, local: np.ndarray,
+                         report: UpdateReport) -> np.ndarray:
+    """Distances of smoother edges ``local``, re-taken after confirming updates if any fails.
+
+    A tick's estimate after a long loop is not converged: judged there, true closures of
+    city10000 were rejected.  While one of them is off by more than ``max_error``, updates
+    with the fractions :data:`CONFIRM_THRESHOLDS` of ``relinearize_threshold`` move the
+    estimate closer to convergence (not in a refinement, which is converged).
+    """
+    sm = job.smoother
+    d = _distances(sm, local)
+    for fraction in () if job.refine else CONFIRM_THRESHOLDS:
+        if not (d > job.max_error).any():
+            break
+        _add(report, sm.update(fraction * sm.config.relinearize_threshold))
+        d = _distances(sm, local)
+    return d
+
+
+def _innovations(job: IncrementalJob, taken: tuple[np.ndarray, ...],
+                 report: UpdateReport) -> np.ndarray:
+    """Innovation distances of closures ``taken`` out, at the smoother's baseline.
+
+    The test means what it says at the optimum without them, and one update from an
+    estimate that a wrong closure had pulled is not there yet: while a distance lies
+    between the :data:`UNSURE` multiples of ``max_error``, the confirming updates of
+    :data:`CONFIRM_THRESHOLDS` move the baseline closer first (true closures in a tick with
+    a wrong one to the same keyframe scored 11.4 and 21.5 after one update and passed after
+    the confirming ones; clear cases, a true closure's 1-4 or a wrong one's 35-370, need
+    none).
+    """
+    sm = job.smoother
+    score = innovation_distances(sm.graph, sm.estimate(), *taken[1:5])
+    for fraction in () if job.refine else CONFIRM_THRESHOLDS:
+        unsure = (score > job.max_error * UNSURE[0]) & (score < job.max_error * UNSURE[1])
+        if not unsure.any():
+            break
+        _add(report, sm.update(fraction * sm.config.relinearize_threshold))
+        score = innovation_distances(sm.graph, sm.estimate(), *taken[1:5])
+    return score
+
+
+def _overruled(job: IncrementalJob, state: _GateState, report: UpdateReport) -> bool:
+    """Reject the verified closures the robust objective still leaves off; tell if any."""
+    if not state.verified:
+        return False
+    verified = np.asarray(state.verified, np.int64)
+    local = state.local(verified)
+    d = _confirmed_distances(job, local, report)
+    late = d > job.max_error
+    if not late.any():
+        return False
+    state.remove(job.smoother, local[late])
+    state.rejected.extend(verified[late].tolist())
+    state.distances.extend(d[late].tolist())
+    state.verified = verified[~late].tolist()
+    return True
+
+
+def _add(total: UpdateReport, more: UpdateReport) -> None:
+    total.rounds += more.rounds
+    total.chi2_history += more.chi2_history
 
 
 def run_incremental(job: IncrementalJob) -> GatedOptimizationResult:
@@ -182,7 +324,8 @@ def run_incremental(job: IncrementalJob) -> GatedOptimizationResult:
 
     A smoother whose fronts stop being positive definite is reset from the graph's next
     job (:meth:`SmootherLink.job` sees that it does not hold the prefix), and the run
-    reports ``failed`` so that the last good estimate stays.
+    reports ``failed`` so that the last good estimate stays.  So does a smoother whose
+    edges the gate reordered (a closure taken out and added again goes last).
     """
     sm = job.smoother
     sm.add_poses(job.poses, job.fixed)
@@ -190,25 +333,28 @@ def run_incremental(job: IncrementalJob) -> GatedOptimizationResult:
     # an update's first chi2 is taken before it changes anything; a refinement's is not
     chi2_initial = sm.cost() if job.refine else math.nan
     step = sm.refine if job.refine else sm.update
-    removed: list[int] = []
-    distances: list[float] = []
+    state = _GateState(np.arange(sm.num_edges), [], [], set(), [])
     start = time.perf_counter()
     try:
         first = step()
         if not job.refine:
             chi2_initial = first.chi2_history[0]
         total = UpdateReport(rounds=first.rounds, chi2_history=list(first.chi2_history))
-        for _ in range(GATE_ROUNDS):
-            if not _gate(job, removed, distances, total):
+        for round_ in range(GATE_ROUNDS + 1):
+            changed = _gate(job, state, total, step) if round_ < GATE_ROUNDS else False
+            changed = changed or _overruled(job, state, total)
+            if not changed:
                 break
             again = step()
-            total.rounds += again.rounds
-            total.chi2_history += again.chi2_history
+            _add(total, again)
+            state.restart = again.chi2_history[0]
     except NotPositiveDefiniteError as exc:
         sm.failed = True  # rebuilt from the graph by the next job
         return GatedOptimizationResult(
             poses=sm.estimate(), status=OptimizationStatus.FAILED,
             message=f"incremental update failed: {exc}", iterations=0,
             chi2_initial=chi2_initial, chi2_final=math.nan)
+    if state.verified and not math.isnan(state.restart):
+        chi2_initial = state.restart  # the objective changed: judged from the last start
     return _result(job, chi2_initial, total.chi2_history, total.rounds,
-                   time.perf_counter() - start, removed, distances)
+                   time.perf_counter() - start, state.rejected, state.distances)

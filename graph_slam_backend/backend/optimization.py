@@ -270,7 +270,8 @@ class OptimizationCycle(BackendPart):
         job = None
         if incremental_in_use(self.config.optimizer, self.dim):
             job = self._smoother.job(graph, self._smoother_config(), not tick, new_closures,
-                                     self.config.loop_closure_max_error)
+                                     self.config.loop_closure_max_error,
+                                     self.config.loop_closure_verify)
         else:
             self._smoother.drop()
         return OptimizationSnapshot(

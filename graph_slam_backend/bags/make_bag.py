@@ -1,9 +1,9 @@
 """Write a rosbag2 (MCAP) bag as a SLAM front-end would have recorded it, from a pose graph.
 
-``make_bag --from-g2o FILE | --simulate manhattan|helix [--rate HZ] [--duration S]
-[--closure-delay S] [--wrong-closure-fraction F] [--odometry-covariance delta|absolute]
-[--seed N] -o OUT``, also ``python -m graph_slam_backend.make_bag`` and
-``ros2 run graph_slam_backend make_bag``.
+``make_bag --from-g2o FILE | --simulate manhattan|helix|corridor|outdoor|garage
+[--rate HZ] [--duration S] [--closure-delay S] [--wrong-closure-fraction F]
+[--odometry-covariance delta|absolute] [--seed N] -o OUT``, also
+``python -m graph_slam_backend.make_bag`` and ``ros2 run graph_slam_backend make_bag``.
 
 What the bag holds
 ------------------
@@ -44,7 +44,9 @@ rebuilds exactly that graph.
   node stamps, a ``geometry_msgs/PoseStamped`` stream (``--ground-truth-format poses``) or
   one ``nav_msgs/Path`` at the end (``path``).
 
-The simulator (``--simulate``) is :func:`graph_slam_backend.eval.simulation.simulate`: odometry
+The simulator (``--simulate``) is :func:`graph_slam_backend.eval.simulation.simulate`
+(``manhattan``, ``helix``) or :func:`graph_slam_backend.eval.long_loops.simulate_long_loops`
+(``corridor``, ``outdoor``, ``garage``: long loops at 1.5-2 m/s, drift between closures): odometry
 and closure noise are drawn from the covariance whose inverse is the edge information, i.e.
 the covariance written in the bag (per interval).  ``--wrong-closure-fraction`` replaces that
 fraction of the closures by wrong ones (1.5-4 m and up to 90 degrees off), as a front-end
@@ -74,6 +76,9 @@ from graph_slam_backend.bags.bag_from_graph import MakeBagResult, write_bag
 from graph_slam_backend.bags.make_bag_config import NS, MakeBagConfig
 from graph_slam_backend.graph.pose_graph import PoseGraph
 
+SIMULATIONS = ("manhattan", "helix", "corridor", "outdoor", "garage")
+"""The scenarios of ``--simulate``."""
+
 __all__ = [
     "MakeBagConfig",
     "MakeBagResult",
@@ -87,18 +92,23 @@ __all__ = [
 
 
 def simulate_source(
-    scenario: str, num_poses: int, seed: int = 0
+    scenario: str, num_poses: int, seed: int = 0, node_period_s: float = 1.0
 ) -> tuple[PoseGraph, np.ndarray]:
-    """Simulate a graph (``manhattan`` 2D or ``helix`` 3D) and its ground truth.
+    """Simulate a graph and its ground truth.
 
     Parameters
     ----------
     scenario
-        ``'manhattan'`` or ``'helix'`` (see :mod:`graph_slam_backend.eval.simulation`).
+        ``'manhattan'`` (2D) or ``'helix'`` (3D), see :mod:`graph_slam_backend.eval.simulation`;
+        or a long-loop kind, ``'corridor'``, ``'outdoor'`` (2D) or ``'garage'`` (3D), see
+        :mod:`graph_slam_backend.eval.long_loops`, driven at its speed with a node every
+        ``node_period_s``.
     num_poses
         Number of poses.
     seed
         Random seed of the simulation.
+    node_period_s
+        Time between nodes (s); only the long-loop kinds depend on it.
 
     Returns
     -------
@@ -107,9 +117,19 @@ def simulate_source(
     ground_truth : numpy.ndarray
         ``(N, 3|7)`` true poses.
     """
+    from graph_slam_backend.eval.long_loops import (
+        LONG_LOOP_KINDS,
+        LongLoopConfig,
+        simulate_long_loops,
+    )
     from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 
-    sim = simulate(SimulationConfig(scenario=scenario, num_poses=int(num_poses), seed=seed))
+    if scenario in LONG_LOOP_KINDS:
+        sim = simulate_long_loops(LongLoopConfig(
+            kind=scenario, duration_s=(int(num_poses) - 1) * node_period_s,
+            node_period_s=node_period_s, seed=seed))
+    else:
+        sim = simulate(SimulationConfig(scenario=scenario, num_poses=int(num_poses), seed=seed))
     return sim.graph, sim.ground_truth
 
 
@@ -123,8 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--from-g2o", metavar="FILE", help="source pose graph (g2o)")
-    src.add_argument("--simulate", choices=("manhattan", "helix"),
-                     help="simulate a 2D grid walk or a 3D helix (with ground truth)")
+    src.add_argument("--simulate", choices=SIMULATIONS,
+                     help="simulate a 2D grid walk, a 3D helix, or a long-loop drive: a 2D "
+                          "corridor loop, a 2D outdoor loop, a 3D multi-level garage (with "
+                          "ground truth)")
     parser.add_argument("-o", "--output", required=True, metavar="OUT",
                         help="bag folder to create (must not exist)")
     parser.add_argument("--rate", type=float, default=10.0, metavar="HZ",
@@ -176,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
             period = args.node_period or 1.0
             duration = args.duration or 300.0
             num = int(math.floor(duration / period + 1e-9)) + 1
-            graph, truth = simulate_source(args.simulate, num, args.seed)
+            graph, truth = simulate_source(args.simulate, num, args.seed, period)
             source = f"simulate:{args.simulate}"
         config = MakeBagConfig(
             rate_hz=args.rate,

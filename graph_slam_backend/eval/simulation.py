@@ -177,13 +177,16 @@ def simulate(config: SimulationConfig | None = None) -> SimulatedGraph:
 
 
 def add_wrong_closures(graph: PoseGraph, fraction: float, seed: int = 0,
-                       extent: float = 5.0) -> tuple[PoseGraph, np.ndarray]:
+                       extent: float = 5.0, avoid_linked: bool = False
+                       ) -> tuple[PoseGraph, np.ndarray]:
     """Return a copy of a graph with random wrong loop closures added, and their mask.
 
     ``round(fraction * L)`` closures are added, ``L`` the graph's loop-closure count (at least
     one), between random pose pairs more than one index apart, with measurements drawn
     uniformly (translations in ``[-extent, extent]``, any rotation) and the information of the
     graph's first loop closure (identity when it has none), like a front-end's false matches.
+    ``avoid_linked``: never on a pose pair an edge of ``graph`` links already (so that a kept
+    pair tells which closure was kept).
     """
     rng = np.random.default_rng(seed)
     loops = graph.edge_kind == EdgeKind.LOOP_CLOSURE
@@ -191,6 +194,11 @@ def add_wrong_closures(graph: PoseGraph, fraction: float, seed: int = 0,
     i = rng.integers(0, graph.num_poses, 4 * count + 8)
     j = rng.integers(0, graph.num_poses, 4 * count + 8)
     keep = np.abs(i - j) > 1
+    if avoid_linked:
+        n = graph.num_poses
+        linked = np.minimum(graph.edge_i, graph.edge_j) * n + np.maximum(graph.edge_i,
+                                                                          graph.edge_j)
+        keep &= ~np.isin(np.minimum(i, j) * n + np.maximum(i, j), linked)
     i, j = i[keep][:count], j[keep][:count]
     count = i.shape[0]
     if graph.dim == 2:

@@ -9,10 +9,11 @@ optimization) is checked at the optimized poses by its Mahalanobis distance
 
 (the raw edge error and information, whatever weight a robust kernel gave it in the solve).
 This is the spirit of rtabmap's ``RGBD/OptimizeMaxError``.  A candidate with
-``d > max_error`` is *flagged*.  Flagged closures are removed from the graph and the graph
+``d > max_error`` is *flagged*.  Flagged closures are taken out of the graph and the graph
 is optimized again without them **from the pre-run estimate**, so the result is exactly
-the optimization of the graph without them; the check repeats on the remaining candidates
-(at most ``max_rounds`` rounds).
+the optimization of the graph without them; those the second test keeps go back in, the
+others are rejected, and the check repeats on the remaining candidates (at most
+``max_rounds`` rounds).
 
 Why a Mahalanobis distance and not a chi2 quantile: it is the unit of the Huber / Cauchy
 widths of :mod:`graph_slam_backend.solver.kernels`, and one number reads about the same in 2D
@@ -23,27 +24,26 @@ thousands of standard deviations off.
 
 With a robust kernel the flag means "the solver did not follow this closure": with DCS
 (``phi``) a closure is ignored when accepting it would cost more than about ``3 phi`` in
-chi2, i.e. when its innovation, measured against its own covariance *plus* the graph's
-relative covariance of its two keyframes, exceeds about ``sqrt(3 phi)``.  Wrong closures
-land there, and so can a correct closure with a large innovation (the first closure after
-a long loop, when the drift is large for the closure's covariance); then it is removed
-too.  ``phi`` sets that trade-off.
+chi2 *at the estimate the solver starts from*.  Wrong closures land there, and so does a
+correct closure with a large innovation: the first closures after a long loop, whose error
+in their own covariance is tens of standard deviations when the drift is large.  From the
+drifted estimate DCS gives them a weight near zero and the solver stays where it is, however
+consistent they are with the map's uncertainty.  The flag is therefore not the verdict.
 
-Optional second test (``verify=True``)
---------------------------------------
-Each flagged closure (smallest ``d`` first, at most ``max_tests`` per round) is verified
-before it is rejected: the graph without the flagged closures is optimized from the
-pre-run estimate (the *baseline*), the kernels' weights are frozen there (the
-iteratively-reweighted least squares weights ``rho'(s)``: trusted edges keep weight 1,
-distrusted ones stay distrusted), the closure is added at full weight and the frozen
-quadratic is minimized from the baseline.  Its increase ``D`` is, to first order, the
-squared Mahalanobis distance of the closure's innovation under its covariance plus the
-graph's relative covariance.  The closure is kept if ``sqrt(D) <= max_error``; the robust
-objective is then optimized from the state where the kept closures are satisfied, and if
-the kernel still throws one out (``d > max_error`` at that optimum) it is rejected after
-all and the graph without it is optimized from the pre-run estimate.  This closes long
-loops with calibrated covariances, but it also admits a wrong closure that is plausible
-given the map's uncertainty at that moment, which DCS alone would have kept out.
+Second test, the verdict (``verify=True``, the default)
+-------------------------------------------------------
+The graph without the flagged closures is optimized from the pre-run estimate (the
+*baseline*) and each flagged closure's innovation is tested there,
+:func:`~graph_slam_backend.solver.innovation.innovation_distances`: its error under its own
+covariance *plus* the map's relative covariance of its two keyframes, ``sqrt(D)``, which to
+first order is the rise of the least-squares optimum's chi2 it would bring (a true long-loop
+closure: 1-4; random wrong closures: 35-370 on the long-loop streams of
+``bench/bench_recall.py``).  A closure with ``sqrt(D) <= max_error`` is kept: the kept ones
+are first satisfied at full weight (the kernels' weights frozen at the baseline), then the
+robust objective is optimized from there, where DCS gives them full weight.  If the kernel
+still leaves one off by more than ``max_error`` at that optimum (it contradicts the other
+closures), it is rejected after all and the graph without it is optimized from the pre-run
+estimate.  With ``verify=False`` every flagged closure is rejected (the kernel's verdict).
 
 Everything here is pure (numpy and the solver): no back-end state.
 """
@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.innovation import innovation_distances
 from graph_slam_backend.solver.kernels import RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
 from graph_slam_backend.solver.residuals import (
@@ -197,8 +198,7 @@ def gated_optimize(
     config: SolverConfig,
     candidates: np.ndarray,
     max_error: float,
-    verify: bool = False,
-    max_tests: int = 8,
+    verify: bool = True,
     max_rounds: int = 3,
 ) -> GatedOptimizationResult:
     """Optimize ``graph`` and gate the candidate closures (see the module docstring).
@@ -215,12 +215,10 @@ def gated_optimize(
         Threshold of both tests (a Mahalanobis distance); ``<= 0`` or ``inf`` disables
         the gate (a plain optimization).
     verify
-        Run the second test; without it every flagged closure is rejected.
-    max_tests
-        Flagged closures verified per round, smallest distance first; the others flagged
-        in that round are rejected without a verification solve.
+        Run the second test (the innovation test); without it every flagged closure is
+        rejected.
     max_rounds
-        Rounds of flag-and-verify (the last round rejects what it flags, unverified).
+        Rounds of flag-and-verify.
 
     Returns
     -------
@@ -234,12 +232,10 @@ def gated_optimize(
     result = solve(graph)
     gate = 0.0 < max_error < np.inf and candidates.size > 0
     work = _WorkingGraph(graph, np.arange(graph.num_edges), candidates, np.zeros(0, np.int64))
-    for round_ in range(max_rounds if gate else 0):
+    for _ in range(max_rounds if gate else 0):
         if not (work.remaining.size and _usable(result)):
             break
-        verify_now = verify and round_ < max_rounds - 1
-        result, done = _gate_round(solve, work, result, start, max_error,
-                                   max_tests if verify_now else 0)
+        result, done = _gate_round(solve, work, result, start, max_error, verify)
         if done:
             break
     if gate and _usable(result) and work.verified.size:
@@ -301,39 +297,30 @@ def _gate_round(
     result: OptimizationResult,
     start: np.ndarray,
     max_error: float,
-    tests: int,
+    verify: bool,
 ) -> tuple[OptimizationResult, bool]:
     """One round of flag-and-verify; returns the new result and whether the gate is done.
 
     Flags the remaining candidates over ``max_error`` at ``result``, solves the graph
-    without all of them from ``start`` (the baseline), verifies up to ``tests`` of them
-    (smallest distance first) against the baseline and rejects the rest.
+    without all of them from ``start`` (the baseline), keeps those whose innovation there
+    passes (``verify``, :func:`~graph_slam_backend.solver.innovation.innovation_distances`)
+    and rejects the rest.  The kept ones are first satisfied at full weight (the kernels'
+    weights frozen at the baseline), then the robust objective is optimized from there.
     """
     d = edge_distances(work.graph, result.poses, work.remaining)
     over = d > max_error
     if not over.any():
         return result, True
-    order = np.argsort(d[over], kind="stable")
-    flagged, flagged_d = work.remaining[over][order], d[over][order]
+    flagged, score = work.remaining[over], d[over]
     without, _ = _without(work.graph, flagged)
     base = solve(without, start)
     if not _usable(base):
         return base, True
-    tests = min(tests, flagged.size)
-    weights = np.zeros(0)
-    ok = np.zeros(flagged.size, dtype=bool)
-    score = flagged_d.copy()
-    seeds: list[np.ndarray] = []
-    if tests:
-        weights, base_cost = solve.irls_weights(without, base.poses)
-    for t in range(tests):
-        trial = solve(_with_edges(without, work.graph, flagged[t:t + 1]), base.poses,
-                      np.append(weights, 1.0))
-        increase = float(trial.chi2_final) - base_cost
-        score[t] = np.sqrt(max(increase, 0.0)) if np.isfinite(increase) else np.inf
-        if _usable(trial) and score[t] <= max_error:
-            ok[t] = True
-            seeds.append(trial.poses)
+    if verify:
+        g = work.graph
+        score = innovation_distances(without, base.poses, g.edge_i[flagged], g.edge_j[flagged],
+                                     g.measurements[flagged], g.information[flagged])
+    ok = verify & (score <= max_error)
     good = flagged[ok]
     work.reject(flagged[~ok], score[~ok])
     work.remaining = np.setdiff1d(work.remaining, flagged)
@@ -341,10 +328,8 @@ def _gate_round(
     if not good.size:  # every flagged closure goes: the result is the baseline
         work.drop(flagged)
         return base, False
-    if good.size == 1:
-        seed = seeds[0]
-    else:  # satisfy all kept ones together first
-        seed = solve(_with_edges(without, work.graph, good), base.poses,
-                     np.append(weights, np.ones(good.size))).poses
+    weights, _ = solve.irls_weights(without, base.poses)
+    seed = solve(_with_edges(without, work.graph, good), base.poses,
+                 np.append(weights, np.ones(good.size))).poses
     work.drop(flagged[~ok])
     return solve(work.graph, seed), False

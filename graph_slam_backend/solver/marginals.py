@@ -22,6 +22,9 @@ from graph_slam_backend.solver.residuals import linearize
 _BATCH_POSES = 256
 """Poses whose columns of ``H^-1`` are solved for at once (bounds the dense right side)."""
 
+_BATCH_ENTRIES = 4_000_000
+"""Most entries of the dense right side of one solve in :func:`pair_covariances`."""
+
 
 def _factorized_information(graph: PoseGraph, fixed: np.ndarray, linear_solver: str):
     pattern = build_pattern(graph.edge_i, graph.edge_j, fixed, graph.tangent_size)
@@ -79,6 +82,40 @@ def marginal_covariances(graph: PoseGraph, indices, linear_solver: str = "auto")
     if free.any():
         pattern, solver = _factorized_information(graph, fixed, linear_solver)
         out[free] = _blocks_of_inverse(pattern, solver, indices[free], d)
+    return out
+
+
+def pair_covariances(graph: PoseGraph, pose_i, pose_j, linear_solver: str = "auto"
+                     ) -> np.ndarray:
+    """Return the joint marginal covariances ``(K, 2d, 2d)`` of pose pairs at the estimate.
+
+    Block ``[[S_ii, S_ij], [S_ji, S_jj]]`` of ``H^-1`` for each pair ``(pose_i[k],
+    pose_j[k])``, from one factorization; the gauge is the graph's fixed poses (the first
+    one when none is fixed), whose rows and columns are zero.  A function of two poses'
+    relative pose (an edge error between them, say) has a gauge-independent covariance.
+    """
+    pose_i = np.asarray(pose_i, np.int64).reshape(-1)
+    pose_j = np.asarray(pose_j, np.int64).reshape(-1)
+    _check_indices(graph, np.concatenate([pose_i, pose_j]))
+    d = graph.tangent_size
+    out = np.zeros((pose_i.size, 2 * d, 2 * d))
+    fixed = gauge_fixed(graph)
+    if not pose_i.size or fixed.all():
+        return out
+    pattern, solver = _factorized_information(graph, fixed, linear_solver)
+    per_chunk = max(1, _BATCH_ENTRIES // (2 * d * max(pattern.num_vars, 1)))
+    for start in range(0, pose_i.size, per_chunk):
+        both = np.stack([pose_i[start:start + per_chunk], pose_j[start:start + per_chunk]], 1)
+        slot = pattern.slot[both]  # (k, 2), -1 for a fixed pose
+        cols = (np.maximum(slot, 0)[..., None] * d + np.arange(d)).reshape(-1)
+        live = np.repeat((slot >= 0).reshape(-1), d)
+        rhs = np.zeros((pattern.num_vars, cols.size))
+        rhs[cols[live], np.flatnonzero(live)] = 1.0
+        x = solver.solve(rhs)
+        k = both.shape[0]
+        picked = x[cols].reshape(k, 2 * d, k, 2 * d) * live.reshape(k, 2 * d)[:, :, None, None]
+        block = picked[np.arange(k), :, np.arange(k), :] * live.reshape(k, 1, 2 * d)
+        out[start:start + k] = 0.5 * (block + np.swapaxes(block, 1, 2))
     return out
 
 
