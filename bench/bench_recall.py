@@ -42,10 +42,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from graph_slam_backend.solver.blas_threads import limit_blas_threads  # noqa: E402
+
+limit_blas_threads(1)  # before numpy loads: the solver's BLAS calls are small
+
+import numpy as np  # noqa: E402
 from streaming import stream_graph  # noqa: E402
 
 from graph_slam_backend.backend.config import BackendConfig  # noqa: E402

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 
 from graph_slam_backend.backend.aliasing_guard import (
+    HeldClosures,
     RejectedClaims,
     aliased_closures,
     anchored_rejections,
+    supported_closures,
 )
 from graph_slam_backend.eval.aliasing import AliasingConfig, add_aliasing_group
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
@@ -20,6 +22,7 @@ from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.io.g2o import read_g2o
 from graph_slam_backend.solver.optimizer import optimize
 from graph_slam_backend.solver.robust_pipeline import optimize_robust
+from graph_slam_backend.validation.reasons import Reason
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 
@@ -119,6 +122,66 @@ def test_claim_record_is_bounded(sim):
     claims.add(sim.graph, loops[5:12])
     assert claims.older.size == claims.newer.size == claims.measurements.shape[0] == 7
     assert (claims.older < claims.newer).all()
+
+
+def test_held_true_closures_are_supported_and_a_wrong_group_is_not(sim):
+    """Held closures come back when an accepted closure of their window claims their place."""
+    graph, truth = sim.graph, sim.ground_truth
+    cfg = AliasingConfig(shift=2.0, length=20, mode="add", seed=3)
+    out, wrong = add_aliasing_group(graph, truth, cfg)
+    out.set_poses(truth)
+    loops = np.flatnonzero((out.edge_kind == EdgeKind.LOOP_CLOSURE) & ~wrong)
+    true_held = loops[len(loops) // 2:len(loops) // 2 + 4]
+    wrong_held = np.flatnonzero(wrong)[:6]
+    held = HeldClosures(3, 3, capacity=8)
+    edges = np.concatenate([true_held, wrong_held])
+    held.add(out, edges, np.stack([edges, edges + 1], 1))
+    assert held.size == 8  # bounded: the oldest two are gone
+    rest = _split(out, np.concatenate([true_held, np.flatnonzero(wrong)]))
+    supported = supported_closures(rest, held, 10, 10.0)
+    assert supported[:2].all() and not supported[2:].any()
+    assert not supported_closures(rest, held, 0, 10.0).any()  # the guard off
+    taken = held.take(supported)
+    assert held.size == 6 and taken[0].size == 2
+    np.testing.assert_array_equal(taken[4], np.stack([true_held[2:], true_held[2:] + 1], 1))
+
+
+def test_held_closures_rejoin_the_graph_and_the_counts(sim):
+    """A closure held as aliased is judged again once accepted ones support its place."""
+    from graph_slam_backend.backend.config import BackendConfig
+    from graph_slam_backend.backend.facade import Backend
+    from graph_slam_backend.geometry import pose_to_pose7
+
+    graph = sim.graph
+    b = Backend(BackendConfig(mode="2d", keyframe_distance=0.0, keyframe_angle=0.0,
+                              keyframe_time=0.0, max_linear_speed=math.inf,
+                              max_angular_speed=math.inf, max_step_mahalanobis=math.inf))
+    t0, dt = 1_000_000_000, 100_000_000
+    cov = np.diag([2.5e-3, 2.5e-3, 1e6, 1e6, 1e6, 1e-4]).tolist()
+    loops = np.flatnonzero(graph.edge_kind == EdgeKind.LOOP_CLOSURE)
+    by_newer = {int(graph.edge_j[e]): e for e in loops}
+    for k in range(graph.num_poses):
+        b.add_odometry(t0 + k * dt, pose_to_pose7(graph.poses[k], 2), cov)
+        if k in by_newer:
+            e = by_newer[k]
+            b.add_loop_closure(t0 + int(graph.edge_i[e]) * dt, t0 + k * dt,
+                               pose_to_pose7(graph.measurements[e], 2), cov)
+    assert b.optimize_now().accepted
+    kept = len(b.loop_closure_stamps())
+    cycle = b._optimization
+    store_graph = b.graph
+    closures = np.flatnonzero(store_graph.edge_kind == EdgeKind.LOOP_CLOSURE)[10:13]
+    stamps = [cycle._closures.edge_stamps[int(e)] for e in closures]
+    cycle._held.add(store_graph, closures, np.asarray(stamps))  # as the guard holds them
+    cycle._gate_out(closures, np.zeros(3), 10.0, accounted=False, reason=Reason.ALIASED)
+    assert len(b.loop_closure_stamps()) == kept - 3
+    assert b.counters["closures_rejected_aliased"] == 3
+    assert b.optimize_now().accepted
+    assert len(b.loop_closure_stamps()) == kept
+    assert b.counters["closures_rejected_aliased"] == 0
+    assert b.counters["closures_readmitted"] == 3
+    assert b.counters["closures_accepted"] == kept
+    assert cycle._held.size == 0 and not cycle._closures.unverified
 
 
 @pytest.mark.parametrize("scenario", ["manhattan", "helix"])

@@ -36,7 +36,8 @@ from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.residuals import errors_se2, errors_se3, weighted_squares
 
-__all__ = ["RejectedClaims", "aliased_closures", "anchored_rejections", "claim_distances"]
+__all__ = ["HeldClosures", "RejectedClaims", "aliased_closures", "anchored_rejections",
+           "claim_distances", "supported_closures"]
 
 
 @dataclass
@@ -66,14 +67,68 @@ class RejectedClaims:
         self.measurements = np.concatenate([self.measurements, z])[keep]
 
 
-def _older_to_newer(graph: PoseGraph, edges: np.ndarray) -> np.ndarray:
-    """Measurements of ``edges`` oriented from the older to the newer keyframe."""
-    z = graph.measurements[edges]
-    flip = graph.edge_i[edges] > graph.edge_j[edges]
+    def forget(self, older: np.ndarray, newer: np.ndarray) -> None:
+        """Drop the remembered claims of the closures ``(older, newer)``."""
+        gone = np.isin(self.older * (1 << 32) + self.newer,
+                       np.asarray(older, np.int64) * (1 << 32) + np.asarray(newer, np.int64))
+        self.older, self.newer = self.older[~gone], self.newer[~gone]
+        self.measurements = self.measurements[~gone]
+
+
+@dataclass
+class HeldClosures:
+    """The closures the guard rejected as aliased, held to be re-decided (the last ``capacity``).
+
+    Per closure, as the graph held it: keyframes ``edge_i -> edge_j``, measurement,
+    information, and the message's stamps ``(t_i, t_j)``.
+    """
+
+    pose_size: int
+    tangent_size: int
+    capacity: int = 1000
+    edge_i: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    edge_j: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    measurements: np.ndarray | None = None
+    information: np.ndarray | None = None
+    stamps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+
+    _FIELDS = ("edge_i", "edge_j", "measurements", "information", "stamps")
+
+    def __post_init__(self) -> None:
+        """Allocate the empty arrays."""
+        if self.measurements is None:
+            self.measurements = np.zeros((0, self.pose_size))
+        if self.information is None:
+            self.information = np.zeros((0, self.tangent_size, self.tangent_size))
+
+    @property
+    def size(self) -> int:
+        """Closures held."""
+        return int(self.edge_i.size)
+
+    def add(self, graph: PoseGraph, edges: np.ndarray, stamps: np.ndarray) -> None:
+        """Hold the closures ``edges`` of ``graph`` (before they are removed)."""
+        edges = np.asarray(edges, dtype=np.int64).reshape(-1)
+        new = (graph.edge_i[edges], graph.edge_j[edges], graph.measurements[edges],
+               graph.information[edges], np.asarray(stamps, np.int64).reshape(-1, 2))
+        for name, values in zip(self._FIELDS, new, strict=True):
+            setattr(self, name, np.concatenate([getattr(self, name), values])[-self.capacity:])
+
+    def take(self, mask: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Remove the held closures of ``mask``; return their arrays (in field order)."""
+        out = tuple(getattr(self, name)[mask] for name in self._FIELDS)
+        for name in self._FIELDS:
+            setattr(self, name, getattr(self, name)[~mask])
+        return out
+
+
+def _oriented(dim: int, i: np.ndarray, j: np.ndarray, z: np.ndarray) -> tuple:
+    """``(older, newer, measurements)`` of closures ``i -> j``, measurements older to newer."""
+    flip = i > j
     if flip.any():
         z = z.copy()
-        z[flip] = group(graph.dim).inverse(z[flip])
-    return z
+        z[flip] = group(dim).inverse(z[flip])
+    return np.minimum(i, j), np.maximum(i, j), z
 
 
 def claim_distances(dim: int, poses: np.ndarray, new: tuple, old: tuple,
@@ -109,25 +164,30 @@ def claim_distances(dim: int, poses: np.ndarray, new: tuple, old: tuple,
 
 def _claims(graph: PoseGraph, edges: np.ndarray) -> tuple:
     """``(older, newer, measurements)`` of closure ``edges``, oriented older to newer."""
-    i, j = graph.edge_i[edges], graph.edge_j[edges]
-    return np.minimum(i, j), np.maximum(i, j), _older_to_newer(graph, edges)
+    return _oriented(graph.dim, graph.edge_i[edges], graph.edge_j[edges],
+                     graph.measurements[edges])
 
 
-def _nearest_claim(graph: PoseGraph, edges: np.ndarray, old: tuple, window: int) -> np.ndarray:
-    """Per closure of ``edges``, the least claim distance to the ``old`` closures of its window.
+def _nearest_claim(graph: PoseGraph, edges: np.ndarray | tuple, old: tuple, window: int,
+                   ahead: int = 0, information: np.ndarray | None = None) -> np.ndarray:
+    """Per new closure, the least claim distance to the ``old`` closures of its window.
 
-    The window of a closure is the ``window`` keyframes up to its newer keyframe; ``inf``
-    where no old closure lies in it.
+    The new closures are graph ``edges``, or ``(older, newer, measurements)`` with their
+    ``information``.  The window of a closure is the ``window`` keyframes up to its newer
+    keyframe and the ``ahead`` keyframes after it; ``inf`` where no old closure lies in it.
     """
-    new = _claims(graph, edges)
-    lo, hi = new[1].min() - window, new[1].max()
+    if isinstance(edges, tuple):
+        new = edges
+    else:
+        new, information = _claims(graph, edges), graph.information[edges]
+    lo, hi = new[1].min() - window, new[1].max() + ahead
     inside = (old[1] >= lo) & (old[1] <= hi)
     old = tuple(a[inside] for a in old)
     if not old[0].size:
-        return np.full(edges.size, np.inf)
-    d = claim_distances(graph.dim, graph.poses, new, old, graph.information[edges])
+        return np.full(new[0].size, np.inf)
+    d = claim_distances(graph.dim, graph.poses, new, old, information)
     lag = new[1][:, None] - old[1][None, :]
-    return np.where((lag >= 0) & (lag <= window), d, np.inf).min(axis=1, initial=np.inf)
+    return np.where((lag >= -ahead) & (lag <= window), d, np.inf).min(axis=1, initial=np.inf)
 
 
 def _accepted_claims(graph: PoseGraph, excluded: np.ndarray) -> tuple:
@@ -189,3 +249,27 @@ def aliased_closures(graph: PoseGraph, candidates: np.ndarray, rejected: Rejecte
                                       _accepted_claims(graph, candidates), window)
     hit = near & (d_rejected < d_accepted)
     return candidates[hit], d_rejected[hit]
+
+
+def supported_closures(graph: PoseGraph, held: HeldClosures, window: int,
+                       max_error: float) -> np.ndarray:
+    """Which held closures an accepted closure now supports: re-decide them.
+
+    A held closure is *supported* when an accepted closure of the ``window`` keyframes
+    before or after its newer keyframe claims its place within ``max_error``: the map has
+    since been localized there, and by a claim that agrees with it.  A true closure held
+    because it agreed with a wrongly rejected one becomes supported as the true closures
+    that follow it are accepted; a wrong group's closures claim another place than the
+    accepted ones (1-3 m, 90 degrees) and stay held.
+    """
+    if not (held.size and window > 0 and max_error > 0):
+        return np.zeros(held.size, dtype=bool)
+    inside = np.maximum(held.edge_i, held.edge_j) < graph.num_poses
+    out = np.zeros(held.size, dtype=bool)
+    if inside.any():
+        new = _oriented(graph.dim, held.edge_i[inside], held.edge_j[inside],
+                        held.measurements[inside])
+        d = _nearest_claim(graph, new, _accepted_claims(graph, np.zeros(0, np.int64)), window,
+                           ahead=window, information=held.information[inside])
+        out[inside] = d <= max_error
+    return out

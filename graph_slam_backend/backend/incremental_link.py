@@ -257,17 +257,20 @@ def _gate(job: IncrementalJob, state: _GateState, report: UpdateReport, step) ->
 
 def _confirmed_distances(job: IncrementalJob, local: np.ndarray,
                          report: UpdateReport) -> np.ndarray:
-    """Distances of smoother edges ``local``, re-taken after confirming updates if any fails.
+    """Distances of smoother edges ``local``, re-taken after confirming updates where unsure.
 
     A tick's estimate after a long loop is not converged: judged there, true closures of
-    city10000 were rejected.  While one of them is off by more than ``max_error``, updates
-    with the fractions :data:`CONFIRM_THRESHOLDS` of ``relinearize_threshold`` move the
-    estimate closer to convergence (not in a refinement, which is converged).
+    city10000 were rejected.  While one of them is off by more than ``max_error`` but less
+    than ``UNSURE[1]`` times it, updates with the fractions :data:`CONFIRM_THRESHOLDS` of
+    ``relinearize_threshold`` move the estimate closer to convergence (not in a refinement,
+    which is converged).  Farther off, the kernel did not follow the closure at all (a wrong
+    one, or a long loop's first): the innovation test decides, and no update would change
+    that.
     """
     sm = job.smoother
     d = _distances(sm, local)
     for fraction in () if job.refine else CONFIRM_THRESHOLDS:
-        if not (d > job.max_error).any():
+        if not ((d > job.max_error) & (d < job.max_error * UNSURE[1])).any():
             break
         _add(report, sm.update(fraction * sm.config.relinearize_threshold))
         d = _distances(sm, local)
@@ -319,21 +322,34 @@ def _add(total: UpdateReport, more: UpdateReport) -> None:
     total.chi2_history += more.chi2_history
 
 
-def run_incremental(job: IncrementalJob) -> GatedOptimizationResult:
+def run_incremental(job: IncrementalJob, screened: np.ndarray | None = None,
+                    scores: np.ndarray | None = None) -> GatedOptimizationResult:
     """Add the job's data to its smoother, update or refine, gate (module docstring).
 
+    ``screened`` (graph numbering) and ``scores``: the new closures
+    :func:`~graph_slam_backend.solver.consistency.screen_closures` rejected on the graph
+    before the run; they never enter the smoother and are reported rejected.
     A smoother whose fronts stop being positive definite is reset from the graph's next
     job (:meth:`SmootherLink.job` sees that it does not hold the prefix), and the run
     reports ``failed`` so that the last good estimate stays.  So does a smoother whose
     edges the gate reordered (a closure taken out and added again goes last).
     """
     sm = job.smoother
+    screened = np.zeros(0, np.int64) if screened is None else np.asarray(screened, np.int64)
+    scores = np.zeros(screened.size) if scores is None else np.asarray(scores, float)
+    held = sm.num_edges
+    new = held + np.arange(job.edge_i.size)
+    take = ~np.isin(new, screened)
     sm.add_poses(job.poses, job.fixed)
-    sm.add_edges(job.edge_i, job.edge_j, job.measurements, job.information, job.kind)
+    sm.add_edges(job.edge_i[take], job.edge_j[take], job.measurements[take],
+                 job.information[take], job.kind[take])
+    old = screened[screened < held]  # already held: a result that was not applied
+    sm.remove_edges(old)
     # an update's first chi2 is taken before it changes anything; a refinement's is not
     chi2_initial = sm.cost() if job.refine else math.nan
     step = sm.refine if job.refine else sm.update
-    state = _GateState(np.arange(sm.num_edges), [], [], set(), [])
+    state = _GateState(np.concatenate([np.setdiff1d(np.arange(held), old), new[take]]),
+                       screened.tolist(), scores.tolist(), set(screened.tolist()), [])
     start = time.perf_counter()
     try:
         first = step()

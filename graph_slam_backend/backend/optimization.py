@@ -28,9 +28,11 @@ import math
 import numpy as np
 
 from graph_slam_backend.backend.aliasing_guard import (
+    HeldClosures,
     RejectedClaims,
     aliased_closures,
     anchored_rejections,
+    supported_closures,
 )
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.counters import LOG
@@ -39,6 +41,7 @@ from graph_slam_backend.backend.incremental_link import (
     incremental_in_use,
     run_incremental,
 )
+from graph_slam_backend.backend.odometry_history import format_stamp
 from graph_slam_backend.backend.outcomes import (
     ACCEPTED_STATUSES,
     OptimizationSnapshot,
@@ -49,7 +52,11 @@ from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.backend.tick_budget import TimeBudget
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import PoseGraph
-from graph_slam_backend.solver.consistency import edge_distances, gated_optimize
+from graph_slam_backend.solver.consistency import (
+    edge_distances,
+    gated_optimize,
+    screen_closures,
+)
 from graph_slam_backend.solver.incremental import SmootherConfig
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
@@ -97,7 +104,9 @@ def run_optimization(
         )
     try:
         if snapshot.incremental is not None:
-            return run_incremental(snapshot.incremental)
+            screened = screen_closures(graph, snapshot.new_closures, snapshot.max_error,
+                                       snapshot.verify)
+            return run_incremental(snapshot.incremental, *screened)
         return gated_optimize(
             graph, config, snapshot.new_closures, snapshot.max_error, snapshot.verify
         )
@@ -207,7 +216,9 @@ class OptimizationCycle(BackendPart):
         self._optimized_version = 0  # the graph version the last applied result covers
         self._applied_version = 0  # snapshot version of the last applied result
         self._settled = True  # the last applied result converged, or was a full run
-        self._rejected_claims = RejectedClaims(group(self.dim).POSE_SIZE)
+        lie = group(self.dim)
+        self._rejected_claims = RejectedClaims(lie.POSE_SIZE)
+        self._held = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)
         self._smoother = SmootherLink(self.dim)
 
     @property
@@ -261,6 +272,8 @@ class OptimizationCycle(BackendPart):
         run, which also refines the last tick's estimate (:meth:`solver_config`).
         """
         graph = self._store.flush()
+        if self._readmit_supported(graph):
+            graph = self._store.flush()
         self._screen_aliased(graph)  # removes edges from ``graph`` itself
         # new closures are judged by the gate at a converged estimate only (judged after a
         # capped iteration, true closures were rejected on sphere2500): no limits then
@@ -310,7 +323,44 @@ class OptimizationCycle(BackendPart):
         edges, distances = aliased_closures(graph, candidates, self._rejected_claims, window,
                                             max_error)
         if edges.size:
+            stamps = [self._closures.edge_stamps.get(int(e), (-1, -1)) for e in edges]
+            self._held.add(graph, edges, np.asarray(stamps, np.int64))
             self._gate_out(edges, distances, max_error, accounted=False, reason=Reason.ALIASED)
+
+    def _readmit_supported(self, graph: PoseGraph) -> bool:
+        """Give the held aliased closures that accepted ones now support back to the gate.
+
+        They rejoin the graph as new closures (judged like any other at this optimization);
+        their claims leave the guard's memory; the counters move them from
+        ``closures_rejected_aliased`` back to ``closures_accepted`` (and count
+        ``closures_readmitted``).  Tell whether any came back.
+        """
+        cfg = self.config
+        supported = supported_closures(graph, self._held, cfg.loop_closure_group_window,
+                                       cfg.loop_closure_max_error)
+        if not supported.any():
+            return False
+        edge_i, edge_j, z, info, stamps = self._held.take(supported)
+        older, newer = np.minimum(edge_i, edge_j), np.maximum(edge_i, edge_j)
+        self._rejected_claims.forget(older, newer)
+        pairs = set(zip(older.tolist(), newer.tolist(), strict=True))
+        kept = [r for r in self._closures.rejected
+                if not (r[2] == Reason.ALIASED and (min(r[:2]), max(r[:2])) in pairs)]
+        self._closures.rejected.clear()
+        self._closures.rejected.extend(kept)
+        counters = self._counters
+        for k, l_, zk, ik, (ti, tj) in zip(edge_i.tolist(), edge_j.tolist(), z, info,
+                                           stamps.tolist(), strict=True):
+            edge = self._store.add_loop_closure(k, l_, zk, ik)
+            self._closures.edge_stamps[edge] = (ti, tj)
+            self._closures.unverified.add(edge)
+            counters.count("closures_readmitted")
+            counters.values["closures_accepted"] += 1
+            counters.values[f"closures_rejected_{Reason.ALIASED}"] -= 1
+            LOG.info("loop closure re-admitted: %s -> %s (keyframes %d -> %d): accepted "
+                     "closures now support the place it claims", format_stamp(ti),
+                     format_stamp(tj), k, l_)
+        return True
 
     def _is_stale(self, snapshot: OptimizationSnapshot) -> bool:
         """From before a reset, older than a result already applied, or than a removal."""

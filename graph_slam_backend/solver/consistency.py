@@ -1,5 +1,11 @@
 """Consistency gate for new loop closures: optimize, check, drop the contradicted ones, redo.
 
+Screen
+------
+Before the solve, candidates that the estimate they would join clearly refutes (innovation
+distance over :data:`SCREEN_FACTOR` times ``max_error``, :func:`screen_closures`) are
+rejected: they never pull the solve, and it needs no second one without them.
+
 Rule
 ----
 After an optimization, every *candidate* closure (one added since the previous accepted
@@ -66,7 +72,12 @@ from graph_slam_backend.solver.residuals import (
     weighted_squares,
 )
 
-__all__ = ["GatedOptimizationResult", "edge_distances", "gated_optimize"]
+__all__ = ["SCREEN_FACTOR", "GatedOptimizationResult", "edge_distances", "gated_optimize",
+           "screen_closures"]
+
+SCREEN_FACTOR = 4.0
+"""Before the solve, a candidate whose innovation distance at the estimate it would join
+exceeds this multiple of ``max_error`` is rejected (:func:`screen_closures`)."""
 
 
 @dataclass
@@ -128,6 +139,37 @@ def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray) -> np
         s = weighted_squares(fn(xi, xj, graph.measurements[edges]), graph.information[edges])
         d = np.sqrt(np.maximum(s, 0.0))
     return np.where(np.isfinite(d), d, np.inf)
+
+
+def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
+                    verify: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Return the candidates clearly refuted by the estimate they would join, and their scores.
+
+    At ``graph``'s estimate (the last optimum, the keyframes since placed by odometry: the
+    optimum of the graph without the candidates), a candidate off by more than
+    ``max_error`` in its own covariance gets the innovation test against the graph without
+    every candidate; one over :data:`SCREEN_FACTOR` times ``max_error`` is rejected before
+    it reaches a solve (random wrong closures score 35-370 there, true ones 1-4).  Nearer
+    ones are left to the gate after the solve.  Nothing is screened without ``verify`` or
+    with the gate off.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(edges, scores)``, increasing edge order.
+    """
+    candidates = np.unique(np.asarray(candidates, dtype=np.int64).reshape(-1))
+    empty = np.zeros(0, np.int64), np.zeros(0)
+    if not (verify and 0.0 < max_error < np.inf and candidates.size):
+        return empty
+    far = candidates[edge_distances(graph, graph.poses, candidates) > max_error]
+    if not far.size:
+        return empty
+    without, _ = _without(graph, candidates)
+    score = innovation_distances(without, graph.poses, graph.edge_i[far], graph.edge_j[far],
+                                 graph.measurements[far], graph.information[far])
+    bad = score > SCREEN_FACTOR * max_error
+    return far[bad], score[bad]
 
 
 def _usable(result: OptimizationResult) -> bool:
@@ -229,9 +271,13 @@ def gated_optimize(
     candidates = np.unique(np.asarray(candidates, dtype=np.int64).reshape(-1))
     solve = _Solver(config)
     start = graph.poses.copy()
-    result = solve(graph)
     gate = 0.0 < max_error < np.inf and candidates.size > 0
     work = _WorkingGraph(graph, np.arange(graph.num_edges), candidates, np.zeros(0, np.int64))
+    screened, scores = screen_closures(graph, candidates, max_error, verify)
+    if screened.size:
+        work.reject(screened, scores)
+        work.drop(screened)
+    result = solve(work.graph)
     for _ in range(max_rounds if gate else 0):
         if not (work.remaining.size and _usable(result)):
             break
