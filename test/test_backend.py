@@ -1008,7 +1008,10 @@ def test_defaults_keep_a_wrong_closure_from_wrecking_the_map(dim, caplog):
     np.testing.assert_allclose(dirty.keyframe_poses()[:, :2], clean.keyframe_poses()[:, :2],
                                atol=1e-4)
     # the log names the two stamps; the markers show it as rejected
-    assert any(f"(inconsistent): {T0 + 30 * DT} ns -> {T0 + 140 * DT} ns" in r.getMessage()
+    from graph_slam_backend.backend.odometry_history import format_stamp
+
+    stamps = f"{format_stamp(T0 + 30 * DT)} -> {format_stamp(T0 + 140 * DT)}"
+    assert any(f"(inconsistent): {stamps}" in r.getMessage()
                for r in caplog.records)
     assert dirty.graph_segments().rejected.shape \
         == (dirty.counters["closures_rejected_inconsistent"], 2, 3)

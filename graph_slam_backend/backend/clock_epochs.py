@@ -108,6 +108,13 @@ def resolve_older(
     return None
 
 
+def _swapped(stamp_i: int, stamp_j: int, more: str) -> str:
+    """Return the stamp-order rejection's text: the convention, the stamps look swapped."""
+    return (f"stamp_i {format_stamp(stamp_i)} (header.frame_id) must be older than stamp_j "
+            f"{format_stamp(stamp_j)} (header.stamp){more}: frame_id holds the older stamp "
+            "t_i, header.stamp the newer t_j (README, 'Inputs and their meaning')")
+
+
 def resolve_closure(
     stamp_i: int, stamp_j: int, spans: Sequence[Span], horizon_ns: int | None
 ) -> tuple[int | None, int | None] | tuple[str, str]:
@@ -117,19 +124,15 @@ def resolve_closure(
     """
     if not any(span is not None for span in spans):
         if stamp_i >= stamp_j:
-            return Reason.STAMP_ORDER, (
-                f"stamp_i {stamp_i} ns must be older than stamp_j {stamp_j} ns"
-            )
+            return Reason.STAMP_ORDER, _swapped(stamp_i, stamp_j, "")
         return None, None
     epoch_j = resolve_newer(stamp_j, spans, horizon_ns)
     epoch_i = None if epoch_j is None else resolve_older(stamp_i, stamp_j, epoch_j, spans)
     if epoch_i is not None:
         return epoch_i, epoch_j
     if stamp_i >= stamp_j:
-        return Reason.STAMP_ORDER, (
-            f"stamp_i {stamp_i} ns must be older than stamp_j {stamp_j} ns (and no earlier "
-            "clock epoch holds it)"
-        )
+        return Reason.STAMP_ORDER, _swapped(stamp_i, stamp_j,
+                                            " (and no earlier clock epoch holds it)")
     which, stamp = ("stamp_j", stamp_j) if epoch_j is None else ("stamp_i", stamp_i)
     first = min(span[0] for span in spans if span is not None)
     return Reason.UNKNOWN_STAMP, (

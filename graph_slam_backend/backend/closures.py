@@ -239,13 +239,15 @@ class ClosureBook(BackendPart):
                 Reason.BAD_FRAME, f"frame_id {frame_id!r} is not base_frame {cfg.base_frame!r}"
             )
         if ti <= 0 or tj <= 0:
-            return self.reject(stamp_reason(min(ti, tj)), f"stamps ({ti}, {tj} ns) are not set")
+            return self.reject(stamp_reason(min(ti, tj)),
+                               f"stamps ({format_stamp(ti)}, {format_stamp(tj)}) are not set")
         epochs = self._resolve(ti, tj)
         if isinstance(epochs[0], str):
             return self.reject(epochs[0], epochs[1], ti, tj)
         if (ti, tj) in self.keys:
             return self.reject(
-                Reason.DUPLICATE, f"a closure between {ti} and {tj} ns was already received",
+                Reason.DUPLICATE,
+                f"a closure between {format_stamp(ti)} and {format_stamp(tj)} was already received",
                 ti, tj,
             )
         raw, detail, problem = check_pose7(rel_pose7, cfg.max_translation)
@@ -275,7 +277,7 @@ class ClosureBook(BackendPart):
         if len(self.queue) >= self.config.closure_queue_size:
             return self.reject(
                 Reason.QUEUE_FULL,
-                f"stamp_j {c.stamp_j} ns is ahead of the odometry and the queue holds "
+                f"stamp_j {format_stamp(c.stamp_j)} is ahead of the odometry and the queue holds "
                 f"{len(self.queue)} closures",
                 c.stamp_i, c.stamp_j,
             )
@@ -290,8 +292,9 @@ class ClosureBook(BackendPart):
         """Reject a closure too far ahead of the odometry (``what``: how to name it)."""
         return self.reject(
             Reason.FUTURE_STAMP,
-            f"stamp_j {c.stamp_j} ns is more than closure_future_seconds "
-            f"({self.config.closure_future_seconds} s) ahead of {what} ({odometry_stamp} ns)",
+            f"stamp_j {format_stamp(c.stamp_j)} is more than closure_future_seconds "
+            f"({self.config.closure_future_seconds} s) ahead of {what} "
+            f"({format_stamp(odometry_stamp)})",
             c.stamp_i, c.stamp_j,
         )
 
@@ -392,7 +395,8 @@ class ClosureBook(BackendPart):
         if k == l_:
             return self.reject(
                 Reason.SELF_LOOP,
-                f"both stamps ({c.stamp_i}, {c.stamp_j} ns) are nearest to keyframe {k}",
+                f"both stamps ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}) are nearest "
+                f"to keyframe {k}",
             )
         try:
             o_i = self._odometry_at(c.stamp_i, k, c.epoch_i)

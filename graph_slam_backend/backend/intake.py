@@ -55,6 +55,7 @@ from graph_slam_backend.backend.measurements import (
     covariance_message,
     edge_information,
 )
+from graph_slam_backend.backend.odometry_history import format_stamp
 from graph_slam_backend.backend.outcomes import OdometryOutcome
 from graph_slam_backend.backend.parts import BackendPart, SharedState
 from graph_slam_backend.backend.relative_floats import REFERENCE, RELATIVE, Reference
@@ -161,11 +162,12 @@ class OdometryIntake(BackendPart):
                 f"child_frame_id {child_frame_id!r} is not base_frame {cfg.base_frame!r}",
             )
         if stamp <= 0:
-            return self.reject(stamp_reason(stamp), f"stamp {stamp} ns is not set")
+            return self.reject(stamp_reason(stamp), f"stamp {format_stamp(stamp)} is not set")
         last = self.last_stamp
         stale = classify_stamp(stamp, last, self._faults.max_jump_ns) == StampOrder.STALE
         if stale and stamp != last:
-            return self.reject(Reason.OUT_OF_ORDER, f"stamp {stamp} ns is not after {last} ns")
+            return self.reject(Reason.OUT_OF_ORDER,
+                               f"stamp {format_stamp(stamp)} is not after {format_stamp(last)}")
         raw, detail, problem = check_pose7(pose7, cfg.max_translation)
         if stale:
             return self._duplicate(stamp, raw)
@@ -207,12 +209,13 @@ class OdometryIntake(BackendPart):
         """Reject a message with the latest stamp: a repeat, or a conflict (the first wins)."""
         pose = None if raw is None else self._internal_pose(raw)
         if pose is None or np.allclose(pose, self.last_pose, rtol=0.0, atol=1e-9):
-            return self.reject(Reason.DUPLICATE_STAMP, f"stamp {stamp} ns is not after {stamp} ns")
+            return self.reject(Reason.DUPLICATE_STAMP,
+                               f"stamp {format_stamp(stamp)} is not after {format_stamp(stamp)}")
         self._counters.count(f"odometry_{Reason.DUPLICATE_STAMP_CONFLICT}")
         return self.reject(
             Reason.DUPLICATE_STAMP,
-            f"stamp {stamp} ns repeats the previous message with another pose (conflict); the "
-            "first message is kept", Reason.DUPLICATE_STAMP_CONFLICT,
+            f"stamp {format_stamp(stamp)} repeats the previous message with another pose "
+            "(conflict); the first message is kept", Reason.DUPLICATE_STAMP_CONFLICT,
         )
 
     def _is_plausible(
@@ -235,11 +238,13 @@ class OdometryIntake(BackendPart):
         last = self.last_stamp
         order = classify_stamp(m.stamp, last, self._faults.max_jump_ns)
         if order == StampOrder.STALE:  # a held message overtaken by the ones taken before it
-            return self.reject(Reason.OUT_OF_ORDER, f"stamp {m.stamp} ns is not after {last} ns")
+            return self.reject(Reason.OUT_OF_ORDER, f"stamp {format_stamp(m.stamp)} is not after "
+                               f"{format_stamp(last)}")
         if order == StampOrder.JUMP and not stamp_confirmed:
             LOG.warning(
-                "odometry stamp jumps by %.3f s (stamp %d ns after %d ns): held until later "
-                "messages confirm it", (m.stamp - last) * 1e-9, m.stamp, last,
+                "odometry stamp jumps by %.3f s (stamp %s after %s): held until later "
+                "messages confirm it", (m.stamp - last) * 1e-9, format_stamp(m.stamp),
+                format_stamp(last),
             )
             return self._hold(HeldRun(Reason.STAMP_JUMP), m)
         if last is not None and not self._restart_pending and not self._is_plausible(
@@ -249,9 +254,9 @@ class OdometryIntake(BackendPart):
                 self._relative(m.pose.tolist(), self._last_ref), self.dim
             )
             LOG.warning(
-                "odometry step of %s in %.3f s at stamp %d ns is implausible (max_linear_speed "
+                "odometry step of %s in %.3f s at stamp %s is implausible (max_linear_speed "
                 "%g m/s, max_angular_speed %g rad/s, max_step_mahalanobis %g): held",
-                step_size(distance, angle), (m.stamp - last) * 1e-9, m.stamp,
+                step_size(distance, angle), (m.stamp - last) * 1e-9, format_stamp(m.stamp),
                 self._faults.max_linear_speed, self._faults.max_angular_speed,
                 self._faults.max_step_mahalanobis,
             )
@@ -314,8 +319,8 @@ class OdometryIntake(BackendPart):
         first, count = run.messages[0], len(run.messages)
         self._counters.count(f"odometry_rejected_{run.reason}", count)
         LOG.warning(
-            "odometry rejected (%s): %d held message(s) from stamp %d ns contradicted by the "
-            "next one", run.reason, count, first.stamp,
+            "odometry rejected (%s): %d held message(s) from stamp %s contradicted by the "
+            "next one", run.reason, count, format_stamp(first.stamp),
         )
 
     def _confirm(self, run: HeldRun) -> OdometryOutcome:
@@ -326,7 +331,8 @@ class OdometryIntake(BackendPart):
         if run.reason == Reason.TELEPORT:
             outcome = self._take(first, SegmentCause.TELEPORT)
         elif first.stamp > self.last_stamp:
-            LOG.warning("odometry stamp jump to %d ns confirmed: taken as a gap", first.stamp)
+            LOG.warning("odometry stamp jump to %s confirmed: taken as a gap",
+                        format_stamp(first.stamp))
             outcome = self._consider(first, stamp_confirmed=True)
         else:
             self._counters.count("odometry_clock_resets")
@@ -354,8 +360,8 @@ class OdometryIntake(BackendPart):
         self._counters.count("odometry_segments")
         self._counters.count(f"odometry_segments_{cause}")
         LOG.warning(
-            "odometry %s confirmed at stamp %d ns: new trajectory segment from keyframe %d, "
-            "weakly linked to keyframe %d", cause, m.stamp, index, index - 1,
+            "odometry %s confirmed at stamp %s: new trajectory segment from keyframe %d, "
+            "weakly linked to keyframe %d", cause, format_stamp(m.stamp), index, index - 1,
         )
         return index
 

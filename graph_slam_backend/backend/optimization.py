@@ -107,9 +107,8 @@ def run_optimization(
             screened = screen_closures(graph, snapshot.new_closures, snapshot.max_error,
                                        snapshot.verify)
             return run_incremental(snapshot.incremental, *screened)
-        return gated_optimize(
-            graph, config, snapshot.new_closures, snapshot.max_error, snapshot.verify
-        )
+        return gated_optimize(graph, config, snapshot.new_closures, snapshot.max_error,
+                              snapshot.verify)
     except Exception as exc:  # a fault must not kill the caller's optimization thread
         LOG.exception("optimization raised %s", type(exc).__name__)
         return OptimizationResult(
@@ -272,9 +271,10 @@ class OptimizationCycle(BackendPart):
         run, which also refines the last tick's estimate (:meth:`solver_config`).
         """
         graph = self._store.flush()
-        if self._readmit_supported(graph):
+        readmitted = self._readmit_supported(graph)
+        if readmitted.size:
             graph = self._store.flush()
-        self._screen_aliased(graph)  # removes edges from ``graph`` itself
+        self._screen_aliased(graph, readmitted)  # removes edges from ``graph`` itself
         # new closures are judged by the gate at a converged estimate only (judged after a
         # capped iteration, true closures were rejected on sphere2500): no limits then
         judging = 0.0 < self.config.loop_closure_max_error < math.inf and self._closures.unverified
@@ -313,13 +313,17 @@ class OptimizationCycle(BackendPart):
                               time_budget=cfg.optimization_time_budget,
                               kernels=self.solver_config().kernels)
 
-    def _screen_aliased(self, graph: PoseGraph) -> None:
-        """Remove the new closures that repeat a rejected claim (:mod:`.aliasing_guard`)."""
+    def _screen_aliased(self, graph: PoseGraph, exempt: np.ndarray) -> None:
+        """Remove the new closures that repeat a rejected claim (:mod:`.aliasing_guard`).
+
+        ``exempt``: closures given back to the gate just now (:meth:`_readmit_supported`).
+        """
         cfg = self.config
         window, max_error = cfg.loop_closure_group_window, cfg.loop_closure_max_error
         if not (window > 0 and 0.0 < max_error < math.inf and self._closures.unverified):
             return
-        candidates = np.array(sorted(self._closures.unverified), dtype=np.int64)
+        candidates = np.setdiff1d(np.array(sorted(self._closures.unverified), dtype=np.int64),
+                                  exempt)
         edges, distances = aliased_closures(graph, candidates, self._rejected_claims, window,
                                             max_error)
         if edges.size:
@@ -327,19 +331,20 @@ class OptimizationCycle(BackendPart):
             self._held.add(graph, edges, np.asarray(stamps, np.int64))
             self._gate_out(edges, distances, max_error, accounted=False, reason=Reason.ALIASED)
 
-    def _readmit_supported(self, graph: PoseGraph) -> bool:
+    def _readmit_supported(self, graph: PoseGraph) -> np.ndarray:
         """Give the held aliased closures that accepted ones now support back to the gate.
 
-        They rejoin the graph as new closures (judged like any other at this optimization);
-        their claims leave the guard's memory; the counters move them from
-        ``closures_rejected_aliased`` back to ``closures_accepted`` (and count
-        ``closures_readmitted``).  Tell whether any came back.
+        They rejoin the graph as new closures, judged by the gate like any other at this
+        optimization (not by the guard again; the gate's verdict is final); their claims
+        leave the guard's memory; the counters move them from ``closures_rejected_aliased``
+        back to ``closures_accepted`` (and count ``closures_readmitted``).  Return their
+        edges.
         """
         cfg = self.config
         supported = supported_closures(graph, self._held, cfg.loop_closure_group_window,
                                        cfg.loop_closure_max_error)
         if not supported.any():
-            return False
+            return np.zeros(0, np.int64)
         edge_i, edge_j, z, info, stamps = self._held.take(supported)
         older, newer = np.minimum(edge_i, edge_j), np.maximum(edge_i, edge_j)
         self._rejected_claims.forget(older, newer)
@@ -349,9 +354,11 @@ class OptimizationCycle(BackendPart):
         self._closures.rejected.clear()
         self._closures.rejected.extend(kept)
         counters = self._counters
+        edges = []
         for k, l_, zk, ik, (ti, tj) in zip(edge_i.tolist(), edge_j.tolist(), z, info,
                                            stamps.tolist(), strict=True):
             edge = self._store.add_loop_closure(k, l_, zk, ik)
+            edges.append(edge)
             self._closures.edge_stamps[edge] = (ti, tj)
             self._closures.unverified.add(edge)
             counters.count("closures_readmitted")
@@ -360,7 +367,7 @@ class OptimizationCycle(BackendPart):
             LOG.info("loop closure re-admitted: %s -> %s (keyframes %d -> %d): accepted "
                      "closures now support the place it claims", format_stamp(ti),
                      format_stamp(tj), k, l_)
-        return True
+        return np.asarray(edges, np.int64)
 
     def _is_stale(self, snapshot: OptimizationSnapshot) -> bool:
         """From before a reset, older than a result already applied, or than a removal."""
@@ -456,9 +463,9 @@ class OptimizationCycle(BackendPart):
             self._counters.count(f"closures_rejected_{reason}")
             self._counters.values["closures_accepted"] -= 1
             LOG.warning(
-                "loop closure rejected (%s): %d ns -> %d ns (keyframes %d -> %d) %s "
+                "loop closure rejected (%s): %s -> %s (keyframes %d -> %d) %s "
                 "(loop_closure_max_error %.3g)",
-                reason, ti, tj, k, l_, why.format(d), max_error,
+                reason, format_stamp(ti), format_stamp(tj), k, l_, why.format(d), max_error,
             )
         group_starts = reason == Reason.ALIASED or anchored_rejections(
             graph, edges, self.config.loop_closure_group_window, max_error)

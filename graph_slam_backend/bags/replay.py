@@ -103,8 +103,8 @@ __all__ = [
 
 LOG = logging.getLogger(__name__)
 NS = 1_000_000_000
-_PROGRESS_MIN_MESSAGES = 20000
-_PROGRESS_STEP = 4096
+_PROGRESS_DELAY_S = 3.0  # the progress bar appears once the messages have taken this long
+_PROGRESS_STEP = 1024  # messages between two updates of the bar
 
 
 @dataclass
@@ -122,8 +122,9 @@ class ReplayOptions:
     quiet
         No progress bar, warnings only as errors.
     progress
-        Force the progress bar on (True) or off (False); ``None``: on for long bags
-        unless ``quiet``.
+        Force the progress bar (tqdm, on stderr, over the messages read) on (True) or off
+        (False); ``None``: unless ``quiet``, it appears once the messages have taken more
+        than a few seconds (:data:`_PROGRESS_DELAY_S`), so a short replay prints none.
     final_optimization
         Run the final optimization after the last message.
     outputs
@@ -432,15 +433,18 @@ def _ground_truth(messages: list[tuple[str, bytes]], store: Any) -> Any:
 
 
 def _progress_bar(opts: ReplayOptions, total: int) -> Any:
-    """Make a tqdm bar on stderr for long bags (see :attr:`ReplayOptions.progress`), or None."""
-    show = (not opts.quiet and total >= _PROGRESS_MIN_MESSAGES) if opts.progress is None \
-        else opts.progress
+    """Make a tqdm bar on stderr (see :attr:`ReplayOptions.progress`), or None.
+
+    Shown from the start when forced on; by default tqdm holds it back for
+    :data:`_PROGRESS_DELAY_S` and never prints it if the messages are done by then.
+    """
+    show = not opts.quiet if opts.progress is None else opts.progress
     if not show:
         return None
     from tqdm import tqdm
 
     return tqdm(total=total, unit="msg", desc="replay", mininterval=0.5, file=sys.stderr,
-                dynamic_ncols=True)
+                dynamic_ncols=True, delay=0.0 if opts.progress else _PROGRESS_DELAY_S)
 
 
 def _result(run: _Run, ground_truth: Any, out_dir: Path | None) -> ReplayResult:
