@@ -24,6 +24,11 @@
     # than this (m) along z from the first one: the input is 3D and is being flattened (use
     # mode '3d'). .inf disables.
     planar_z_tolerance: 0.2
+    # mode '2d': z distance (m) allowed on top of planar_z_tolerance per metre travelled in
+    # the plane, since odometry's z drifts with distance (lidar odometry on a flat floor:
+    # tenths of a metre over a hundred metres; a ramp climbs a metre in ten). 0:
+    # planar_z_tolerance alone.
+    planar_z_drift: 0.01
     # mode '2d': the same when an odometry orientation is tilted (roll / pitch) by more than
     # this (rad) against the first one. .inf disables.
     planar_tilt_tolerance: 0.15

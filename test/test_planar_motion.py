@@ -129,3 +129,39 @@ def test_per_message_poses_do_not_hold_back_the_coalesced_outputs() -> None:
     assert s.pending.graph and s.wait_ns(2) > 0
     late = s.take_outputs(10**9)
     assert late.graph and late.poses == ()
+
+
+def _drive(length_m: float, climb_m: float, n: int) -> np.ndarray:
+    """``(n, 7)`` poses along x over ``length_m``, z rising ``climb_m`` in all, level."""
+    s = np.linspace(0.0, length_m, n)
+    q = np.tile(quaternion(0.0, 0.0, 0.0), (n, 1))
+    return np.column_stack([s, 0.05 * np.sin(s / 7.0), climb_m * s / length_m, q])
+
+
+@pytest.mark.parametrize("batched", [False, True])
+@pytest.mark.parametrize("case", ["lidar_drift", "ramp"])
+def test_z_is_judged_against_the_distance_travelled(case: str, batched: bool,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    """0.3 m of z drift over 150 m (lidar odometry on a wheeled base) is planar; a ramp that
+    climbs 1 m in 10 m is not, and is warned about within its first metres."""
+    poses = _drive(150.0, 0.3, 3000) if case == "lidar_drift" else _drive(10.0, 1.0, 200)
+    cfg = BackendConfig(mode="2d")
+    watch = PlanarMotionWatch(cfg.planar_z_tolerance, cfg.planar_tilt_tolerance,
+                              cfg.planar_z_drift)
+    stamps = T0_NS + DT_NS * np.arange(poses.shape[0])
+    with caplog.at_level(logging.WARNING):
+        if batched:
+            for start in range(0, poses.shape[0], 64):
+                watch.add_run(stamps[start:start + 64], poses[start:start + 64],
+                              [True] * poses[start:start + 64].shape[0])
+        else:
+            for t, pose in zip(stamps.tolist(), poses, strict=True):
+                watch.add(t, pose)
+    if case == "lidar_drift":
+        assert watch.out_of_plane == 0 and "leaves the plane" not in caplog.text
+        return
+    first = int(np.argmax(np.abs(poses[:, 2]) > cfg.planar_z_tolerance
+                          + cfg.planar_z_drift * np.abs(poses[:, 0])))
+    assert watch.out_of_plane == poses.shape[0] - first
+    assert poses[first, 0] < 3.0  # within the ramp's first three metres
+    assert caplog.text.count("leaves the plane") == 1 and "planar_z_drift" in caplog.text

@@ -79,6 +79,14 @@ class _StreamParameters:
         "flattened (use mode '3d'). .inf disables.",
         positive=True, allow_inf=True,
     )
+    planar_z_drift: float = _param(
+        0.01,
+        "mode '2d': z distance (m) allowed on top of planar_z_tolerance per metre travelled "
+        "in the plane, since odometry's z drifts with distance (lidar odometry on a flat "
+        "floor: tenths of a metre over a hundred metres; a ramp climbs a metre in ten). 0: "
+        "planar_z_tolerance alone.",
+        minimum=0.0,
+    )
     planar_tilt_tolerance: float = _param(
         0.15,
         "mode '2d': the same when an odometry orientation is tilted (roll / pitch) by more "

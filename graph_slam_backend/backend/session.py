@@ -159,7 +159,8 @@ class Session:
         """
         self.backend = backend
         cfg = backend.config
-        self._planar = (PlanarMotionWatch(cfg.planar_z_tolerance, cfg.planar_tilt_tolerance)
+        self._planar = (PlanarMotionWatch(cfg.planar_z_tolerance, cfg.planar_tilt_tolerance,
+                                          cfg.planar_z_drift)
                         if backend.dim == 2 else None)
         self._poses = CorrectedPoseStream(cfg.corrected_pose_max_rate)
 
@@ -173,6 +174,7 @@ class Session:
         if self._planar is not None:
             self._planar.z_tolerance = float(config.planar_z_tolerance)
             self._planar.tilt_tolerance = float(config.planar_tilt_tolerance)
+            self._planar.z_drift = float(config.planar_z_drift)
         self._poses.set_rate(config.corrected_pose_max_rate)
         return changed
 
