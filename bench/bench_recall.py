@@ -26,7 +26,8 @@ the batch optimum of the graph with every true closure and no wrong one
 max (from snapshot to applied result, as ``~/stats``), the stream's wall time.
 
 Usage: ``.venv/bin/python bench/bench_recall.py [--quick] [--kinds K ...] [--seeds 1 2]
-[--durations 600] [--optimizers auto batch] [--fractions 0 0.25] [--node] [--json FILE]``
+[--durations 600] [--optimizers auto batch] [--fractions 0 0.25] [--node]
+[--set NAME=VALUE ...] [--json FILE]``
 """
 
 from __future__ import annotations
@@ -101,13 +102,14 @@ def _ms(run_ms: dict) -> str:
 
 
 def run_stream(kind: str, duration: float, seed: int, fraction: float, optimizer: str,
-               reference: float, graph: PoseGraph, truth: np.ndarray, period: float) -> dict:
-    """Stream one case in-process; return its row."""
+               reference: float, graph: PoseGraph, truth: np.ndarray, period: float,
+               overrides: dict | None = None) -> dict:
+    """Stream one case in-process (``overrides``: back-end parameters); return its row."""
     wrong = None
     if fraction > 0:
         graph, wrong = add_wrong_closures(graph, fraction, seed + 1000, avoid_linked=True)
     out = stream_graph(graph, truth, wrong, node_period_s=period, optimizer=optimizer,
-                       **SHIPPED)
+                       **{**SHIPPED, **(overrides or {})})
     return {
         "stream": f"{kind} {duration:.0f} s seed {seed}", "kind": kind, "seed": seed,
         "duration_s": duration, "wrong_fraction": fraction, "optimizer": optimizer,
@@ -205,8 +207,14 @@ def main(argv: list[str] | None = None) -> int:
                              "live node")
     parser.add_argument("--node-rate", type=float, default=4.0,
                         help="play rate for --node (bag time over wall time)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a back-end parameter for the in-process streams (YAML value), "
+                             "e.g. --set loop_closure_kernel_width=1")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
+    import yaml
+
+    overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     if args.quick:
         args.seeds, args.durations = args.seeds[:1], [600.0]
     logging.disable(logging.WARNING)  # the rejections' warnings: counted in the table
@@ -222,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                 for fraction in args.fractions:
                     for optimizer in args.optimizers:
                         rows.append(run_stream(kind, duration, seed, fraction, optimizer,
-                                               reference, graph, truth, period))
+                                               reference, graph, truth, period, overrides))
                         _print_row(rows[-1])
     if args.node:
         kind = "garage" if "garage" in args.kinds else args.kinds[0]

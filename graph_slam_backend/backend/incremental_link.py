@@ -18,9 +18,9 @@ poses re-eliminated, no graph copy, no run from scratch), the smoother is update
 them (the baseline) and their innovation is tested there
 (:func:`~graph_slam_backend.solver.innovation.innovation_distances`, one factorization of
 the smoother's graph); those that pass go back in, followed at full weight first, the
-others are rejected; the update is repeated, at most :data:`GATE_ROUNDS` times.  A closure
-that went back in is last in the smoother's edges, so unless it was last already the next
-job rebuilds the smoother from the graph (a whole elimination, once after such a tick).
+others are rejected; the update is repeated, at most :data:`GATE_ROUNDS` times.  Closures
+under test are disabled in place (:meth:`~graph_slam_backend.solver.incremental.
+IncrementalSmoother.disable_edges`), so the smoother keeps the graph's edge order.
 """
 
 from __future__ import annotations
@@ -187,22 +187,15 @@ class _GateState:
         order = np.argsort(self.graph_edge, kind="stable")
         return order[np.searchsorted(self.graph_edge, edges, sorter=order)]
 
-    def remove(self, sm: IncrementalSmoother, local: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Remove smoother edges ``local``; return them (graph index, then their data)."""
-        g = sm.graph
-        taken = (self.graph_edge[local].copy(), g.edge_i[local].copy(), g.edge_j[local].copy(),
-                 g.measurements[local].copy(), g.information[local].copy(),
-                 g.edge_kind[local].copy())
+    def remove(self, sm: IncrementalSmoother, local: np.ndarray) -> None:
+        """Remove smoother edges ``local`` (rejected for good)."""
+        if not local.size:
+            return
         keep = np.ones(self.graph_edge.size, bool)
         keep[local] = False
         sm.remove_edges(local)
         self.graph_edge = self.graph_edge[keep]
-        return taken
 
-    def readd(self, sm: IncrementalSmoother, taken: tuple[np.ndarray, ...]) -> None:
-        """Append edges taken by :meth:`remove` to the smoother again."""
-        sm.add_edges(*taken[1:])
-        self.graph_edge = np.concatenate([self.graph_edge, taken[0]])
 
 
 def _seed(sm: IncrementalSmoother, report: UpdateReport) -> None:
@@ -227,9 +220,9 @@ def _gate(job: IncrementalJob, state: _GateState, report: UpdateReport, step) ->
 
     Closures off by more than ``max_error`` are first re-judged after the confirming
     updates of :func:`_confirmed_distances` (each counted in ``report``); those still off
-    are taken out, the smoother updated without them (the baseline) and, with ``verify``,
-    those whose innovation passes there are added again and followed (:func:`_seed`); the
-    rest are rejected.
+    are disabled in place, the smoother updated without them (the baseline) and, with
+    ``verify``, those whose innovation passes there are enabled again and followed
+    (:func:`_seed`); the rest are removed (rejected).
     """
     sm = job.smoother
     candidates = np.setdiff1d(job.new_closures, np.fromiter(state.decided, np.int64))
@@ -239,47 +232,48 @@ def _gate(job: IncrementalJob, state: _GateState, report: UpdateReport, step) ->
     bad = d > job.max_error
     if not bad.any():
         return False
-    taken = state.remove(sm, state.local(candidates[bad]))
+    flagged = candidates[bad]
     score = d[bad]
     if job.verify:
+        local = state.local(flagged)
+        sm.disable_edges(local)
         _add(report, step())
-        score = _innovations(job, taken, report)
+        g = sm.graph
+        score = _innovations(job, (g.edge_i[local], g.edge_j[local], g.measurements[local],
+                                   g.information[local]), report)
     ok = job.verify & (score <= job.max_error)
-    state.decided.update(taken[0].tolist())
-    state.rejected.extend(taken[0][~ok].tolist())
+    state.decided.update(flagged.tolist())
+    state.rejected.extend(flagged[~ok].tolist())
     state.distances.extend(score[~ok].tolist())
+    state.remove(sm, state.local(flagged[~ok]))
     if ok.any():
-        state.readd(sm, tuple(a[ok] for a in taken))
-        state.verified.extend(taken[0][ok].tolist())
+        sm.enable_edges(state.local(flagged[ok]))
+        state.verified.extend(flagged[ok].tolist())
         _seed(sm, report)
     return True
 
 
 def _confirmed_distances(job: IncrementalJob, local: np.ndarray,
                          report: UpdateReport) -> np.ndarray:
-    """Distances of smoother edges ``local``, re-taken after confirming updates where unsure.
+    """Return the distances of smoother edges ``local``, re-taken after confirming updates.
 
     A tick's estimate after a long loop is not converged: judged there, true closures of
-    city10000 were rejected.  While one of them is off by more than ``max_error`` but less
-    than ``UNSURE[1]`` times it, updates with the fractions :data:`CONFIRM_THRESHOLDS` of
-    ``relinearize_threshold`` move the estimate closer to convergence (not in a refinement,
-    which is converged).  Farther off, the kernel did not follow the closure at all (a wrong
-    one, or a long loop's first): the innovation test decides, and no update would change
-    that.
+    city10000 were flagged.  While one of them is off by more than ``max_error``, updates
+    with the fractions :data:`CONFIRM_THRESHOLDS` of ``relinearize_threshold`` move the
+    estimate closer to convergence (not in a refinement, which is converged); those are
+    cheaper there than the innovation test of the closures still off after them.
     """
     sm = job.smoother
-    d = _distances(sm, local)
-    for fraction in () if job.refine else CONFIRM_THRESHOLDS:
-        if not ((d > job.max_error) & (d < job.max_error * UNSURE[1])).any():
-            break
-        _add(report, sm.update(fraction * sm.config.relinearize_threshold))
-        d = _distances(sm, local)
-    return d
+    return _while_unsure(job, report, lambda: _distances(sm, local),
+                         lambda d: d > job.max_error)
 
 
 def _innovations(job: IncrementalJob, taken: tuple[np.ndarray, ...],
                  report: UpdateReport) -> np.ndarray:
-    """Innovation distances of closures ``taken`` out, at the smoother's baseline.
+    """Return the innovation distances of disabled closures at the smoother's baseline.
+
+    ``taken``: their ends, measurements and information; the baseline is the graph without
+    them.
 
     The test means what it says at the optimum without them, and one update from an
     estimate that a wrong closure had pulled is not there yet: while a distance lies
@@ -290,14 +284,35 @@ def _innovations(job: IncrementalJob, taken: tuple[np.ndarray, ...],
     none).
     """
     sm = job.smoother
-    score = innovation_distances(sm.graph, sm.estimate(), *taken[1:5])
+    return _while_unsure(
+        job, report, lambda: innovation_distances(_enabled_graph(sm), sm.estimate(), *taken),
+        lambda s: (s > job.max_error * UNSURE[0]) & (s < job.max_error * UNSURE[1]))
+
+
+def _enabled_graph(sm: IncrementalSmoother) -> PoseGraph:
+    """Return a copy of the smoother's graph without its disabled edges."""
+    graph = sm.graph.copy()
+    if not sm.enabled.all():
+        graph.remove_edges(np.flatnonzero(~sm.enabled))
+    return graph
+
+
+def _while_unsure(job: IncrementalJob, report: UpdateReport, measure, unsure  # noqa: ANN001
+                  ) -> np.ndarray:
+    """Return ``measure()``, re-taken after each confirming update while ``unsure`` of it.
+
+    The updates relinearize at the fractions :data:`CONFIRM_THRESHOLDS` of
+    ``relinearize_threshold`` (none in a refinement, which is converged); each is counted
+    in ``report``.
+    """
+    sm = job.smoother
+    values = measure()
     for fraction in () if job.refine else CONFIRM_THRESHOLDS:
-        unsure = (score > job.max_error * UNSURE[0]) & (score < job.max_error * UNSURE[1])
-        if not unsure.any():
+        if not unsure(values).any():
             break
         _add(report, sm.update(fraction * sm.config.relinearize_threshold))
-        score = innovation_distances(sm.graph, sm.estimate(), *taken[1:5])
-    return score
+        values = measure()
+    return values
 
 
 def _overruled(job: IncrementalJob, state: _GateState, report: UpdateReport) -> bool:

@@ -79,6 +79,10 @@ SCREEN_FACTOR = 4.0
 """Before the solve, a candidate whose innovation distance at the estimate it would join
 exceeds this multiple of ``max_error`` is rejected (:func:`screen_closures`)."""
 
+SCREEN_FROM = 10.0
+"""Only candidates off by more than this multiple of ``max_error`` in their own covariance
+are screened (the rest meet the gate after the solve, which decides the same)."""
+
 
 @dataclass
 class GatedOptimizationResult(OptimizationResult):
@@ -146,12 +150,17 @@ def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
     """Return the candidates clearly refuted by the estimate they would join, and their scores.
 
     At ``graph``'s estimate (the last optimum, the keyframes since placed by odometry: the
-    optimum of the graph without the candidates), a candidate off by more than
-    ``max_error`` in its own covariance gets the innovation test against the graph without
-    every candidate; one over :data:`SCREEN_FACTOR` times ``max_error`` is rejected before
-    it reaches a solve (random wrong closures score 35-370 there, true ones 1-4).  Nearer
-    ones are left to the gate after the solve.  Nothing is screened without ``verify`` or
-    with the gate off.
+    optimum of the graph without the candidates), a candidate's innovation distance is taken
+    against the graph without every candidate; one over :data:`SCREEN_FACTOR` times
+    ``max_error`` is rejected before it reaches a solve (random wrong closures score 35-370
+    there, true ones 1-4).  Nearer ones are left to the gate after the solve.  The map's
+    uncertainty only adds to the closure's own, so the innovation distance is never more
+    than the plain one, ``sqrt(e^T Omega e)``; only candidates over :data:`SCREEN_FROM`
+    times ``max_error`` in that are tested (one factorization, and none on a tick without
+    such a candidate): streamed city10000's true closures are up to 94 standard deviations
+    off after 100 keyframes of dead reckoning (``max_error`` 10), random wrong ones 106 and
+    more on the helix stream, and testing every true one cost city10000 half its time.
+    Nothing is screened without ``verify`` or with the gate off.
 
     Returns
     -------
@@ -160,15 +169,16 @@ def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
     """
     candidates = np.unique(np.asarray(candidates, dtype=np.int64).reshape(-1))
     empty = np.zeros(0, np.int64), np.zeros(0)
+    bound = SCREEN_FACTOR * max_error
     if not (verify and 0.0 < max_error < np.inf and candidates.size):
         return empty
-    far = candidates[edge_distances(graph, graph.poses, candidates) > max_error]
+    far = candidates[edge_distances(graph, graph.poses, candidates) > SCREEN_FROM * max_error]
     if not far.size:
         return empty
     without, _ = _without(graph, candidates)
     score = innovation_distances(without, graph.poses, graph.edge_i[far], graph.edge_j[far],
                                  graph.measurements[far], graph.information[far])
-    bad = score > SCREEN_FACTOR * max_error
+    bad = score > bound
     return far[bad], score[bad]
 
 

@@ -142,6 +142,7 @@ class IncrementalSmoother:
         self.config = config or SmootherConfig()
         self.graph = PoseGraph(self.dim)  # its poses are the linearization points theta
         self.delta = np.zeros((0, self.d))
+        self._enabled = GrowableArray((), bool)  # per edge: off while the gate tests it
         self._weights = GrowableArray((), float)  # per edge, the IRLS weight linearized with
         self._marked = GrowableArray((), bool)  # per pose: re-eliminate at the next update
         self.tree = BayesTree(self.d)
@@ -173,6 +174,11 @@ class IncrementalSmoother:
         return self.graph.fixed
 
     @property
+    def enabled(self) -> np.ndarray:
+        """Per edge, whether it is in the objective (:meth:`disable_edges`)."""
+        return self._enabled.view()
+
+    @property
     def weights(self) -> np.ndarray:
         """Per edge, the robust-kernel weight its linearization used."""
         return self._weights.view()
@@ -198,6 +204,7 @@ class IncrementalSmoother:
         new = self.graph.add_edges(edge_i, edge_j, measurements, information, kind,
                                    check_definite=False)
         self._weights.append(np.ones(new.size))
+        self._enabled.append(np.ones(new.size, bool))
         self._mark_edges(new)
 
     def remove_edges(self, edges: np.ndarray) -> None:
@@ -210,6 +217,23 @@ class IncrementalSmoother:
         keep[edges] = False
         self.graph.remove_edges(edges)
         self._weights.keep(keep)
+        self._enabled.keep(keep)
+
+    def disable_edges(self, edges: np.ndarray) -> None:
+        """Take edges out of the objective, keeping their place (re-eliminated next)."""
+        edges = np.asarray(edges, np.int64)
+        self._enabled.view()[edges] = False
+        self._mark_edges(edges)
+
+    def enable_edges(self, edges: np.ndarray, weight: float = 1.0) -> None:
+        """Put disabled edges back, their robust weight set to ``weight`` (re-eliminated next).
+
+        The weight holds until the next update that runs the kernels re-weights them.
+        """
+        edges = np.asarray(edges, np.int64)
+        self._enabled.view()[edges] = True
+        self.weights[edges] = weight
+        self._mark_edges(edges)
 
     def _mark_edges(self, edges: np.ndarray) -> None:
         """Mark the poses of ``edges`` (indices or a mask) for re-elimination."""
@@ -233,7 +257,11 @@ class IncrementalSmoother:
         return self.objective(self.squared_errors(self.estimate()))[0]
 
     def objective(self, squares: np.ndarray) -> tuple[float, np.ndarray]:
-        """Return the cost (robust where kernels are set) and the IRLS weights."""
+        """Return the cost (robust where kernels are set) and the IRLS weights.
+
+        ``squares`` of every edge; a disabled edge costs nothing.
+        """
+        squares = np.where(self._enabled.view(), squares, 0.0)
         kernels = self.config.kernels
         if not kernels.active:
             return float(np.sum(squares)), np.ones_like(squares)
@@ -256,7 +284,8 @@ class IncrementalSmoother:
         fi, fj = i[sel], j[sel]
         graph = self.graph
         e, a, b = edge_terms(self.dim, self.theta, fi, fj, graph.measurements[sel], True)
-        h, g = edge_blocks(a, b, graph.information[sel], e, self.weights[sel])
+        h, g = edge_blocks(a, b, graph.information[sel], e,
+                           self.weights[sel] * self._enabled.view()[sel])
         hii, hij, hjj = h[:, 0], h[:, 1], h[:, 3]
         gi, gj = g[:, 0], g[:, 1]
         # an edge to a fixed pose is a unary factor on the free one
