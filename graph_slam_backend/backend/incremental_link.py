@@ -20,7 +20,7 @@ them (the baseline) and their innovation is tested there
 the smoother's graph); those that pass go back in, followed at full weight first, the
 others are rejected; the update is repeated, at most :data:`GATE_ROUNDS` times.  Closures
 under test are disabled in place (:meth:`~graph_slam_backend.solver.incremental.
-IncrementalSmoother.disable_edges`), so the smoother keeps the graph's edge order.
+IncrementalSmoother.set_enabled`), so the smoother keeps the graph's edge order.
 """
 
 from __future__ import annotations
@@ -236,7 +236,7 @@ def _gate(job: IncrementalJob, state: _GateState, report: UpdateReport, step) ->
     score = d[bad]
     if job.verify:
         local = state.local(flagged)
-        sm.disable_edges(local)
+        sm.set_enabled(local, False)
         _add(report, step())
         g = sm.graph
         score = _innovations(job, (g.edge_i[local], g.edge_j[local], g.measurements[local],
@@ -247,7 +247,7 @@ def _gate(job: IncrementalJob, state: _GateState, report: UpdateReport, step) ->
     state.distances.extend(score[~ok].tolist())
     state.remove(sm, state.local(flagged[~ok]))
     if ok.any():
-        sm.enable_edges(state.local(flagged[ok]))
+        sm.set_enabled(state.local(flagged[ok]), True)
         state.verified.extend(flagged[ok].tolist())
         _seed(sm, report)
     return True

@@ -175,7 +175,7 @@ class IncrementalSmoother:
 
     @property
     def enabled(self) -> np.ndarray:
-        """Per edge, whether it is in the objective (:meth:`disable_edges`)."""
+        """Per edge, whether it is in the objective (:meth:`set_enabled`)."""
         return self._enabled.view()
 
     @property
@@ -219,20 +219,15 @@ class IncrementalSmoother:
         self._weights.keep(keep)
         self._enabled.keep(keep)
 
-    def disable_edges(self, edges: np.ndarray) -> None:
-        """Take edges out of the objective, keeping their place (re-eliminated next)."""
-        edges = np.asarray(edges, np.int64)
-        self._enabled.view()[edges] = False
-        self._mark_edges(edges)
+    def set_enabled(self, edges: np.ndarray, enabled: bool) -> None:
+        """Take edges out of the objective or put them back, in place (re-eliminated next).
 
-    def enable_edges(self, edges: np.ndarray, weight: float = 1.0) -> None:
-        """Put disabled edges back, their robust weight set to ``weight`` (re-eliminated next).
-
-        The weight holds until the next update that runs the kernels re-weights them.
+        Edges put back get weight 1 until an update that runs the kernels re-weights them.
         """
         edges = np.asarray(edges, np.int64)
-        self._enabled.view()[edges] = True
-        self.weights[edges] = weight
+        self._enabled.view()[edges] = enabled
+        if enabled:
+            self.weights[edges] = 1.0
         self._mark_edges(edges)
 
     def _mark_edges(self, edges: np.ndarray) -> None:
