@@ -217,3 +217,30 @@ def test_an_update_that_climbs_relinearizes_until_it_does_not() -> None:
     for r in reports:
         start = r.chi2_history[0]
         assert r.chi2 <= start + CLIMB_TOLERANCE * abs(start) + 1e-12, r.chi2_history
+
+
+@pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: plain-Python tree kernels")
+@pytest.mark.parametrize("dim", [2, 3])
+def test_disabled_closures_leave_the_objective_and_come_back(dim: int) -> None:
+    """Closures disabled in place: the refined estimate is the optimum without them; put
+    back, the optimum with them; the smoother keeps every edge in its place."""
+    graph = _graph(dim)
+    sm = IncrementalSmoother(dim)
+    _stream(graph, sm)
+    loops = np.flatnonzero(sm.graph.edge_kind == 1)[::3]
+    order = sm.graph.edge_j.copy()
+    sm.set_enabled(loops, False)
+    sm.refine()
+    without = sm.graph.copy()
+    without.remove_edges(loops)
+    without.set_poses(sm.estimate())
+    reference = optimize(without, SolverConfig(initialization="none"))
+    assert abs(sm.cost() - reference.chi2_final) <= 1e-6 * reference.chi2_final
+    np.testing.assert_array_equal(sm.graph.edge_j, order)
+    sm.set_enabled(loops, True)
+    sm.refine()
+    full = sm.graph.copy()
+    full.set_poses(sm.estimate())
+    back = optimize(full, SolverConfig(initialization="none"))
+    assert abs(sm.cost() - back.chi2_final) <= 1e-6 * back.chi2_final
+    assert back.chi2_final > reference.chi2_final
