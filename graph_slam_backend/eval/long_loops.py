@@ -25,13 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from graph_slam_backend.eval.simulation import (
-    SimulatedGraph,
-    perturb_measurements,
-    simulation_sigmas,
-)
-from graph_slam_backend.geometry import group, se3
-from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.eval.simulation import SimulatedGraph, noisy_graph, simulation_sigmas
+from graph_slam_backend.geometry import se3
+from graph_slam_backend.graph.pose_graph import EdgeKind
 
 __all__ = ["LONG_LOOP_KINDS", "LongLoopConfig", "simulate_long_loops"]
 
@@ -232,21 +228,12 @@ def simulate_long_loops(config: LongLoopConfig | None = None) -> SimulatedGraph:
         truth = _planar_drive(_wavy_loop(), n, step, 0.4, False, rng)
     else:
         truth = _garage_drive(n, step, rng)
-    lie = group(dim)
     pairs = _closure_pairs(truth[:, :dim], step, cfg)
     odo_noise, odo_info = _noise(dim, n - 1, cfg.odometry_sigma, rng)
     loop_noise, loop_info = _noise(dim, pairs.shape[0], cfg.closure_sigma, rng)
-    i = np.concatenate([np.arange(n - 1), pairs[:, 0]])
-    j = np.concatenate([np.arange(1, n), pairs[:, 1]])
-    meas = perturb_measurements(dim, lie.between(truth[i], truth[j]),
-                                np.concatenate([odo_noise, loop_noise]))
-    initial = np.empty_like(truth)
-    initial[0] = truth[0]
-    for k in range(1, n):  # composing odometry is sequential by nature (setup, not a hot path)
-        initial[k] = lie.compose(initial[k - 1], meas[k - 1])
-    graph = PoseGraph(dim)
-    graph.add_poses(initial)
     kind = np.concatenate([np.full(n - 1, EdgeKind.ODOMETRY),
                            np.full(pairs.shape[0], EdgeKind.LOOP_CLOSURE)]).astype(np.int8)
-    graph.add_edges(i, j, meas, np.concatenate([odo_info, loop_info]), kind)
-    return SimulatedGraph(graph, truth)
+    return noisy_graph(truth, np.concatenate([np.arange(n - 1), pairs[:, 0]]),
+                       np.concatenate([np.arange(1, n), pairs[:, 1]]), kind,
+                       np.concatenate([odo_noise, loop_noise]),
+                       np.concatenate([odo_info, loop_info]))

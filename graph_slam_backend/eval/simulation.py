@@ -153,9 +153,9 @@ def simulate(config: SimulationConfig | None = None) -> SimulatedGraph:
     cfg = config or SimulationConfig()
     rng = np.random.default_rng(cfg.seed)
     if cfg.scenario == "manhattan":
-        truth, lie, dim = manhattan_ground_truth(cfg.num_poses, rng), se2, 2
+        truth, dim = manhattan_ground_truth(cfg.num_poses, rng), 2
     elif cfg.scenario == "helix":
-        truth, lie, dim = helix_ground_truth(cfg.num_poses), se3, 3
+        truth, dim = helix_ground_truth(cfg.num_poses), 3
     else:
         raise ValueError(f"unknown scenario {cfg.scenario!r}: expected manhattan or helix")
     n = truth.shape[0]
@@ -165,14 +165,26 @@ def simulate(config: SimulationConfig | None = None) -> SimulatedGraph:
     kind = np.concatenate([np.full(n - 1, EdgeKind.ODOMETRY), np.full(len(pairs),
                                                                       EdgeKind.LOOP_CLOSURE)])
     noise, info = _noise_and_information(dim, i.shape[0], cfg, rng)
-    meas = perturb_measurements(dim, lie.between(truth[i], truth[j]), noise)
+    return noisy_graph(truth, i, j, kind.astype(np.int8), noise, info)
+
+
+def noisy_graph(truth: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, kind: np.ndarray,
+                noise: np.ndarray, information: np.ndarray) -> SimulatedGraph:
+    """Return the graph of the true relative poses perturbed by ``noise``, and the truth.
+
+    The first ``N - 1`` edges must be the odometry ``k -> k+1``; the estimate starts at the
+    first true pose composed with the noisy odometry (dead reckoning).
+    """
+    dim = 2 if truth.shape[1] == 3 else 3
+    lie = se2 if dim == 2 else se3
+    meas = perturb_measurements(dim, lie.between(truth[edge_i], truth[edge_j]), noise)
     initial = np.empty_like(truth)
     initial[0] = truth[0]
-    for k in range(1, n):  # composing odometry is sequential by nature (setup, not a hot path)
+    for k in range(1, truth.shape[0]):  # composing odometry is sequential (setup, not hot)
         initial[k] = lie.compose(initial[k - 1], meas[k - 1])
     graph = PoseGraph(dim)
     graph.add_poses(initial)
-    graph.add_edges(i, j, meas, info, kind.astype(np.int8))
+    graph.add_edges(edge_i, edge_j, meas, information, kind)
     return SimulatedGraph(graph, truth)
 
 
