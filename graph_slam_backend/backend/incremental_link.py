@@ -9,18 +9,19 @@ still the graph's prefix (same edges, same fixed poses): when not (a result that
 applied after the gate removed closures, a load, a removal from elsewhere), the smoother
 is rebuilt from the graph, and that run re-eliminates everything.
 
-:func:`run_incremental` (outside the lock) adds the new data, runs one update (a tick) or
-the refinement to batch precision (a full run: idle timer, ``~/optimize``, save), and gates
-the new closures on the result with the decisions of
-:func:`~graph_slam_backend.solver.consistency.gated_optimize`: those off by more than
-``loop_closure_max_error`` (after confirming updates) are taken out of the smoother (their
-poses re-eliminated, no graph copy, no run from scratch), the smoother is updated without
-them (the baseline) and their innovation is tested there
+:func:`run_incremental` (outside the lock) adds the new data but the closures the screen
+rejected (:func:`~graph_slam_backend.solver.consistency.screen_closures`, on the graph,
+before the run), runs one update (a tick) or the refinement to batch precision (a full
+run: idle timer, ``~/optimize``, save), and gates the new closures on the result with the
+decisions of :func:`~graph_slam_backend.solver.consistency.gated_optimize`: those off by
+more than ``loop_closure_max_error`` (after confirming updates) are disabled in place
+(:meth:`~graph_slam_backend.solver.incremental.IncrementalSmoother.set_enabled`: the
+smoother keeps the graph's edge order), the smoother is updated without them (the
+baseline) and their innovation is tested there
 (:func:`~graph_slam_backend.solver.innovation.innovation_distances`, one factorization of
-the smoother's graph); those that pass go back in, followed at full weight first, the
-others are rejected; the update is repeated, at most :data:`GATE_ROUNDS` times.  Closures
-under test are disabled in place (:meth:`~graph_slam_backend.solver.incremental.
-IncrementalSmoother.set_enabled`), so the smoother keeps the graph's edge order.
+the smoother's graph); those that pass are enabled again and followed at full weight
+first, the others are removed (their poses re-eliminated, no graph copy, no run from
+scratch); the update is repeated, at most :data:`GATE_ROUNDS` times.
 """
 
 from __future__ import annotations
