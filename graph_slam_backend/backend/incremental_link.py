@@ -291,8 +291,9 @@ def _innovations(job: IncrementalJob, taken: tuple[np.ndarray, ...],
 
 
 def _enabled_graph(sm: IncrementalSmoother) -> PoseGraph:
-    """Return a copy of the smoother's graph without its disabled edges."""
+    """Return a copy of the smoother's graph at its estimate, without its disabled edges."""
     graph = sm.graph.copy()
+    graph.set_poses(sm.estimate())
     if not sm.enabled.all():
         graph.remove_edges(np.flatnonzero(~sm.enabled))
     return graph

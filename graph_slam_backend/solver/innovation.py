@@ -55,8 +55,10 @@ def innovation_distances(graph: PoseGraph, poses: np.ndarray, edge_i: np.ndarray
     if not edge_i.size:
         return np.zeros(0)
     poses = np.asarray(poses, float)
-    work = graph.copy()
-    work.set_poses(poses)
+    work = graph
+    if not np.array_equal(graph.poses, poses):  # the marginals are taken at ``poses``
+        work = graph.copy()
+        work.set_poses(poses)
     e, a, b = edge_terms(graph.dim, poses, edge_i, edge_j, np.asarray(measurements, float),
                          True)
     jac = np.concatenate([a, b], axis=2)  # (K, d, 2d)
