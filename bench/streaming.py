@@ -79,6 +79,7 @@ def stream_graph(graph: PoseGraph, truth: np.ndarray, wrong: np.ndarray | None =
                                  **{**defaults, **overrides})
     session = Session(Backend(config), _parse_stamp, SessionConfig(outputs_on_input=False))
     optimizations = _feed(session, messages)
+    session.backend.end_of_input()  # as bags.replay does after the last message
     if session.optimize_now(force=True) is not None:
         optimizations += 1
     backend = session.backend

@@ -81,7 +81,10 @@ def test_guard_repeats_a_rejected_group_and_spares_true_closures(sim):
     order = np.argsort(out.edge_j[wrong_edges])
     first, later = wrong_edges[order[:5]], wrong_edges[order[5:]]
     # the first wrong ones contradict the true closures just before them: they start a group
-    assert anchored_rejections(out, first, 10, 10.0).all()
+    # when clearly refuted, not when rejected near the threshold (or with no statistic)
+    assert anchored_rejections(out, first, np.full(5, 25.0), 10, 10.0).all()
+    assert anchored_rejections(out, first, np.full(5, np.nan), 10, 10.0).all()
+    assert not anchored_rejections(out, first, np.full(5, 19.0), 10, 10.0).any()
     claims = RejectedClaims(3)
     claims.add(out, first)  # the gate rejected them: remembered, then removed
     is_later = np.isin(np.arange(out.num_edges), later)
@@ -97,6 +100,13 @@ def test_guard_repeats_a_rejected_group_and_spares_true_closures(sim):
     assert edges.size >= later.size // 2  # the run is carried on as it arrives
     assert (distances <= 10.0).all()
     assert aliased_closures(out, candidates, claims, 0, 10.0)[0].size == 0  # disabled
+    # closures of the run not judged yet (given back to the gate, say) clear none of the
+    # others: taken for accepted, their claims would
+    given_back, rest_of_run = later[0:8:2], later[1:8:2]
+    caught, _ = aliased_closures(out, rest_of_run, claims, 10, 10.0, unjudged=given_back)
+    assert caught.size >= rest_of_run.size // 2
+    cleared, _ = aliased_closures(out, rest_of_run, claims, 10, 10.0)
+    assert cleared.size < caught.size
 
 
 def test_a_rejection_without_nearby_accepted_closures_starts_no_group(sim):
@@ -110,9 +120,9 @@ def test_a_rejection_without_nearby_accepted_closures_starts_no_group(sim):
     near = others[np.abs(g.edge_j[others] - g.edge_j[lone]) <= 10]
     alone = _split(g, near)
     edge = np.flatnonzero((alone.edge_i == g.edge_i[lone]) & (alone.edge_j == g.edge_j[lone]))
-    assert not anchored_rejections(alone, edge, 10, 10.0).any()
+    assert not anchored_rejections(alone, edge, [50.0], 10, 10.0).any()
     # a true closure agrees with the accepted ones nearby, so it starts none either
-    assert not anchored_rejections(g, np.array([lone]), 10, 10.0).any()
+    assert not anchored_rejections(g, np.array([lone]), [50.0], 10, 10.0).any()
 
 
 def test_claim_record_is_bounded(sim):
@@ -138,9 +148,14 @@ def test_held_true_closures_are_supported_and_a_wrong_group_is_not(sim):
     held.add(out, edges, np.stack([edges, edges + 1], 1))
     assert held.size == 8  # bounded: the oldest two are gone
     rest = _split(out, np.concatenate([true_held, np.flatnonzero(wrong)]))
-    supported = supported_closures(rest, held, 10, 10.0)
+    none = np.zeros(0, np.int64)
+    supported = supported_closures(rest, held, 10, 10.0, none)
     assert supported[:2].all() and not supported[2:].any()
-    assert not supported_closures(rest, held, 0, 10.0).any()  # the guard off
+    assert not supported_closures(rest, held, 0, 10.0, none).any()  # the guard off
+    # closures not judged yet are no evidence: with every closure of the graph unjudged,
+    # nothing is supported
+    unjudged = np.flatnonzero(rest.edge_kind == EdgeKind.LOOP_CLOSURE)
+    assert not supported_closures(rest, held, 10, 10.0, unjudged).any()
     taken = held.take(supported)
     assert held.size == 6 and taken[0].size == 2
     np.testing.assert_array_equal(taken[4], np.stack([true_held[2:], true_held[2:] + 1], 1))

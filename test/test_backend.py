@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from trajectories import linear_trajectory
 
+from graph_slam_backend.backend.closure_anchoring import ANCHOR_HORIZON_NS
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import (
     Backend,
@@ -492,8 +493,11 @@ def test_closure_reanchoring_is_exact(dim, trajectory):
     for _ in range(10):
         i, j = sorted(rng.choice(np.arange(1, sub * (n - 1)), size=2, replace=False))
         ti, tj = T0 + i * DT // sub, T0 + j * DT // sub
-        k = int(np.argmin(np.abs(kf - ti)))
-        l_ = int(np.argmin(np.abs(kf - tj)))
+        # each stamp to the nearest keyframe (ties: the older), the newer one's among those
+        # up to ANCHOR_HORIZON_NS after it, and k never after l
+        reach = kf[kf <= tj + ANCHOR_HORIZON_NS]
+        l_ = int(np.argmin(np.abs(reach - tj)))
+        k = min(int(np.argmin(np.abs(kf - ti))), l_)
         if k == l_:
             continue
         z = between(fine[i], fine[j], dim)
@@ -507,6 +511,40 @@ def test_closure_reanchoring_is_exact(dim, trajectory):
             np.testing.assert_allclose(se2.between(expected, got), 0.0, atol=1e-9)
         else:
             np.testing.assert_allclose(log_pose(se3.between(expected, got), 3), 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("dim", DIMS)
+def test_closure_anchoring_does_not_depend_on_arrival_order(dim):
+    """A closure sent as soon as the odometry covers its newer stamp, or at the end, lands on
+    the same keyframes with the same measurement (node and replay interleave differently)."""
+    rng = np.random.default_rng(5)
+    n = 300
+    fine = linear_trajectory(4 * n, dim, dt=0.05 / 4)  # truth at quarter stamps
+    truth = fine[::4]
+    pairs = [sorted(rng.choice(np.arange(8, 4 * (n - 1)), size=2, replace=False))
+             for _ in range(25)]
+    closures = [(T0 + i * DT // 4, T0 + j * DT // 4,
+                 pose_to_pose7(between(fine[i], fine[j], dim), dim),
+                 to_cov6(closure_cov(dim, rng), dim)) for i, j in pairs]
+    early = Backend(config(dim, keyframe_distance=0.7, keyframe_angle=0.5))
+    late = Backend(config(dim, keyframe_distance=0.7, keyframe_angle=0.5))
+    for m, pose in enumerate(truth):  # early: each closure right after its newer stamp
+        feed(early, pose[None], start=T0 + m * DT)
+        for ti, tj, z, cov in closures:
+            if T0 + (m - 1) * DT < tj <= T0 + m * DT:
+                early.add_loop_closure(ti, tj, z, cov)
+    feed(late, truth)
+    for ti, tj, z, cov in closures:
+        late.add_loop_closure(ti, tj, z, cov)
+    got = [b.loop_closure_stamps() for b in (early, late)]
+    assert len(got[0]) == len(got[1]) >= 15
+    for b_edges in zip(*(sorted(g, key=g.get) for g in got), strict=True):
+        e0, e1 = b_edges
+        assert got[0][e0] == got[1][e1]
+        assert (early.graph.edge_i[e0], early.graph.edge_j[e0]) == \
+            (late.graph.edge_i[e1], late.graph.edge_j[e1])
+        np.testing.assert_allclose(early.graph.measurements[e0], late.graph.measurements[e1],
+                                   atol=1e-12)
 
 
 @pytest.mark.parametrize("dim", DIMS)
@@ -563,7 +601,11 @@ def test_waiting_closures_and_queue_overflow(dim):
     assert b.counters["closures_rejected_queue_full"] == 1
     assert_same_state(before, graph_state(b))
     added = [o.closures_added for o in feed(b, truth[100:], start=T0 + 100 * DT)]
-    assert added[50] == 1 and added[99] == 1 and sum(added) == 2
+    # inserted once covered and its anchor settled: a keyframe at or after its stamp, or
+    # ANCHOR_HORIZON_NS (20 messages) of odometry past it
+    assert sum(added) == 1 and 50 <= added.index(1) <= 50 + ANCHOR_HORIZON_NS // DT
+    assert b.pending_closures == 1  # the one at the last stamp waits for a later keyframe
+    assert b.end_of_input() == 1  # until no more odometry comes
     assert b.pending_closures == 0
     assert b.counters["closures_accepted"] == 2
     assert (b.graph.edge_kind == EdgeKind.LOOP_CLOSURE).sum() == 2

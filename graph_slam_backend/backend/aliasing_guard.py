@@ -21,7 +21,10 @@ it says what an already rejected closure said.  It is removed before the solve (
 however long it is.  The odometry between ``j_m`` and ``j`` is short, so two claims of one
 run differ by the noise and a little drift, while a true closure and a wrong one differ by
 the aliasing transform (1-3 m, 90 degrees).  Random wrong closures claim random places and
-match nothing.
+match nothing.  Only closures the gate has judged are evidence of a place: the claims of new
+closures not judged yet (a wrong group's next ones among them) neither clear a candidate nor
+support a held closure.  A run starts only from a clear rejection where the map was
+localized (:func:`anchored_rejections`).
 
 The matching is vectorised over new closures x remembered closures (both bounded).
 """
@@ -36,8 +39,12 @@ from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.residuals import errors_se2, errors_se3, weighted_squares
 
-__all__ = ["HeldClosures", "RejectedClaims", "aliased_closures", "anchored_rejections",
-           "claim_distances", "supported_closures"]
+#: A rejection starts a group only when its statistic exceeds this times ``max_error``
+#: (:func:`anchored_rejections`).
+GROUP_START_FACTOR = 2.0
+
+__all__ = ["GROUP_START_FACTOR", "HeldClosures", "RejectedClaims", "aliased_closures",
+           "anchored_rejections", "claim_distances", "supported_closures"]
 
 
 @dataclass
@@ -196,24 +203,35 @@ def _accepted_claims(graph: PoseGraph, excluded: np.ndarray) -> tuple:
     return _claims(graph, np.setdiff1d(loops, excluded))
 
 
-def anchored_rejections(graph: PoseGraph, edges: np.ndarray, window: int,
-                        max_error: float) -> np.ndarray:
-    """Which rejected closures contradict an accepted closure of their window.
+def anchored_rejections(graph: PoseGraph, edges: np.ndarray, distances: np.ndarray,
+                        window: int, max_error: float) -> np.ndarray:
+    """Which rejected closures start a group: clearly refuted where the map was localized.
 
-    Only those start a group: the map was localized there (an accepted closure shortly
-    before) and the rejected one claimed another place.  A closure rejected after a long
-    stretch without closures (a correct one whose innovation the drift made large) has no
-    accepted closure in its window and starts none.
+    ``distances``: the statistic each was rejected with (``nan``: unknown).  Only a closure
+    that contradicts an accepted closure of its window starts a group (the map was localized
+    there, and the rejected one claimed another place), and only one rejected by more than
+    :data:`GROUP_START_FACTOR` times ``max_error``.  A closure rejected after a long stretch
+    without closures (a correct one whose innovation the drift made large) has no accepted
+    closure in its window and starts none.  One rejected near the threshold is at the edge
+    of what the test can tell: a wrong group shifted by a metre scores 7-11 standard
+    deviations in the innovation test as its first closures arrive, and so does a true
+    closure after the map has followed such a group; a run agreeing with it is no evidence
+    either way, and rejecting the run would turn one marginal verdict into hundreds (the
+    group is then judged closure by closure by the gate).
     """
     edges = np.asarray(edges, dtype=np.int64).reshape(-1)
     if not edges.size or window <= 0:
         return np.zeros(edges.size, dtype=bool)
+    clear = ~(np.asarray(distances, float).reshape(-1) <= GROUP_START_FACTOR * max_error)
+    if not clear.any():
+        return clear
     d = _nearest_claim(graph, edges, _accepted_claims(graph, edges), window)
-    return np.isfinite(d) & (d > max_error)
+    return clear & np.isfinite(d) & (d > max_error)
 
 
 def aliased_closures(graph: PoseGraph, candidates: np.ndarray, rejected: RejectedClaims,
-                     window: int, max_error: float) -> tuple[np.ndarray, np.ndarray]:
+                     window: int, max_error: float,
+                     unjudged: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Return the candidate closures that repeat a rejected claim, and their distances.
 
     Parameters
@@ -228,6 +246,9 @@ def aliased_closures(graph: PoseGraph, candidates: np.ndarray, rejected: Rejecte
         Keyframes before a candidate's newer keyframe in which claims are compared.
     max_error
         Largest Mahalanobis distance of a match.
+    unjudged
+        Edge indices of the graph's closures the gate has not judged yet (default: the
+        candidates): their claims are no evidence of the place, only accepted closures' are.
 
     Returns
     -------
@@ -245,14 +266,15 @@ def aliased_closures(graph: PoseGraph, candidates: np.ndarray, rejected: Rejecte
     if not near.any():
         return empty
     d_accepted = np.full(candidates.size, np.inf)
+    unjudged = candidates if unjudged is None else np.union1d(candidates, unjudged)
     d_accepted[near] = _nearest_claim(graph, candidates[near],
-                                      _accepted_claims(graph, candidates), window)
+                                      _accepted_claims(graph, unjudged), window)
     hit = near & (d_rejected < d_accepted)
     return candidates[hit], d_rejected[hit]
 
 
 def supported_closures(graph: PoseGraph, held: HeldClosures, window: int,
-                       max_error: float) -> np.ndarray:
+                       max_error: float, unjudged: np.ndarray) -> np.ndarray:
     """Which held closures an accepted closure now supports: re-decide them.
 
     A held closure is *supported* when an accepted closure of the ``window`` keyframes
@@ -260,7 +282,9 @@ def supported_closures(graph: PoseGraph, held: HeldClosures, window: int,
     since been localized there, and by a claim that agrees with it.  A true closure held
     because it agreed with a wrongly rejected one becomes supported as the true closures
     that follow it are accepted; a wrong group's closures claim another place than the
-    accepted ones (1-3 m, 90 degrees) and stay held.
+    accepted ones (1-3 m, 90 degrees) and stay held.  ``unjudged``: edge indices of the
+    graph's closures the gate has not judged yet; they support nothing (a wrong group's
+    next closures would vouch for its held ones).
     """
     if not (held.size and window > 0 and max_error > 0):
         return np.zeros(held.size, dtype=bool)
@@ -269,7 +293,7 @@ def supported_closures(graph: PoseGraph, held: HeldClosures, window: int,
     if inside.any():
         new = _oriented(graph.dim, held.edge_i[inside], held.edge_j[inside],
                         held.measurements[inside])
-        d = _nearest_claim(graph, new, _accepted_claims(graph, np.zeros(0, np.int64)), window,
+        d = _nearest_claim(graph, new, _accepted_claims(graph, unjudged), window,
                            ahead=window, information=held.information[inside])
         out[inside] = d <= max_error
     return out

@@ -3,9 +3,9 @@
 Data flow
 ---------
 :meth:`ClosureBook.add` (:meth:`Backend.add_loop_closure`) takes ``Z``, the pose of the
-robot at ``t_j`` (newer) in the robot frame at ``t_i`` (older).  It is re-expressed between
-the keyframes ``k``, ``l`` nearest to ``t_i`` and ``t_j`` through the recorded odometry
-(treated as exact):
+robot at ``t_j`` (newer) in the robot frame at ``t_i`` (older), and re-expresses it between
+keyframes ``k``, ``l`` near ``t_i``, ``t_j`` (:mod:`.closure_anchoring`: a rule of stamps, so
+the topics' interleaving does not matter), through the recorded odometry (treated as exact):
 
     Z_kl = inv(O_k) O(t_i) * Z * inv(O(t_j)) O_l
 
@@ -14,12 +14,12 @@ messages, see :mod:`graph_slam_backend.backend.odometry_history`; exact at a mes
 and a keyframe's own stamp is always exact even after the history dropped it).  The history
 keeps the whole run by default, so ``t_i`` may be any stamp since the first odometry; it is
 never interpolated across a gap longer than ``max_interpolation_gap`` nor across a
-trajectory break, and ``k`` (``l``) is the nearest keyframe in the trajectory segment of
-``t_i`` (``t_j``), so that ``inv(O_k) O(t_i)`` never spans a break.  With
-``B = inv(O(t_j)) O_l`` and ``Z_kl = A Z B``, a right perturbation of ``Z`` becomes
-``Ad(B^-1)`` times itself on ``Z_kl``, so ``C_kl = Ad(B^-1) C Ad(B^-1)^T``.  A closure whose
-newer stamp the odometry has not reached yet waits in the queue; each accepted odometry
-message lets through those it covers (:meth:`ClosureBook.drain`).
+trajectory break, and ``k`` (``l``) is in the trajectory segment of ``t_i`` (``t_j``), so
+that ``inv(O_k) O(t_i)`` never spans a break.  With ``B = inv(O(t_j)) O_l`` and
+``Z_kl = A Z B``, a right perturbation of ``Z`` becomes ``Ad(B^-1)`` times itself on
+``Z_kl``, so ``C_kl = Ad(B^-1) C Ad(B^-1)^T``.  A closure whose newer stamp the odometry has
+not reached yet, or whose anchor a later keyframe could still change, waits in the queue;
+each accepted odometry message lets through those it settles (:meth:`ClosureBook.drain`).
 
 Clock epochs
 ------------
@@ -46,12 +46,12 @@ list of recent rejections (:meth:`Backend.rejected_closures`), and logs a warnin
 reason.  Reasons: the stamp and pose reasons of the odometry path, ``stamp_order``,
 ``duplicate`` (same stamp pair as one in the graph, the queue, or removed by the gate),
 ``unknown_stamp`` (before the first odometry of every clock epoch that could hold it),
-``clock_reset`` (see above), ``too_old`` (older than the kept history and
-not a keyframe stamp: dropped by ``odometry_history_seconds`` / ``odometry_history_size``,
-or not kept across a resume), ``in_gap`` (between two odometry messages more than
+``clock_reset`` (see above), ``too_old`` (older than the kept history and not a keyframe
+stamp: dropped by ``odometry_history_seconds`` / ``odometry_history_size``, or not kept
+across a resume), ``in_gap`` (between two odometry messages more than
 ``max_interpolation_gap`` apart or across a trajectory break, or no keyframe in its
-segment), ``future_stamp`` (more than ``closure_future_seconds`` ahead of the
-odometry; nearer ones wait in the queue), ``queue_full``, ``self_loop``, the covariance
+segment), ``future_stamp`` (more than ``closure_future_seconds`` ahead of the odometry;
+nearer ones wait in the queue), ``queue_full``, ``self_loop``, the covariance
 reasons of :func:`~graph_slam_backend.backend.measurements.checked_covariance` (the same
 validator as odometry; ``all_zero`` gets ``loop_default_stddev`` by default), those of
 :func:`~graph_slam_backend.noise.information.covariance_to_information` for a re-anchored
@@ -68,6 +68,11 @@ from typing import Any
 import numpy as np
 
 from graph_slam_backend.backend.clock_epochs import epoch_spans, resolve_closure
+from graph_slam_backend.backend.closure_anchoring import (
+    ANCHOR_HORIZON_NS,
+    anchor_settled,
+    keyframe_near,
+)
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import LOG, WarnOnce
 from graph_slam_backend.backend.keyframe_store import renumbered
@@ -102,7 +107,6 @@ _CAP_PARAMETERS = {"max_age": "odometry_history_seconds", "max_size": "odometry_
 _CLEARLY_DEFINITE = {2: is_clearly_definite_3x3, 3: is_clearly_definite_6x6}
 
 
-
 @dataclass
 class PendingClosure:
     """A validated loop closure, before it is re-anchored (waiting in the queue or not)."""
@@ -131,6 +135,8 @@ class ClosureBook(BackendPart):
         Stamp pairs in the graph or the queue (duplicates are refused).
     unverified
         Closure edges not yet through the consistency gate.
+    inverted
+        ``{unverified closure edge: its inverted hypothesis}`` (:mod:`.closure_direction`).
     """
 
     def __init__(self, shared: SharedState) -> None:
@@ -142,6 +148,7 @@ class ClosureBook(BackendPart):
         self.edge_stamps: dict[int, tuple[int, int]] = {}
         self.keys: set[tuple[int, int]] = set()
         self.unverified: set[int] = set()
+        self.inverted: dict[int, np.ndarray] = {}
         self.reconfigure(shared.config)
 
     def reconfigure(self, config: BackendConfig) -> None:
@@ -167,7 +174,8 @@ class ClosureBook(BackendPart):
         LOG.warning("loop closure rejected (%s): %s", reason, message)
         pair = None
         if stamp_i is not None and stamp_j is not None and self._store.size:
-            k, l_ = self._store.nearest(stamp_i), self._store.nearest(stamp_j)
+            l_ = self._store.nearest(stamp_j, horizon=ANCHOR_HORIZON_NS)
+            k = min(self._store.nearest(stamp_i), l_)
             if k != l_:
                 pair = (k, l_)
                 self.rejected.append((k, l_, reason))
@@ -207,11 +215,13 @@ class ClosureBook(BackendPart):
         return self._enqueue(checked, odometry_stamp)
 
     def _waits(self, c: PendingClosure, odometry_stamp: int | None) -> bool:
-        """Whether a resolved closure must wait: its newer stamp is not covered yet."""
+        """Whether a resolved closure must wait: its newer stamp not covered, or not settled."""
         if c.epoch_j is None or odometry_stamp is None:
             return True
         current = self._current_epoch()
-        return c.epoch_j > current or (c.epoch_j == current and c.stamp_j > odometry_stamp)
+        return c.epoch_j > current or (c.epoch_j == current and (
+            c.stamp_j > odometry_stamp
+            or not anchor_settled(self._store, c.stamp_j, c.epoch_j, odometry_stamp)))
 
     # ----------------------------------------------------------------- clock epochs
     def _epoch_spans(self, held: bool = True) -> list:
@@ -286,9 +296,8 @@ class ClosureBook(BackendPart):
         self._counters.count("closures_queued")
         return ClosureOutcome(ClosureStatus.QUEUED)
 
-    def _reject_future(
-        self, c: PendingClosure, odometry_stamp: int | None, what: str
-    ) -> ClosureOutcome:
+    def _reject_future(self, c: PendingClosure, odometry_stamp: int | None,
+                       what: str) -> ClosureOutcome:
         """Reject a closure too far ahead of the odometry (``what``: how to name it)."""
         return self.reject(
             Reason.FUTURE_STAMP,
@@ -311,9 +320,8 @@ class ClosureBook(BackendPart):
         if self._store.is_keyframe_stamp(ti, epoch_i):
             return None
         oldest = self._history.oldest_in(epoch_i)
-        if (oldest is not None and ti < oldest) or (
-            oldest is None and epoch_i < self._history.epoch
-        ):
+        gone = oldest is None and epoch_i < self._history.epoch
+        if (oldest is not None and ti < oldest) or gone:
             return Reason.TOO_OLD, self._too_old_message(ti, oldest)
         return None
 
@@ -337,22 +345,6 @@ class ClosureBook(BackendPart):
         if exact is not None:
             return exact
         return self._history.lookup(stamp, self._max_gap_ns, epoch)
-
-    def _keyframe_near(self, stamp: int, epoch: int) -> int | None:
-        """Find the nearest keyframe to ``stamp`` in its epoch and segment (``None``: none)."""
-        store, history = self._store, self._history
-        k = store.nearest(stamp, epoch)
-        if not history.num_breaks:
-            return k
-        kf = store.stamps.view()
-        segment = history.segment_of(stamp, epoch)
-        if history.segment_of(kf[k], epoch) == segment:
-            return k
-        other = k + 1 if kf[k] < stamp else k - 1
-        if 0 <= other < store.size and store.epoch_of(other) == store.epoch_of(k) and \
-                history.segment_of(kf[other], epoch) == segment:
-            return other
-        return None
 
     def _unresolved(self, c: PendingClosure, exc: StampOutOfRange) -> ClosureOutcome:
         """Reject a closure whose stamp the odometry history cannot resolve."""
@@ -383,8 +375,10 @@ class ClosureBook(BackendPart):
         early = self._early_stamp_problem(c.stamp_i, c.epoch_i)
         if early is not None:
             return self.reject(early[0], early[1], c.stamp_i, c.stamp_j)
-        k = self._keyframe_near(c.stamp_i, c.epoch_i)
-        l_ = self._keyframe_near(c.stamp_j, c.epoch_j)
+        store_history = self._store, self._history
+        l_ = keyframe_near(*store_history, c.stamp_j, c.epoch_j, ANCHOR_HORIZON_NS)
+        k = keyframe_near(*store_history, c.stamp_i, c.epoch_i)
+        k = k if k is None or l_ is None else min(k, l_)
         if k is None or l_ is None:
             return self.reject(
                 Reason.IN_GAP,
@@ -406,7 +400,8 @@ class ClosureBook(BackendPart):
         g = group(self.dim)
         # both re-anchorings in one call (the same arithmetic row by row)
         a, b_inv = g.between(store.odometry.view()[[k, l_]], np.stack([o_i, o_j]))
-        z_kl = g.compose(g.compose(a, c.measurement), g.inverse(b_inv))
+        m = np.stack([c.measurement, g.inverse(c.measurement)])  # as sent, and inverted
+        z_kl, z_inverted = g.compose(g.compose(a[None], m), g.inverse(b_inv)[None])
         cov_kl = propagate_covariance(c.cov_body, g.adjoint(b_inv))
         if _CLEARLY_DEFINITE[self.dim](cov_kl.tolist()):
             # surely invertible: converted at the flush, in one batch with the others
@@ -420,6 +415,7 @@ class ClosureBook(BackendPart):
         self.edge_stamps[edge] = (c.stamp_i, c.stamp_j)
         self.keys.add((c.stamp_i, c.stamp_j))
         self.unverified.add(edge)
+        self.inverted[edge] = z_inverted
         self._counters.count("closures_accepted")
         if c.defaulted:
             self._counters.count("closures_default_covariance")
@@ -429,8 +425,11 @@ class ClosureBook(BackendPart):
         """Information of a re-anchored closure covariance (raises InvalidCovarianceError)."""
         return edge_information(cov_kl, self.dim, self._limits, "loop closure covariance")
 
-    def drain(self, stamp: int) -> int:
-        """Insert the waiting closures whose newer stamp the odometry now covers.
+    def drain(self, stamp: int, final: bool = False) -> int:
+        """Insert the waiting closures whose newer stamp the odometry now covers and anchors.
+
+        ``final`` (the end of a replay): those covered but not settled
+        (:mod:`.closure_anchoring`) too, on the keyframes there are.
 
         A closure queued in a clock epoch that has ended since (the clock was reset before
         the odometry reached its newer stamp) can never be covered: it is rejected
@@ -453,7 +452,8 @@ class ClosureBook(BackendPart):
                 if span is None or c.stamp_j > span[1]:
                     self._reject_reset(c)
                     continue
-            elif c.epoch_j is None or c.epoch_j > current or c.stamp_j > stamp:
+            elif c.epoch_j is None or c.epoch_j > current or c.stamp_j > stamp or not (
+                    final or anchor_settled(self._store, c.stamp_j, c.epoch_j, stamp)):
                 if self._is_too_far_ahead(c.stamp_j, stamp):
                     self._reject_future(c, stamp, "the odometry")  # queued before any odometry
                     continue
@@ -484,5 +484,12 @@ class ClosureBook(BackendPart):
         kept = [e for e in self.edge_stamps if e not in gone]
         new = renumbered(np.asarray(kept, dtype=np.int64), removed).tolist()
         self.edge_stamps = {n: self.edge_stamps[o] for o, n in zip(kept, new, strict=True)}
-        still = np.asarray([e for e in self.unverified if e not in gone], dtype=np.int64)
-        self.unverified = set(renumbered(still, removed).tolist())
+        still = [e for e in self.unverified if e not in gone]
+        moved = dict(zip(still, renumbered(np.array(still, int), removed).tolist(), strict=True))
+        self.unverified = set(moved.values())
+        self.inverted = {moved[o]: z for o, z in self.inverted.items() if o in moved}
+
+    def judged(self, edges: np.ndarray) -> None:
+        """Mark closure ``edges`` judged by the gate: they are no longer new."""
+        self.unverified.difference_update(np.asarray(edges, np.int64).tolist())
+        self.inverted = {e: z for e, z in self.inverted.items() if e in self.unverified}

@@ -239,6 +239,16 @@ class Backend:
         )
 
     # ----------------------------------------------------------------- loop closures
+    def end_of_input(self) -> int:
+        """No more odometry comes (the end of a bag): insert every waiting closure it covers.
+
+        Those whose anchor a later keyframe could still have changed go to the keyframes
+        there are (:mod:`.closure_anchoring`).  Returns the closures added.
+        """
+        if not (self._closures.queue and self._intake.last_stamp is not None):
+            return 0
+        return self._closures.drain(self._intake.last_stamp, final=True)
+
     @property
     def pending_closures(self) -> int:
         """Closures waiting for odometry to cover their newer stamp."""

@@ -410,14 +410,16 @@ class KeyframeStore:
                 return first, stop
         return ranges[-1]
 
-    def nearest(self, stamp: int, epoch: int | None = None) -> int:
+    def nearest(self, stamp: int, epoch: int | None = None, horizon: int | None = None) -> int:
         """Index of the keyframe whose stamp is nearest (ties: the older one).
 
-        Within the clock epoch ``epoch`` (default: the one :meth:`_epoch` finds for
-        ``stamp``); an epoch with no keyframe yet (the odometry restarted at a resume before
-        its clock was reset) is the last keyframe's, whose odometry pose was moved into it.
-        A stamp before a segment's first keyframe goes to the keyframe before it (the older
-        segment), never across the segment start.
+        ``horizon`` (ns): a keyframe after the stamp counts only up to ``stamp + horizon``
+        (0: the keyframe at or before the stamp; the first one for a stamp before every
+        keyframe).  Within the clock epoch ``epoch`` (default: the one :meth:`_epoch` finds
+        for ``stamp``); an epoch with no keyframe yet (the odometry restarted at a resume
+        before its clock was reset) is the last keyframe's, whose odometry pose was moved
+        into it.  A stamp before a segment's first keyframe goes to the keyframe before it
+        (the older segment), never across the segment start.
         """
         if epoch is not None and epoch >= len(self._epochs):
             return self.size - 1
@@ -426,11 +428,18 @@ class KeyframeStore:
         k = int(np.searchsorted(stamps, stamp))
         if k == 0:
             return first
-        if k == stamps.shape[0]:
+        late = k < stamps.shape[0] and horizon is not None and stamps[k] - stamp > horizon
+        if k == stamps.shape[0] or late:
             return first + k - 1
         if first + k in self._links:
             return first + k - 1
         return first + (k - 1 if stamp - stamps[k - 1] <= stamps[k] - stamp else k)
+
+    def newest_stamp_in(self, epoch: int) -> int | None:
+        """Stamp of the newest keyframe of clock epoch ``epoch`` (``None``: it has none)."""
+        if not self.size or epoch >= len(self._epochs):
+            return None
+        return int(self.stamps.view()[self._epoch(0, epoch)[1] - 1])
 
     def is_keyframe_stamp(self, stamp: int, epoch: int | None = None) -> bool:
         """Whether a keyframe has exactly this stamp (in its clock epoch, or ``epoch``)."""

@@ -34,6 +34,7 @@ from graph_slam_backend.backend.aliasing_guard import (
     anchored_rejections,
     supported_closures,
 )
+from graph_slam_backend.backend.closure_direction import DirectionCheck
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.counters import LOG
 from graph_slam_backend.backend.incremental_link import (
@@ -219,6 +220,7 @@ class OptimizationCycle(BackendPart):
         self._rejected_claims = RejectedClaims(lie.POSE_SIZE)
         self._held = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)
         self._smoother = SmootherLink(self.dim)
+        self._direction = DirectionCheck(self._counters)
 
     @property
     def needs_optimization(self) -> bool:
@@ -325,7 +327,7 @@ class OptimizationCycle(BackendPart):
         candidates = np.setdiff1d(np.array(sorted(self._closures.unverified), dtype=np.int64),
                                   exempt)
         edges, distances = aliased_closures(graph, candidates, self._rejected_claims, window,
-                                            max_error)
+                                            max_error, unjudged=exempt)
         if edges.size:
             stamps = [self._closures.edge_stamps.get(int(e), (-1, -1)) for e in edges]
             self._held.add(graph, edges, np.asarray(stamps, np.int64))
@@ -341,8 +343,9 @@ class OptimizationCycle(BackendPart):
         edges.
         """
         cfg = self.config
+        unjudged = np.array(sorted(self._closures.unverified), dtype=np.int64)
         supported = supported_closures(graph, self._held, cfg.loop_closure_group_window,
-                                       cfg.loop_closure_max_error)
+                                       cfg.loop_closure_max_error, unjudged)
         if not supported.any():
             return np.zeros(0, np.int64)
         edge_i, edge_j, z, info, stamps = self._held.take(supported)
@@ -403,8 +406,11 @@ class OptimizationCycle(BackendPart):
             return summary
         poses = np.asarray(result.poses, dtype=float)
         rejected, distances, late = _gate_rejections(snapshot, result, poses)
+        if rejected.size:  # before the inverted hypotheses are dropped with the judged
+            self._direction.check(snapshot.graph, poses, rejected, self._closures.inverted,
+                                  self._closures.edge_stamps, snapshot.max_error)
         if not late.size:  # every new closure went through the gate
-            self._closures.unverified.difference_update(snapshot.new_closures.tolist())
+            self._closures.judged(snapshot.new_closures)
         if rejected.size:
             self._gate_out(rejected, distances, snapshot.max_error, accounted=not late.size,
                            version=snapshot.version)
@@ -468,7 +474,7 @@ class OptimizationCycle(BackendPart):
                 reason, format_stamp(ti), format_stamp(tj), k, l_, why.format(d), max_error,
             )
         group_starts = reason == Reason.ALIASED or anchored_rejections(
-            graph, edges, self.config.loop_closure_group_window, max_error)
+            graph, edges, distances, self.config.loop_closure_group_window, max_error)
         self._rejected_claims.add(graph, edges[np.broadcast_to(group_starts, edges.shape)])
         unchanged = self._store.version == version
         self.remove_edges(edges)

@@ -345,6 +345,7 @@ class _Run:
     def finish(self) -> None:
         """After the last message: the final optimization, or the pending outputs."""
         end_ns = self.last_log if self.last_log is not None else 0
+        self.session.backend.end_of_input()
         if self.opts.final_optimization and self.session.backend.graph.num_edges > 0:
             self.optimize(end_ns, force=True)
         elif self.session.pending:

@@ -116,7 +116,8 @@ class GatedOptimizationResult(OptimizationResult):
     last_marginal: np.ndarray | None = None
 
 
-def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray,
+                   measurements: np.ndarray | None = None) -> np.ndarray:
     """Mahalanobis distance ``sqrt(e^T Omega e)`` of some edges at ``poses``.
 
     Parameters
@@ -127,6 +128,9 @@ def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray) -> np
         ``(N, pose_size)`` estimate (``N = graph.num_poses``).
     edges
         Edge indices, ``(K,)``.
+    measurements
+        ``(K, pose_size)`` to use instead of the edges' own (a hypothesis about them; the
+        information stays the edges').
 
     Returns
     -------
@@ -140,7 +144,8 @@ def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray) -> np
     xi, xj = poses[graph.edge_i[edges]], poses[graph.edge_j[edges]]
     fn = errors_se2 if graph.dim == 2 else errors_se3
     with np.errstate(invalid="ignore", over="ignore"):
-        s = weighted_squares(fn(xi, xj, graph.measurements[edges]), graph.information[edges])
+        z = graph.measurements[edges] if measurements is None else measurements
+        s = weighted_squares(fn(xi, xj, z), graph.information[edges])
         d = np.sqrt(np.maximum(s, 0.0))
     return np.where(np.isfinite(d), d, np.inf)
 
