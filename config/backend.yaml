@@ -223,6 +223,7 @@
     # Node: g2o file of ~/save_graph and autosave (resume data beside it); if set and present
     # at start-up, the node resumes from it. Empty: no resume, saves go to
     # $ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). Replay ignores it.
+    # Read-only: fixed when the node starts (-p, parameters file).
     graph_file: ""
     # Node: seconds between automatic saves to graph_file (also saved at shutdown); 0 disables
     # autosave, else at least 1 s (a save rewrites the whole graph). Replay ignores it.

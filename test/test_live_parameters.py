@@ -29,7 +29,8 @@ from msg_adapters import parse_frame_id_stamp
 FIELDS = {f.name: f for f in dataclasses.fields(BackendConfig)}
 LIVE = sorted(set(FIELDS) - read_only_fields())
 EXPECTED_READ_ONLY = {"map_frame", "odom_frame", "base_frame", "mode", "odometry_covariance",
-                      "odometry_history_seconds", "odometry_history_size", "resume_odometry"}
+                      "odometry_history_seconds", "odometry_history_size", "resume_odometry",
+                      "graph_file"}
 
 
 def other_value(name: str, value: Any) -> Any:
@@ -147,3 +148,15 @@ def test_rejected_closures_kept_shrinks_to_the_newest() -> None:
     assert len(kept) == 4
     backend.apply_config(backend.config.replace(rejected_closures_kept=2))
     assert backend.rejected_closures() == kept[-2:]
+
+
+def test_paths_are_read_only_and_a_refusal_says_to_restart() -> None:
+    """A path set at run time would let any domain participant choose what the node writes."""
+    paths = {name for name, f in FIELDS.items() if f.metadata.get("kind") == "path"}
+    assert paths == {"graph_file"}
+    assert paths <= read_only_fields()
+    base = BackendConfig()
+    with pytest.raises(ConfigError, match="restart the node") as refused:
+        check_live_change(base, base.replace(graph_file="/tmp/elsewhere.g2o"))
+    assert str(refused.value).startswith("graph_file: read-only while the node runs")
+    assert "-p graph_file:=" in str(refused.value)

@@ -3,8 +3,8 @@
 The node runs as its own process (``ros2 run``); this process is the parameter client
 (``/graph_slam_backend/set_parameters``, as ``ros2 param set`` calls it):
 
-* a read-only parameter (frames, ``mode``) is refused by rclpy with the reason, keeps its
-  value, and ``describe_parameters`` says read-only;
+* a read-only parameter (frames, ``mode``) is refused with the reason, which says how to
+  change it (restart), keeps its value, and ``describe_parameters`` says read-only;
 * an invalid value of a live one is refused with the configuration's message;
 * a live one (``keyframe_distance``) applies at once to the running back-end: the keyframes
   made after it follow the new distance, the ones before are kept.
@@ -97,7 +97,8 @@ def test_read_only_parameter_is_refused_with_the_reason(
     before = get_parameter(client, params, node, name)
     result = set_parameter(client, params, node, name, value)
     assert not result.successful
-    assert "read-only" in result.reason and name in result.reason, result.reason
+    assert result.reason.startswith(f"{name}: read-only while the node runs"), result.reason
+    assert "restart the node" in result.reason, result.reason
     assert get_parameter(client, params, node, name) == before
     future = params.describe_parameters([name])
     client.spin_until(future.done, 10.0, "describe_parameters", node)

@@ -389,6 +389,7 @@ class BackendConfig(_StreamParameters):
         "Node: g2o file of ~/save_graph and autosave (resume data beside it); if set and "
         "present at start-up, the node resumes from it. Empty: no resume, saves go to "
         "$ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). Replay ignores it.",
+        kind="path", read_only=True,
     )
     autosave_period: float = _param(
         0.0,

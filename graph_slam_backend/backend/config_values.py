@@ -32,9 +32,11 @@ def declare(default: Any, description: str, **extra: Any) -> Any:
         What the parameter does (written to the parameters file and the ROS descriptor).
     **extra
         Field metadata read by the checks: ``choices`` (allowed strings), ``kind='frame'``
-        (a frame id), ``minimum`` (inclusive lower bound), ``positive`` (``> 0``; for a list,
-        every item), ``allow_inf`` (accept ``inf`` floats), ``length`` (list length), and
-        ``section`` (heading opened by this field in the generated parameters file).
+        (a frame id), ``kind='path'`` (a file path: always read-only while the node runs,
+        see ``live_config.read_only_fields``), ``minimum`` (inclusive lower bound),
+        ``positive`` (``> 0``; for a list, every item), ``allow_inf`` (accept ``inf``
+        floats), ``length`` (list length), and ``section`` (heading opened by this field in
+        the generated parameters file).
     """
     metadata = {"description": description, **extra}
     if isinstance(default, list):

@@ -12,7 +12,13 @@ holds, or cannot happen while it runs:
 * ``odometry_history_seconds``, ``odometry_history_size``: the odometry history's caps (a
   larger cap cannot bring back odometry already dropped, a smaller one would drop odometry
   that queued closures need);
-* ``resume_odometry``: used once, when the node resumes from ``graph_file`` at start-up.
+* ``resume_odometry``: used once, when the node resumes from ``graph_file`` at start-up;
+* every path (``kind='path'``: ``graph_file``), read-only whether or not the table says
+  so: without ROS 2 security any participant in the domain may set parameters, and a path
+  set at run time would make the node write (and replace) a file of the caller's choosing.
+
+A refused change says how to make it: restart the node with the new value
+(:func:`read_only_reason`).
 
 Every other field is *live*: ``Session.apply_config`` hands it to a running session and
 its back-end (``Backend.apply_config``) at once, without touching the graph, the odometry or
@@ -30,13 +36,21 @@ import dataclasses
 
 from graph_slam_backend.backend.config import BackendConfig, ConfigError
 
-__all__ = ["changed_fields", "check_live_change", "read_only_fields"]
+__all__ = ["changed_fields", "check_live_change", "read_only_fields", "read_only_reason"]
 
 
 def read_only_fields() -> frozenset[str]:
-    """Return the names of the fields the table marks ``read_only``."""
+    """Return the names of the fields the table marks ``read_only``, and of every path."""
     return frozenset(f.name for f in dataclasses.fields(BackendConfig)
-                     if f.metadata.get("read_only", False))
+                     if f.metadata.get("read_only", False) or f.metadata.get("kind") == "path")
+
+
+def read_only_reason(names: list[str]) -> str:
+    """Why a run-time change of the read-only fields ``names`` is refused, and how to make it."""
+    listed = ", ".join(names)
+    return (f"{listed}: read-only while the node runs; to change "
+            f"{'it' if len(names) == 1 else 'them'}, restart the node with the new value "
+            f"(-p {names[0]}:=<value> or a parameters file)")
 
 
 def changed_fields(old: BackendConfig, new: BackendConfig) -> set[str]:
@@ -56,6 +70,5 @@ def check_live_change(old: BackendConfig, new: BackendConfig) -> set[str]:
     changed = changed_fields(old, new)
     frozen = sorted(changed & read_only_fields())
     if frozen:
-        raise ConfigError(f"{', '.join(frozen)}: read-only while the back-end runs "
-                          f"(set at start-up; see graph_slam_backend.backend.live_config)")
+        raise ConfigError(read_only_reason(frozen))
     return changed

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 from graph_slam_backend.backend.config import BackendConfig, ConfigError
+from graph_slam_backend.backend.live_config import read_only_fields
 
 __all__ = [
     "ROS_BUILTIN_PARAMETERS",
@@ -41,14 +42,14 @@ def parameter_descriptors() -> list[ParameterDescriptor]:
     Defaults are fresh copies (lists of float for ``double[]`` parameters).  Allowed
     values are appended to the description of choice parameters.
     """
-    out = []
+    out, read_only = [], read_only_fields()
     for f in dataclasses.fields(BackendConfig):
         default = f.default_factory() if f.default is dataclasses.MISSING else f.default
         description = f.metadata["description"]
         choices = f.metadata.get("choices")
         if choices is not None:
             description = f"{description} One of: {', '.join(choices)}."
-        if f.metadata.get("read_only"):
+        if f.name in read_only:
             description += " Read-only: fixed when the node starts (-p, parameters file)."
         out.append(ParameterDescriptor(f.name, default, description))
     return out

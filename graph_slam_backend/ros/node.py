@@ -58,8 +58,10 @@ Every parameter comes from :func:`graph_slam_backend.backend.parameter_table.par
 Parameters are dynamically typed so that ``-p keyframe_distance:=1`` (an integer) is
 accepted; a bad value is refused with the configuration's message.  The table's read-only
 ones (frames, ``mode``, ``odometry_covariance``, the odometry history caps,
-``resume_odometry``: :mod:`graph_slam_backend.backend.live_config`) are declared read-only,
-so rclpy refuses to change them; every other change applies at once, to the running
+``resume_odometry``, ``graph_file``:
+:mod:`graph_slam_backend.backend.live_config`) are declared read-only and refused with how
+to change them (restart; :meth:`BackendNode.set_parameters_atomically`); every other change
+applies at once, to the running
 back-end too (:meth:`~graph_slam_backend.backend.facade.Backend.apply_config`), keeping the
 graph.
 
@@ -111,6 +113,17 @@ class BackendNode(Node):
             Node.destroy_node(self)
             raise
         self._core.activate()
+
+    def set_parameters_atomically(self, parameter_list: list[Any]) -> Any:
+        """Refuse read-only parameters with how to change them, else set as rclpy does.
+
+        The entry point of the ``~/set_parameters`` and ``~/set_parameters_atomically``
+        services (:meth:`NodeCore.refuse_read_only
+        <graph_slam_backend.ros.node_core.NodeCore.refuse_read_only>`).
+        """
+        core = getattr(self, "_core", None)
+        refused = None if core is None else core.refuse_read_only(parameter_list)
+        return refused or super().set_parameters_atomically(parameter_list)
 
     def stats(self) -> dict[str, Any]:
         """Return :meth:`NodeCore.stats <graph_slam_backend.ros.node_core.NodeCore.stats>`."""

@@ -20,7 +20,8 @@ constructor; :class:`~graph_slam_backend.ros.managed_node.ManagedBackendNode` ca
 phases from its lifecycle transitions and creates lifecycle publishers (silent while
 inactive).  Parameter changes are applied at once while configured
 (:meth:`~graph_slam_backend.backend.session.Session.apply_config`); read-only ones are
-refused by rclpy (:mod:`graph_slam_backend.ros.parameters`).
+refused, with how to change them (:meth:`NodeCore.refuse_read_only`,
+:mod:`graph_slam_backend.ros.parameters`).
 """
 
 from __future__ import annotations
@@ -254,6 +255,15 @@ class NodeCore:
             self._worker.notify()
 
     # ------------------------------------------------------------- parameters
+    def refuse_read_only(self, parameters: list[Any]) -> Any:
+        """Return the refusal of a set naming read-only ``parameters``, or ``None``.
+
+        :meth:`NodeParameters.refuse_read_only
+        <graph_slam_backend.ros.parameters.NodeParameters.refuse_read_only>`: its reason
+        says how to change them.
+        """
+        return self._params.refuse_read_only(parameters)
+
     def _on_parameters_set(self, parameters: list[Any]) -> None:
         """Apply accepted changes at once (read-only ones never get here: rclpy refuses them)."""
         names = self._params.changed(parameters)

@@ -1,10 +1,14 @@
 """The node's parameters: declared from the configuration table, validated by it.
 
 The table's read-only fields (:func:`~graph_slam_backend.backend.live_config.read_only_fields`:
-frames, ``mode``, ...) are declared ``read_only``, so rclpy itself refuses to set them
-(``Trying to set a read-only parameter``) and ``ros2 param describe`` shows it; their
-values come from the start-up parameters (``-p``, a parameters file).  Every other
-parameter is live: the node applies an accepted change at once.
+frames, ``mode``, ``graph_file``, ...) are declared ``read_only``, so ``ros2 param describe``
+shows it and rclpy itself refuses to set them; their values come from the start-up
+parameters (``-p``, a parameters file).  rclpy's own refusal (``Trying to set a read-only
+parameter``) does not say how to change one, so the parameter services' entry point
+(``set_parameters_atomically``, which ``~/set_parameters`` calls for each parameter) asks
+:meth:`NodeParameters.refuse_read_only` first, whose reason says to restart the node
+(:func:`~graph_slam_backend.backend.live_config.read_only_reason`).  Every other parameter is
+live: the node applies an accepted change at once.
 
 No rclpy import: the node is passed in (``declare_parameter``, ``get_parameter``); the
 result type of the set-parameters callback comes from ``rcl_interfaces``.
@@ -17,7 +21,7 @@ from typing import Any
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
 from graph_slam_backend.backend.config import BackendConfig, ConfigError
-from graph_slam_backend.backend.live_config import read_only_fields
+from graph_slam_backend.backend.live_config import read_only_fields, read_only_reason
 from graph_slam_backend.backend.parameter_table import parameter_descriptors
 
 __all__ = ["READ_ONLY_FIELDS", "NodeParameters"]
@@ -66,6 +70,16 @@ class NodeParameters:
         except ConfigError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
+
+    def refuse_read_only(self, parameters: list[Any]) -> SetParametersResult | None:
+        """Return the refusal of a set naming read-only parameters (how to change them), or None.
+
+        Any set of one is refused, as rclpy refuses it, even to its current value.
+        """
+        frozen = [p.name for p in parameters if p.name in READ_ONLY_FIELDS]
+        if not frozen:
+            return None
+        return SetParametersResult(successful=False, reason=read_only_reason(frozen))
 
     def changed(self, parameters: list[Any]) -> set[str]:
         """Return the names among ``parameters`` that are ours."""
