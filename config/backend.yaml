@@ -222,12 +222,18 @@
     publish_tf: true
     # Node: g2o file of ~/save_graph and autosave (resume data beside it); if set and present
     # at start-up, the node resumes from it. Empty: no resume, saves go to
-    # $ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). Replay ignores it.
-    # Read-only: fixed when the node starts (-p, parameters file).
+    # $ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). A file there that is
+    # not a save of this back-end is never overwritten: saving stops with an error. Replay
+    # ignores it. Read-only: fixed when the node starts (-p, parameters file).
     graph_file: ""
     # Node: seconds between automatic saves to graph_file (also saved at shutdown); 0 disables
     # autosave, else at least 1 s (a save rewrites the whole graph). Replay ignores it.
     autosave_period: 0.0
+    # Node: ~/reset first saves the map it clears to an archive beside graph_file (or the
+    # default file), <name>.<UTC time>.g2o with its resume data, that no later save touches;
+    # the newest this many archives are kept, older ones removed. Replay ignores it. Read-
+    # only: fixed when the node starts (-p, parameters file).
+    reset_archives: 10
     # Node: warn (throttled) when no odometry message arrived for this many seconds after the
     # first one (steady clock); 0 disables the warning.
     odometry_timeout: 5.0

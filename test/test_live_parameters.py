@@ -30,7 +30,7 @@ FIELDS = {f.name: f for f in dataclasses.fields(BackendConfig)}
 LIVE = sorted(set(FIELDS) - read_only_fields())
 EXPECTED_READ_ONLY = {"map_frame", "odom_frame", "base_frame", "mode", "odometry_covariance",
                       "odometry_history_seconds", "odometry_history_size", "resume_odometry",
-                      "graph_file"}
+                      "graph_file", "reset_archives"}
 
 
 def other_value(name: str, value: Any) -> Any:

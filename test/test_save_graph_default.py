@@ -3,7 +3,8 @@
 The node runs as its own process (``ros2 run``) with ``ROS_HOME`` pointing to a folder that
 does not exist yet and a umask of 077: the save goes to
 ``$ROS_HOME/graph_slam_backend/graph_slam_backend.g2o``, the folders are created 0750, the
-files are 0640 (group-readable), and the response and the log say where.
+files are 0640 (group-readable), and the response and the log say where.  ``~/reset``
+then archives the map beside that default file.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from ros_harness import NodeProcess, ros_client  # noqa: E402
 
 import msg_adapters  # noqa: E402
 from graph_slam_backend.backend.persistence import saved_files  # noqa: E402
+from graph_slam_backend.backend.reset_archives import archives  # noqa: E402
 from graph_slam_backend.io.g2o import read_g2o  # noqa: E402
 
 T0_NS = 1_000_000_000_000
@@ -109,4 +111,21 @@ def test_save_graph_writes_group_readable_files_under_ros_home(
     assert [mode(p) for p in saved_files(expected)] == [FILE_MODE] * 4
     assert f"~/save_graph: saved {MESSAGES} keyframes" in node.output()
     assert str(expected) in node.output()
+    node.assert_alive()
+
+
+def test_reset_archives_the_map_under_ros_home(
+        client: ros_harness.Client, node: NodeProcess, home: Path) -> None:
+    """Without a graph_file, ~/reset keeps the map beside the default file (ROS_HOME)."""
+    default = home / "graph_slam_backend" / "graph_slam_backend.g2o"
+    response = client.call("reset", node)
+    assert response.success, response.message
+    (archive,) = archives(default)
+    assert archive.parent == default.parent and str(archive) in response.message
+    assert read_g2o(archive).num_poses == MESSAGES
+    assert [mode(p) for p in saved_files(archive)] == [FILE_MODE] * 2
+    assert client.stats(node)["keyframes"] == 0
+    again = client.call("reset", node)  # an empty graph: nothing to archive
+    assert again.success and "nothing to archive" in again.message, again.message
+    assert archives(default) == [archive]
     node.assert_alive()

@@ -388,7 +388,9 @@ class BackendConfig(_StreamParameters):
         "",
         "Node: g2o file of ~/save_graph and autosave (resume data beside it); if set and "
         "present at start-up, the node resumes from it. Empty: no resume, saves go to "
-        "$ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). Replay ignores it.",
+        "$ROS_HOME/graph_slam_backend/<node>.g2o (ROS_HOME unset: ~/.ros). A file there that "
+        "is not a save of this back-end is never overwritten: saving stops with an error. "
+        "Replay ignores it.",
         kind="path", read_only=True,
     )
     autosave_period: float = _param(
@@ -397,6 +399,14 @@ class BackendConfig(_StreamParameters):
         "0 disables autosave, else at least 1 s (a save rewrites the whole graph). Replay "
         "ignores it.",
         minimum=0.0,
+    )
+    reset_archives: int = _param(
+        10,
+        "Node: ~/reset first saves the map it clears to an archive beside graph_file (or the "
+        "default file), <name>.<UTC time>.g2o with its resume data, that no later save "
+        "touches; the newest this many archives are kept, older ones removed. Replay "
+        "ignores it.",
+        minimum=1, read_only=True,
     )
     odometry_timeout: float = _param(
         5.0,

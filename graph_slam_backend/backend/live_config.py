@@ -15,7 +15,9 @@ holds, or cannot happen while it runs:
 * ``resume_odometry``: used once, when the node resumes from ``graph_file`` at start-up;
 * every path (``kind='path'``: ``graph_file``), read-only whether or not the table says
   so: without ROS 2 security any participant in the domain may set parameters, and a path
-  set at run time would make the node write (and replace) a file of the caller's choosing.
+  set at run time would make the node write (and replace) a file of the caller's choosing;
+* ``reset_archives``: how many of the maps ``~/reset`` archived are kept, that is which
+  files on disk a reset removes (a smaller value set at run time would remove archives).
 
 A refused change says how to make it: restart the node with the new value
 (:func:`read_only_reason`).

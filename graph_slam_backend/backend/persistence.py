@@ -46,12 +46,16 @@ from graph_slam_backend.io.atomic_file import atomic_write_text, keep_previous, 
 
 __all__ = [
     "SIDECAR_FORMAT",
+    "current_pair_complete",
+    "file_sha256",
     "previous_path",
     "previous_sidecar_path",
     "read_saved",
+    "recorded_g2o_sha256",
     "remove_stray_temporaries",
     "restore",
     "save",
+    "save_slots",
     "saved_files",
     "sidecar_path",
 ]
@@ -77,14 +81,14 @@ def previous_sidecar_path(path: str | os.PathLike) -> Path:
     return sidecar_path(previous_path(path))
 
 
-def _save_slots(path: str | os.PathLike) -> tuple[Path, Path, Path, Path]:
+def save_slots(path: str | os.PathLike) -> tuple[Path, Path, Path, Path]:
     """Return the four files of :func:`save` at ``path``: the current and previous pair."""
     return (Path(path), sidecar_path(path), previous_path(path), previous_sidecar_path(path))
 
 
 def saved_files(path: str | os.PathLike) -> list[Path]:
     """Return the files of :func:`save` at ``path`` that exist (current and previous pair)."""
-    return [p for p in _save_slots(path) if p.exists()]
+    return [p for p in save_slots(path) if p.exists()]
 
 
 def remove_stray_temporaries(path: str | os.PathLike) -> list[Path]:
@@ -93,13 +97,13 @@ def remove_stray_temporaries(path: str | os.PathLike) -> list[Path]:
     Only the temporaries of the four files of :func:`save` are removed (call it before
     saving, e.g. at start-up: a save in progress has its own).
     """
-    stray = [tmp for p in _save_slots(path) for tmp in stray_temporaries(p)]
+    stray = [tmp for p in save_slots(path) for tmp in stray_temporaries(p)]
     for tmp in stray:
         tmp.unlink(missing_ok=True)
     return stray
 
 
-def _sha256(path: Path) -> str | None:
+def file_sha256(path: Path) -> str | None:
     """Return the file's SHA-256, ``None`` if it does not exist (other read errors raise)."""
     try:
         return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -125,8 +129,11 @@ def _sidecar_state(sidecar: Path) -> dict[str, Any] | None:
     return state
 
 
-def _pair_sha(sidecar: Path) -> str | None:
-    """Return the g2o hash a sidecar records (in its first 4 kB: the third field), or ``None``."""
+def recorded_g2o_sha256(sidecar: Path) -> str | None:
+    """Return the g2o hash a sidecar records (in its first 4 kB: the third field), or ``None``.
+
+    ``None`` also for a missing file; other read errors raise.
+    """
     try:
         with open(sidecar, "rb") as handle:
             head = handle.read(4096)
@@ -136,13 +143,13 @@ def _pair_sha(sidecar: Path) -> str | None:
     return None if match is None else match.group(1).decode()
 
 
-def _current_pair_complete(path: Path) -> bool:
+def current_pair_complete(path: Path) -> bool:
     """Whether ``path`` and its sidecar are a complete pair (read errors raise).
 
     The sidecar is whole when its hash field is read: it is replaced atomically.
     """
-    recorded = _pair_sha(sidecar_path(path))
-    return recorded is not None and _sha256(path) == recorded
+    recorded = recorded_g2o_sha256(sidecar_path(path))
+    return recorded is not None and file_sha256(path) == recorded
 
 
 def _last_odometry(intake: OdometryIntake) -> dict[str, Any] | None:
@@ -195,7 +202,7 @@ def save(
     path = Path(path)
     graph = store.flush()
     g2o_text = format_g2o(graph)
-    if _current_pair_complete(path):  # else the previous slot holds the newest complete save
+    if current_pair_complete(path):  # else the previous slot holds the newest complete save
         keep_previous(path, previous_path(path))
         keep_previous(sidecar_path(path), previous_sidecar_path(path))
     atomic_write_text(path, g2o_text)
@@ -247,7 +254,7 @@ def _newest_complete_pair(path: Path) -> tuple[Path, dict[str, Any]]:
         if state is None:
             continue
         if g2o not in hashes:
-            hashes[g2o] = _sha256(g2o)
+            hashes[g2o] = file_sha256(g2o)
         if hashes[g2o] == state.get("g2o_sha256"):
             if g2o != path or sidecar != sidecar_path(path):
                 LOG.warning("%s: the last save did not complete; resuming from the newest "

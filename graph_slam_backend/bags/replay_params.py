@@ -6,7 +6,7 @@ name it (``graph_slam_backend``, ``/graph_slam_backend``, ``/ns/graph_slam_backe
 namespace mapping holding the node's entry, as ``ros2 param dump`` and nested files write
 it), merged in that order.  ROS-level parameters (``use_sim_time``, ``qos_overrides``,
 ``start_type_description_service``) and the node's own (``graph_file``,
-``autosave_period``) do not apply offline: accepted, and named once in the log.
+``autosave_period``, ``reset_archives``) do not apply offline: accepted, and named once in the log.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ LOG = logging.getLogger("graph_slam_backend.bags.replay")
 #: The live node's name (``ros2 run graph_slam_backend node``), whose entry replay reads.
 DEFAULT_NODE_NAME = "graph_slam_backend"
 #: Parameters of the node that an offline replay has no use for.
-NODE_ONLY_PARAMETERS = frozenset({"graph_file", "autosave_period"})
+NODE_ONLY_PARAMETERS = frozenset({"graph_file", "autosave_period", "reset_archives"})
 _PARAMS = "ros__parameters"
 
 

@@ -36,9 +36,12 @@ Publications (all in ``map_frame``):
 * ``graph_markers`` (``visualization_msgs/MarkerArray``; transient local, depth 1).
 
 Services (``std_srvs/Trigger``): ``~/optimize`` (responds after the run, with the
-summary), ``~/reset``, ``~/save_graph`` (g2o + resume data at ``graph_file``; empty: under
-``ROS_HOME``, :func:`~graph_slam_backend.ros.graph_file.default_graph_file`), ``~/stats``
-(:meth:`Session.stats` and intake timing, as JSON in ``message``).
+summary), ``~/reset`` (archives the map beside the save path first, refused if it cannot,
+:meth:`~graph_slam_backend.ros.graph_file.GraphFile.reset`), ``~/save_graph`` (g2o + resume
+data at ``graph_file``; empty: under ``ROS_HOME``,
+:func:`~graph_slam_backend.ros.graph_file.default_graph_file`; never over a file that is not
+a save of this back-end), ``~/stats`` (:meth:`Session.stats` and intake timing, as JSON in
+``message``).  The first three log and count every call.
 
 Threads
 -------
@@ -58,7 +61,7 @@ Every parameter comes from :func:`graph_slam_backend.backend.parameter_table.par
 Parameters are dynamically typed so that ``-p keyframe_distance:=1`` (an integer) is
 accepted; a bad value is refused with the configuration's message.  The table's read-only
 ones (frames, ``mode``, ``odometry_covariance``, the odometry history caps,
-``resume_odometry``, ``graph_file``:
+``resume_odometry``, ``graph_file``, ``reset_archives``:
 :mod:`graph_slam_backend.backend.live_config`) are declared read-only and refused with how
 to change them (restart; :meth:`BackendNode.set_parameters_atomically`); every other change
 applies at once, to the running

@@ -22,6 +22,12 @@ inactive).  Parameter changes are applied at once while configured
 (:meth:`~graph_slam_backend.backend.session.Session.apply_config`); read-only ones are
 refused, with how to change them (:meth:`NodeCore.refuse_read_only`,
 :mod:`graph_slam_backend.ros.parameters`).
+
+The services that change state (``~/optimize``, ``~/reset``, ``~/save_graph``) log each call
+and count it (``service_calls_<name>`` in ``~/stats``).  rclpy does not say who called: its
+executor takes the request header (whose request id names only the client's DDS writer) and
+hands the callback the request alone, so the log line says the caller is unknown
+(:data:`CALLER`).
 """
 
 from __future__ import annotations
@@ -63,7 +69,12 @@ try:  # a real ROS install has tf2_ros; the PyPI rclpy environment does not
 except ImportError:  # pragma: no cover - depends on the installation
     tf2_ros = None
 
-__all__ = ["ODOMETRY_DRAIN_BATCH", "NodeCore"]
+__all__ = ["CALLER", "ODOMETRY_DRAIN_BATCH", "STATE_SERVICES", "NodeCore"]
+
+#: What the log says of the caller of a service: rclpy (Jazzy) passes callbacks no identity.
+CALLER = "caller unknown: rclpy passes service callbacks no client identity"
+#: The services that change state: each call is logged and counted.
+STATE_SERVICES = ("optimize", "reset", "save_graph")
 
 #: After the message the executor hands over, an input callback takes up to this many
 #: more already-queued messages itself (bounded so services and timers still get turns).
@@ -104,6 +115,7 @@ class NodeCore:
         self._inputs: Inputs | None = None
         self._entities: list[tuple[Any, Any]] = []  # (destroy, entity) made by configure()
         self._active: list[Any] = []  # timers made by activate()
+        self._service_calls = dict.fromkeys(STATE_SERVICES, 0)
         node.add_on_set_parameters_callback(self._params.check)
         node.add_post_set_parameters_callback(self._on_parameters_set)
 
@@ -200,7 +212,7 @@ class NodeCore:
             self._worker.stop()
             self._worker = None
         if self.configured and self._config.autosave_period > 0.0:
-            self._graph_file.save(why, only_if_changed=True)
+            self._graph_file.save(why, only_if_changed=True, rescue=True)
         for destroy, entity in reversed(self._entities):
             destroy(entity)
         self._entities.clear()
@@ -304,9 +316,15 @@ class NodeCore:
         self._wake(self._session.tick, time.monotonic_ns())
 
     # ------------------------------------------------------------- services
+    def _called(self, name: str) -> None:
+        """Count and log a call of the state-changing service ``~/<name>``."""
+        self._service_calls[name] += 1
+        self._node.get_logger().info(f"~/{name} called ({CALLER})")
+
     async def _srv_optimize(
         self, request: Trigger.Request, response: Trigger.Response
     ) -> Trigger.Response:
+        self._called("optimize")
         future = Future()
         self._worker.submit(future)
         summary = await future
@@ -317,14 +335,19 @@ class NodeCore:
         return response
 
     def _srv_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self._wake(self._session.reset)
-        self._node.get_logger().info("reset: graph, odometry and queued closures cleared")
-        response.success, response.message = True, "reset"
+        """Archive the map (:meth:`GraphFile.reset`), then clear it; refused if that fails."""
+        self._called("reset")
+        ok, message = self._graph_file.reset(self._session.reset)
+        if ok:
+            self._worker.notify()  # the reset made the (empty) outputs due at once
+            self._node.get_logger().info("reset: graph, odometry and queued closures cleared")
+        response.success, response.message = ok, message
         return response
 
     def _srv_save_graph(
         self, request: Trigger.Request, response: Trigger.Response
     ) -> Trigger.Response:
+        self._called("save_graph")
         response.success, response.message = self._graph_file.save("~/save_graph")
         return response
 
@@ -334,6 +357,8 @@ class NodeCore:
 
     def stats(self) -> dict[str, Any]:
         """:meth:`Session.stats`, input health, ``graph_file`` save counts and intake timing.
+
+        ``service_calls_<name>``: calls of the state-changing services (:data:`STATE_SERVICES`).
 
         ``odometry_callback_seconds`` (time spent in odometry callbacks, in total) and
         ``last_odometry_callback_monotonic`` (``time.monotonic()`` at the end of the
@@ -346,6 +371,7 @@ class NodeCore:
         out["odometry_callback_seconds"], out["last_odometry_callback_monotonic"] = (
             self._odometry_timing)
         out.update(self._health.stats(), **self._graph_file.counts, active=self.active)
+        out.update({f"service_calls_{name}": n for name, n in self._service_calls.items()})
         if self._inputs is not None:
             out.update(self._inputs.stats())
         return out
