@@ -30,7 +30,8 @@ Tests and launch file
 ---------------------
 ``extras_require["test"]`` names pytest, which is how ``colcon test`` (colcon-core's pytest
 step) recognises the package's tests; ``package.xml`` declares it as a ``test_depend`` for
-rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch``.
+rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch``, the SROS2
+permissions policy ``security/*.policy.xml`` to ``share/graph_slam_backend/security``.
 """
 
 from glob import glob
@@ -58,6 +59,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
+        (f"share/{PACKAGE}/security", sorted(glob("security/*.policy.xml"))),
         (f"lib/{PACKAGE}", [f"launchers/{name}" for name in ROS_EXECUTABLES]),
     ],
     entry_points={

@@ -111,7 +111,8 @@ def symlink_workspace(
 
 
 def _assert_ros_layout(install_dir: Path) -> None:
-    """lib/<pkg> holds exactly the ROS executables; console scripts in bin; launch, config."""
+    """lib/<pkg> holds exactly the ROS executables; console scripts in bin; launch, config,
+    the security policy."""
     lib_dir = install_dir / "lib" / PACKAGE
     assert sorted(p.name for p in lib_dir.iterdir()) == sorted(ROS_EXECUTABLES)
     for path in lib_dir.iterdir():
@@ -121,6 +122,7 @@ def _assert_ros_layout(install_dir: Path) -> None:
     share = install_dir / "share" / PACKAGE
     assert (share / "launch" / "backend.launch.py").is_file()
     assert (share / "config" / "backend.yaml").is_file()
+    assert (share / "security" / "graph_slam_backend.policy.xml").is_file()
 
 
 def _assert_ros2_run_optimize(workspace: Workspace, graph: Path) -> None:

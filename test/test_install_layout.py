@@ -63,6 +63,16 @@ def test_launch_file_installed(installed_prefix) -> None:
     assert (share / "config" / "backend.yaml").is_file()
 
 
+def test_security_policy_installed(installed_prefix) -> None:
+    """The SROS2 permissions policy goes to share/graph_slam_backend/security, unchanged."""
+    sources = sorted((REPO_ROOT / "security").glob("*.policy.xml"))
+    assert [p.name for p in sources] == ["graph_slam_backend.policy.xml"]
+    security = installed_prefix.prefix / "share" / PACKAGE / "security"
+    assert sorted(p.name for p in security.iterdir()) == [p.name for p in sources]
+    for source in sources:
+        assert (security / source.name).read_bytes() == source.read_bytes()
+
+
 def test_no_generic_console_script_on_path(installed_prefix) -> None:
     bin_dir = installed_prefix.bin_dir
     installed = sorted(p.name for p in bin_dir.iterdir()) if bin_dir.is_dir() else []
