@@ -139,6 +139,24 @@ def test_a_foreign_file_stops_saving_and_is_never_written(tmp_path: Path) -> Non
     assert files._logger.count("error", "not saved") == 2
 
 
+def test_a_file_put_over_the_last_save_is_refused_though_the_map_is_unchanged(
+        tmp_path: Path) -> None:
+    """The map was saved; a user file then took its place: the save is gone, not unchanged."""
+    s = session(keyframes=4)
+    path = tmp_path / "map.g2o"
+    files = graph_file(s, path)
+    assert files.save("autosave", only_if_changed=True)[0]
+    assert files.save("autosave", only_if_changed=True) == (
+        True, "unchanged since the last save")
+    path.write_text(USER_DATA)
+    ok, message = files.save("autosave", only_if_changed=True)
+    assert not ok and "is not a save of this back-end" in message
+    ok, message = files.save("shutdown", only_if_changed=True, rescue=True)
+    assert not ok and path.read_text() == USER_DATA
+    (archive,) = archives(path)
+    assert Backend.load(archive, BackendConfig()).num_keyframes == 4
+
+
 def test_the_shutdown_save_archives_the_map_beside_a_foreign_file(tmp_path: Path) -> None:
     s = session(keyframes=4)
     path = tmp_path / "map.g2o"

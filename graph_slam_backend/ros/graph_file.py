@@ -246,13 +246,13 @@ class GraphFile:
                 backend = self._session.backend
                 if backend.num_keyframes == 0:  # read_g2o refuses a file without poses
                     return False, f"the graph is empty: nothing saved ({path} left as it is)"
+                known = self._known[1] if self._known[0] == path else set()
+                foreign = foreign_files(path, known)  # also for an unchanged map: the last
+                if foreign:  # save may be gone, replaced by the foreign file
+                    return self._refused(why, path, foreign, rescue)
                 key = (path, self._state_key())
                 if only_if_changed and key == self._saved_key:
                     return True, "unchanged since the last save"
-                known = self._known[1] if self._known[0] == path else set()
-                foreign = foreign_files(path, known)
-                if foreign:
-                    return self._refused(why, path, foreign, rescue)
                 made = [] if where == "" else make_folders(path.parent)
                 try:
                     sidecar = backend.save(path)
