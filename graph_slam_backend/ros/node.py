@@ -36,9 +36,12 @@ Publications (all in ``map_frame``):
 * ``graph_markers`` (``visualization_msgs/MarkerArray``; transient local, depth 1).
 
 Services (``std_srvs/Trigger``): ``~/optimize`` (responds after the run, with the
-summary), ``~/reset``, ``~/save_graph`` (g2o + resume data at ``graph_file``; empty: under
-``ROS_HOME``, :func:`~graph_slam_backend.ros.graph_file.default_graph_file`), ``~/stats``
-(:meth:`Session.stats` and intake timing, as JSON in ``message``).
+summary), ``~/reset`` (archives the map beside the save path first, refused if it cannot,
+:meth:`~graph_slam_backend.ros.graph_file.GraphFile.reset`), ``~/save_graph`` (g2o + resume
+data at ``graph_file``; empty: under ``ROS_HOME``,
+:func:`~graph_slam_backend.ros.graph_file.default_graph_file`; never over a file that is not
+a save of this back-end), ``~/stats`` (:meth:`Session.stats` and intake timing, as JSON in
+``message``).  The first three log and count every call.
 
 Threads
 -------
@@ -58,8 +61,10 @@ Every parameter comes from :func:`graph_slam_backend.backend.parameter_table.par
 Parameters are dynamically typed so that ``-p keyframe_distance:=1`` (an integer) is
 accepted; a bad value is refused with the configuration's message.  The table's read-only
 ones (frames, ``mode``, ``odometry_covariance``, the odometry history caps,
-``resume_odometry``: :mod:`graph_slam_backend.backend.live_config`) are declared read-only,
-so rclpy refuses to change them; every other change applies at once, to the running
+``resume_odometry``, ``graph_file``, ``reset_archives``:
+:mod:`graph_slam_backend.backend.live_config`) are declared read-only and refused with how
+to change them (restart; :meth:`BackendNode.set_parameters_atomically`); every other change
+applies at once, to the running
 back-end too (:meth:`~graph_slam_backend.backend.facade.Backend.apply_config`), keeping the
 graph.
 
@@ -111,6 +116,17 @@ class BackendNode(Node):
             Node.destroy_node(self)
             raise
         self._core.activate()
+
+    def set_parameters_atomically(self, parameter_list: list[Any]) -> Any:
+        """Refuse read-only parameters with how to change them, else set as rclpy does.
+
+        The entry point of the ``~/set_parameters`` and ``~/set_parameters_atomically``
+        services (:meth:`NodeCore.refuse_read_only
+        <graph_slam_backend.ros.node_core.NodeCore.refuse_read_only>`).
+        """
+        core = getattr(self, "_core", None)
+        refused = None if core is None else core.refuse_read_only(parameter_list)
+        return refused or super().set_parameters_atomically(parameter_list)
 
     def stats(self) -> dict[str, Any]:
         """Return :meth:`NodeCore.stats <graph_slam_backend.ros.node_core.NodeCore.stats>`."""
