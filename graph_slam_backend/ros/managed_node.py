@@ -33,11 +33,12 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from graph_slam_backend.ros.graph_file import StartupError
 from graph_slam_backend.ros.node import NODE_NAME
 from graph_slam_backend.ros.node_core import NodeCore
+from graph_slam_backend.ros.parameters import ReadOnlyRefusal
 
 __all__ = ["ManagedBackendNode"]
 
 
-class ManagedBackendNode(LifecycleNode):
+class ManagedBackendNode(ReadOnlyRefusal, LifecycleNode):
     """The back-end node as a lifecycle node (see the module docstring).
 
     Parameters
@@ -113,17 +114,6 @@ class ManagedBackendNode(LifecycleNode):
         """After a failed transition: clean up, back to unconfigured."""
         self.get_logger().error(f"error in state {state.label}: cleaning up")
         return self._transition("error recovery", self._core.cleanup)
-
-    def set_parameters_atomically(self, parameter_list: list[Any]) -> Any:
-        """Refuse read-only parameters with how to change them, else set as rclpy does.
-
-        The entry point of the ``~/set_parameters`` and ``~/set_parameters_atomically``
-        services (:meth:`NodeCore.refuse_read_only
-        <graph_slam_backend.ros.node_core.NodeCore.refuse_read_only>`).
-        """
-        core = getattr(self, "_core", None)
-        refused = None if core is None else core.refuse_read_only(parameter_list)
-        return refused or super().set_parameters_atomically(parameter_list)
 
     def stats(self) -> dict[str, Any]:
         """Return the core's ``~/stats`` (only while configured)."""

@@ -63,10 +63,9 @@ accepted; a bad value is refused with the configuration's message.  The table's 
 ones (frames, ``mode``, ``odometry_covariance``, the odometry history caps,
 ``resume_odometry``, ``graph_file``, ``reset_archives``:
 :mod:`graph_slam_backend.backend.live_config`) are declared read-only and refused with how
-to change them (restart; :meth:`BackendNode.set_parameters_atomically`); every other change
-applies at once, to the running
-back-end too (:meth:`~graph_slam_backend.backend.facade.Backend.apply_config`), keeping the
-graph.
+to change them (restart; :class:`~graph_slam_backend.ros.parameters.ReadOnlyRefusal`);
+every other change applies at once, to the running back-end too
+(:meth:`~graph_slam_backend.backend.facade.Backend.apply_config`), keeping the graph.
 
 Managed node
 ------------
@@ -85,13 +84,14 @@ from rclpy.node import Node
 
 from graph_slam_backend.ros.graph_file import StartupError
 from graph_slam_backend.ros.node_core import ODOMETRY_DRAIN_BATCH, NodeCore
+from graph_slam_backend.ros.parameters import ReadOnlyRefusal
 
 __all__ = ["NODE_NAME", "ODOMETRY_DRAIN_BATCH", "BackendNode", "StartupError", "main"]
 
 NODE_NAME = "graph_slam_backend"
 
 
-class BackendNode(Node):
+class BackendNode(ReadOnlyRefusal, Node):
     """The graph SLAM back-end node (see the module docstring for its interface).
 
     Parameters
@@ -116,17 +116,6 @@ class BackendNode(Node):
             Node.destroy_node(self)
             raise
         self._core.activate()
-
-    def set_parameters_atomically(self, parameter_list: list[Any]) -> Any:
-        """Refuse read-only parameters with how to change them, else set as rclpy does.
-
-        The entry point of the ``~/set_parameters`` and ``~/set_parameters_atomically``
-        services (:meth:`NodeCore.refuse_read_only
-        <graph_slam_backend.ros.node_core.NodeCore.refuse_read_only>`).
-        """
-        core = getattr(self, "_core", None)
-        refused = None if core is None else core.refuse_read_only(parameter_list)
-        return refused or super().set_parameters_atomically(parameter_list)
 
     def stats(self) -> dict[str, Any]:
         """Return :meth:`NodeCore.stats <graph_slam_backend.ros.node_core.NodeCore.stats>`."""

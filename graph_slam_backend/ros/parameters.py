@@ -24,7 +24,7 @@ from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.live_config import read_only_fields, read_only_reason
 from graph_slam_backend.backend.parameter_table import parameter_descriptors
 
-__all__ = ["READ_ONLY_FIELDS", "NodeParameters"]
+__all__ = ["READ_ONLY_FIELDS", "NodeParameters", "ReadOnlyRefusal"]
 
 #: Configuration fields declared read-only: rclpy refuses to change them while the node runs.
 READ_ONLY_FIELDS = read_only_fields()
@@ -84,3 +84,22 @@ class NodeParameters:
     def changed(self, parameters: list[Any]) -> set[str]:
         """Return the names among ``parameters`` that are ours."""
         return {p.name for p in parameters} & set(self.names)
+
+
+class ReadOnlyRefusal:
+    """Mixin of the node classes: refuse read-only parameters with how to change them.
+
+    Listed before rclpy's ``Node`` (or ``LifecycleNode``) among the bases; the node keeps
+    its :class:`~graph_slam_backend.ros.node_core.NodeCore` in ``_core``.
+    """
+
+    def set_parameters_atomically(self, parameter_list: list[Any]) -> Any:
+        """Refuse read-only parameters with how to change them, else set as rclpy does.
+
+        The entry point of the ``~/set_parameters`` and ``~/set_parameters_atomically``
+        services (:meth:`NodeParameters.refuse_read_only`; rclpy's own refusal does not say
+        how to change them).
+        """
+        core = getattr(self, "_core", None)
+        refused = None if core is None else core.refuse_read_only(parameter_list)
+        return refused or super().set_parameters_atomically(parameter_list)
