@@ -28,6 +28,7 @@ from graph_slam_backend.bags.replay import (
 from graph_slam_backend.geometry import pose_to_pose7
 from graph_slam_backend.io.g2o import read_g2o
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
+from graph_slam_backend.solver.residuals import chi2
 from msg_adapters import RosbagsTypes, make_pose_with_covariance_stamped, path_to_arrays
 
 REPO = Path(__file__).resolve().parents[1]
@@ -109,7 +110,12 @@ def test_outputs_and_summary(manhattan_bag, tmp_path):
     assert np.allclose(rows[:, 1:], pose_to_pose7(result.optimized, 2), atol=1e-8)
     assert rows[0, 0] == pytest.approx(manhattan_bag.node_stamps_ns[0] / 1e9)
     assert (out / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert read_g2o(out / "graph.g2o").num_edges == result.backend.graph.num_edges
+    written = read_g2o(out / "graph.g2o")
+    assert written.num_edges == result.backend.graph.num_edges
+    # the reported chi2 is what the written estimate scores on the written graph; the
+    # solver's robust objective is beside it, never above it
+    assert s["final"]["chi2_final"] == pytest.approx(chi2(written), rel=1e-12)
+    assert s["final"]["objective_final"] <= s["final"]["chi2_final"] * (1 + 1e-12)
     # output bag: inputs copied byte for byte, outputs as the node publishes them
     with BagReader(manhattan_bag.path) as src:
         inputs = [(m.topic, m.log_time_ns, bytes(m.data)) for m in src.messages()]

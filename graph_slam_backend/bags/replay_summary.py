@@ -11,6 +11,7 @@ from graph_slam_backend.backend.session import Session
 from graph_slam_backend.bags.mcap_salvage import SalvageReport
 from graph_slam_backend.bags.replay_files import reasons
 from graph_slam_backend.bags.replay_params import ReplayTopics
+from graph_slam_backend.solver.residuals import chi2
 
 __all__ = ["RunRecord", "build_summary", "print_summary"]
 
@@ -117,8 +118,12 @@ def build_summary(session: Session, run: RunRecord) -> dict:
             "status": final.status,
             "accepted": final.accepted,
             "iterations": final.iterations,
-            "chi2_initial": final.chi2_initial,
-            "chi2_final": final.chi2_final,
+            # what the written graph.g2o's estimate scores on that graph (plain chi2, as g2o
+            # reports it); the last run's own objective (with robust kernels the sum of
+            # rho(e^T Omega e), which is less) before and after it beside
+            "chi2_final": chi2(session.backend.graph),
+            "objective_initial": final.chi2_initial,
+            "objective_final": final.chi2_final,
             "keyframes": final.keyframes,
             "edges": final.edges,
         },
