@@ -6,7 +6,8 @@
 #   make config  regenerate config/backend.yaml from the parameter table
 #   make bench   comparison benchmark against g2o / GTSAM (installs bench/requirements.txt;
 #                arguments in BENCH_ARGS, e.g. make bench BENCH_ARGS='intel --repeat 3')
-#   make clean   remove build output (keeps .venv; `make distclean` removes it too)
+#   make clean   remove build output, the compiled solver loops too (keeps .venv, re-installs
+#                the package at the next make; `make distclean` removes .venv)
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -28,10 +29,9 @@ $(VPY):
 		{ echo "error: $(PYTHON) is older than Python 3.11 (set PYTHON=python3.11 or newer)" >&2; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): $(VPY) $(REQUIREMENTS) setup.py setup.cfg
+$(STAMP): $(VPY) $(REQUIREMENTS) setup.py setup.cfg pyproject.toml $(wildcard graph_slam_backend/solver/*.pyx)
 	$(PIP) install $(addprefix -r ,$(REQUIREMENTS))
 	$(PIP) install --no-deps --no-build-isolation -e .
-	$(VPY) -m graph_slam_backend.solver.compiled_kernels --warm
 	@touch $@
 
 venv: $(STAMP)
@@ -54,7 +54,8 @@ bench: $(STAMP)
 	$(VPY) bench/bench_datasets.py $(BENCH_ARGS)
 
 clean:
-	rm -rf build install log dist .pytest_cache .ruff_cache .hypothesis *.egg-info
+	rm -rf build install log dist .pytest_cache .ruff_cache .hypothesis *.egg-info $(STAMP)
+	rm -f graph_slam_backend/solver/*.c graph_slam_backend/solver/*.so
 	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
 
 distclean: clean

@@ -11,6 +11,13 @@
   <maintainer email="maintainer@example.com">graph_slam_backend maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- setup.py compiles the solver's loops (graph_slam_backend/solver/*.pyx) with Cython
+       against scipy's cython_lapack / cython_blas declarations; without them the build
+       still succeeds and the numpy kernels run. -->
+  <build_depend>cython3</build_depend>
+  <build_depend>python3-dev</build_depend>
+  <build_depend>python3-scipy</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

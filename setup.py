@@ -31,14 +31,50 @@ Tests and launch file
 ``extras_require["test"]`` names pytest, which is how ``colcon test`` (colcon-core's pytest
 step) recognises the package's tests; ``package.xml`` declares it as a ``test_depend`` for
 rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch``.
+
+Compiled solver loops
+---------------------
+``graph_slam_backend/solver/*.pyx`` (errors and Jacobians edge by edge, the fill of ``H``
+and ``b``, the Bayes tree's elimination with LAPACK from ``scipy.linalg.cython_lapack``) are
+compiled here, by Cython, whenever the package is built: ``pip install``, ``colcon build``
+and ``make venv`` all run this file, so nothing is compiled at run time. They are optional
+extensions: without Cython, without scipy's ``.pxd`` files or without a C compiler the build
+says so in one line and goes on, and the package runs its numpy reference kernels
+(``graph_slam_backend.solver.kernel_dispatch`` logs which ones run and why). Build
+requirements: ``pyproject.toml`` (pip), ``package.xml`` (rosdep: cython3, python3-dev),
+``requirements/dev.txt`` (the venv).
 """
 
+import sys
 from glob import glob
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 PACKAGE = "graph_slam_backend"
 ROS_EXECUTABLES = ("optimize", "node", "replay", "play", "make_bag")
+COMPILED = ("edge_loops", "fill_loops", "tree_loops")
+"""The extension modules of ``graph_slam_backend/solver`` (one ``.pyx`` each)."""
+
+
+def compiled_extensions() -> list[Extension]:
+    """Return the solver's Cython extensions, or none (with one line saying why)."""
+    try:
+        from Cython.Build import cythonize
+    except ImportError:
+        print(f"{PACKAGE}: Cython is not installed: building without the compiled solver "
+              "loops (the numpy kernels will run)", file=sys.stderr)
+        return []
+    # -g0: no debug information (a third of the compile time, and of the files' size).
+    flags = [] if sys.platform == "win32" else ["-g0"]
+    extensions = [Extension(f"{PACKAGE}.solver.{name}", [f"{PACKAGE}/solver/{name}.pyx"],
+                            extra_compile_args=flags, optional=True) for name in COMPILED]
+    try:
+        return cythonize(extensions, language_level=3, quiet=True)
+    except Exception as exc:  # noqa: BLE001 - e.g. scipy's .pxd files missing: numpy runs
+        print(f"{PACKAGE}: Cython could not translate the solver loops ({exc}): building "
+              "without them (the numpy kernels will run)", file=sys.stderr)
+        return []
+
 
 setup(
     name=PACKAGE,
@@ -53,6 +89,7 @@ setup(
     # `colcon test` runs pytest only for packages that declare it as a test dependency.
     extras_require={"test": ["pytest"]},
     zip_safe=False,
+    ext_modules=compiled_extensions(),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

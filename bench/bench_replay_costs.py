@@ -13,12 +13,11 @@ around a child process (the process wall time a user waits for):
    BAG --params PARAMS --out DIR --overwrite --quiet`` with every output, without the PNG
    (``--no-png``), without the output bag (``--no-bag``) and with neither; beside each,
    the solver's own time from the run's ``summary.json`` (``optimization.run_ms.total_ms``,
-   snapshot to applied result, which includes waiting for the compiled kernels to load at
-   the first optimization) and the rest of the process time above it (target: at most 2 s
+   snapshot to applied result) and the rest of the process time above it (target: at most 2 s
    with every output).  Once more with ``GRAPH_SLAM_BACKEND_KERNELS=numpy`` (no compiled
-   kernels to wait for);
+   loops);
 2. the fixed costs of such a process, each in a child process of its own: the interpreter,
-   the import of the replay module (of which numba's import), the compiled kernels loaded,
+   the import of the replay module, the compiled loops imported and chosen,
    the rosbags Jazzy typestore, matplotlib's import and one PNG drawn;
 3. the long bag (default 1 h at 20 Hz, the parameters file's ``optimization_period`` set
    beyond the bag, so no timer ticks: one final optimization) replayed without the output
@@ -68,11 +67,10 @@ FIXED = (
     ("interpreter (`python -c pass`)", "pass"),
     ("import numpy", "import numpy"),
     ("import the replay module", "import graph_slam_backend.bags.replay"),
-    ("of which: import numba", "import numba"),
-    ("replay module + compiled kernels loaded",
+    ("replay module + compiled loops chosen",
      "import graph_slam_backend.bags.replay\n"
-     "from graph_slam_backend.solver.kernel_dispatch import compiled, prepare_kernels\n"
-     "prepare_kernels(); compiled()"),
+     "from graph_slam_backend.solver.kernel_dispatch import compiled\n"
+     "compiled()"),
     ("rosbags Jazzy typestore",
      "from graph_slam_backend.bags.typestore import jazzy_typestore; jazzy_typestore()"),
     ("matplotlib import + one PNG",

@@ -7,8 +7,8 @@ Run from the repository root::
 Each stage function of the solver is wrapped with a wall-clock accumulator (exclusive time:
 a stage called from inside another is not counted twice), ``optimize`` runs ``--repeat``
 times with the bench's stopping rule (``relative_tolerance=1e-6``) and the run with the
-smallest total is printed, in milliseconds. ``--kernels numpy|numba|auto`` chooses the
-per-edge kernels (:mod:`graph_slam_backend.solver.kernel_dispatch`); they are loaded
+smallest total is printed, in milliseconds. ``--kernels numpy|compiled|auto`` chooses the
+per-edge kernels (:mod:`graph_slam_backend.solver.kernel_dispatch`); the choice is made
 before the first timed run. "other" is the rest of ``optimize``: Python glue,
 the objective, retractions and the numpy calls not wrapped here.
 """
@@ -56,7 +56,7 @@ STAGES = [
     (linear_solvers.CholmodCholesky, "solve", "triangular solves"),
     (linear_solvers.ScipyCholesky, "solve", "triangular solves"),
     (linearization, "evaluate", "errors (+3D Jacobians)"),
-    (linearization, "linearize", "Jacobians (2D; 3D with numba)"),
+    (linearization, "linearize", "Jacobians (2D; 3D with the compiled loops)"),
     (linearization, "hessian_values", "H blocks + fill H"),
     (linearization, "gradient_values", "b blocks + fill b"),
     (linearization, "weighted_squares", "chi2"),
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.kernels is not None:
         kernel_dispatch.select_kernels(args.kernels)
-    status = kernel_dispatch.kernel_status()  # decided (and loaded) before any timing
+    status = kernel_dispatch.kernel_status()  # decided before any timing
     print(f"kernels: {status['active']} (mode {status['mode']}: {status['reason']})")
     for name in args.names:
         total, stages, iterations = profile(name, args.repeat, args.linear_solver)

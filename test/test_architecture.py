@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -150,6 +151,26 @@ def test_module_size_limits(module, path):
     assert not too_long, f"{module}: {too_long}"
 
 
+#: What the compiled loops (``.pyx``) may import or cimport: numpy, scipy's LAPACK / BLAS
+#: declarations, the C library and Cython's own modules.
+PYX_IMPORTS = {"numpy", "scipy", "libc", "cython"}
+
+
+def _pyx_modules() -> list[Path]:
+    return sorted(PACKAGE.rglob("*.pyx"))
+
+
+@pytest.mark.parametrize("path", _pyx_modules(), ids=[p.stem for p in _pyx_modules()])
+def test_compiled_modules_keep_the_same_limits(path):
+    """A ``.pyx`` module: at most 500 lines, only numpy, scipy and C imports, in the solver."""
+    text = path.read_text(encoding="utf-8")
+    assert text.count("\n") <= 500, f"{path.name}: {text.count(chr(10))} lines"
+    assert path.parent == PACKAGE / "solver", f"{path}: compiled loops belong to the solver"
+    imported = re.findall(r"^(?:from|cimport|import)\s+([\w.]+)", text, re.M)
+    outside = sorted({name for name in imported if name.split(".")[0] not in PYX_IMPORTS})
+    assert not outside, f"{path.name} imports {outside}"
+
+
 def test_the_node_module_is_thin_and_the_root_small():
     node = PACKAGE / "ros" / "node.py"
     assert node.read_text(encoding="utf-8").count("\n") <= 350
@@ -158,12 +179,12 @@ def test_the_node_module_is_thin_and_the_root_small():
 
 
 #: Third-party packages each ROS-free tier may import. The solver's optional accelerators
-#: (imported inside ``try``, never required) are named here one by one: cvxopt (CHOLMOD),
-#: threadpoolctl (BLAS pools), numba (the compiled kernels) and its llvmlite (which binds the
-#: LAPACK routines the compiled fronts call, ``solver/front_lapack.py``).
+#: (imported inside ``try``, never required) are named here one by one: cvxopt (CHOLMOD) and
+#: threadpoolctl (BLAS pools). Its compiled loops are its own extension modules
+#: (``solver/*.pyx``, checked below).
 THIRD_PARTY = {
     "geometry": {"numpy"}, "validation": {"numpy"}, "noise": {"numpy"}, "graph": {"numpy"},
-    "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl", "numba", "llvmlite"},
+    "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl"},
     "io": {"numpy"}, "eval": {"numpy", "scipy", "matplotlib"}, "backend": {"numpy", "yaml"},
 }
 

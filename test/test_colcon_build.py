@@ -35,6 +35,11 @@ RESOLVE = (
     f"print(get_package_prefix('{PACKAGE}'))"
 )
 PROBE = f"import {PACKAGE} as p; print(list(p.__path__)[0])"
+# Which kernels the first process of the workspace runs, and where the compiled loops live.
+KERNELS = (
+    "import json; from graph_slam_backend.solver import kernel_dispatch, tree_loops; "
+    "print(json.dumps([kernel_dispatch.kernel_status(), tree_loops.__file__]))"
+)
 # What the launch file's default params_file resolves to, inside the sourced workspace.
 LAUNCH_DEFAULT = (
     "import runpy, sys; "
@@ -143,6 +148,19 @@ test -x "$exe"
     assert report["chi2_final"] <= report["chi2_initial"]
 
 
+def _assert_compiled_loops_in_use(workspace: Workspace) -> None:
+    """colcon built the compiled loops: the workspace's first process runs them."""
+    from graph_slam_backend.solver.kernel_dispatch import ENV_VARIABLE, load_compiled
+
+    if load_compiled()[0] is None:
+        pytest.skip("the compiled loops are not built here either (no Cython or no compiler)")
+    run = workspace.sourced(f'"$PYTHON" -c "{KERNELS}"', **{ENV_VARIABLE: "auto"})
+    assert run.returncode == 0, f"stdout:\n{run.stdout}\nstderr:\n{run.stderr}"
+    status, module_file = json.loads(run.stdout)
+    assert status["active"] == "compiled", status
+    assert Path(module_file).resolve().is_relative_to(workspace.root.resolve()), module_file
+
+
 def _assert_launch_default_installed(workspace: Workspace) -> None:
     """The launch file's default params_file is the installed config/backend.yaml."""
     launch_file = workspace.install_dir / "share" / PACKAGE / "launch" / "backend.launch.py"
@@ -158,6 +176,7 @@ def test_colcon_build_and_ros2_run(workspace: Workspace, small_g2o_2d: Path) -> 
     _assert_ros_layout(workspace.install_dir)
     _assert_ros2_run_optimize(workspace, small_g2o_2d)
     _assert_launch_default_installed(workspace)
+    _assert_compiled_loops_in_use(workspace)
 
 
 def test_symlink_install_and_ros2_run(symlink_workspace: Workspace, small_g2o_2d: Path) -> None:
@@ -166,6 +185,7 @@ def test_symlink_install_and_ros2_run(symlink_workspace: Workspace, small_g2o_2d
     assert all((launchers / name).is_symlink() for name in ROS_EXECUTABLES)
     _assert_ros2_run_optimize(symlink_workspace, small_g2o_2d)
     _assert_launch_default_installed(symlink_workspace)
+    _assert_compiled_loops_in_use(symlink_workspace)
 
 
 def test_colcon_test_runs_pytest_and_reports_results(workspace: Workspace) -> None:

@@ -1,13 +1,16 @@
-"""The optional compiled (numba) kernels: same results as numpy, and numpy without numba.
+"""The compiled loops built with the package: same results as numpy, and numpy without them.
 
-The numba tests are skipped, with a message, when numba is not importable; the tests of
-the fallback (numba blocked with ``sys.modules['numba'] = None`` in a subprocess) always run.
+The comparisons are skipped, with a message, when the extension modules were not built
+(no Cython or no C compiler when the package was built); the tests of the fallback (the
+extension modules blocked with ``sys.modules[...] = None`` in a subprocess) always run.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.machinery
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -17,12 +20,15 @@ import numpy as np
 import pytest
 
 from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
-from graph_slam_backend.solver import kernel_cache, kernel_dispatch, linear_system, residuals
+from graph_slam_backend.solver import kernel_dispatch, linear_system, residuals
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 
 REPO = Path(__file__).resolve().parent.parent
-NUMBA_MISSING = "numba is not installed (optional accelerator): the compiled path is not tested"
+BUILT = kernel_dispatch.load_compiled()[0] is not None
+needs_compiled = pytest.mark.skipif(
+    not BUILT, reason="the compiled loops were not built with the package (no Cython or no C "
+                      "compiler at build time): the compiled path is not tested")
 
 
 def _graph(dim: int, num_poses: int = 150, seed: int = 2):
@@ -41,8 +47,8 @@ def _both(fn):  # noqa: ANN001, ANN202 - any callable
     with kernel_dispatch.using_kernels("numpy") as active:
         assert active == "numpy"
         reference = fn()
-    with kernel_dispatch.using_kernels("numba") as active:
-        assert active == "numba", kernel_dispatch.kernel_status()
+    with kernel_dispatch.using_kernels("compiled") as active:
+        assert active == "compiled", kernel_dispatch.kernel_status()
         fast = fn()
     return reference, fast
 
@@ -54,9 +60,9 @@ def _close(x, y, rtol=1e-12):  # noqa: ANN001, ANN202
     assert float(np.max(np.abs(x - y), initial=0.0)) <= rtol * scale
 
 
+@needs_compiled
 @pytest.mark.parametrize("dim", [2, 3])
 def test_every_kernel_matches_numpy(dim):
-    pytest.importorskip("numba", reason=NUMBA_MISSING)
     graph = _graph(dim)
     rng = np.random.default_rng(5)
     weights = rng.uniform(0.1, 1.0, graph.num_edges)
@@ -98,10 +104,10 @@ def test_every_kernel_matches_numpy(dim):
     _close(fast["g"], fast["fill"][1])
 
 
+@needs_compiled
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("robust", [False, True])
 def test_optimize_gives_the_same_result_with_both_kernels(dim, robust):
-    pytest.importorskip("numba", reason=NUMBA_MISSING)
     graph = _graph(dim, num_poses=200, seed=3)
     config = SolverConfig()
     if robust:
@@ -115,16 +121,25 @@ def test_optimize_gives_the_same_result_with_both_kernels(dim, robust):
     assert fast.initialization == ref.initialization
 
 
-def test_kernels_compile_once_per_entry_point():
-    """Every call above passed the types the warm-up compiled: no second specialization."""
-    pytest.importorskip("numba", reason=NUMBA_MISSING)
-    from graph_slam_backend.solver import compiled_kernels
+@needs_compiled
+def test_the_compiled_loops_are_extension_modules_built_ahead_of_time():
+    """Nothing is compiled at run time: every compiled module is a built extension."""
+    for name in kernel_dispatch.COMPILED_MODULES:
+        module = sys.modules[f"graph_slam_backend.solver.{name}"]
+        assert module.__file__.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)), module
 
-    with kernel_dispatch.using_kernels("numba"):
-        for dim in (2, 3):
-            optimize(_graph(dim, num_poses=40), SolverConfig())
-    for fn in compiled_kernels.KERNELS:
-        assert len(fn.signatures) == 1, (fn.py_func.__name__, fn.signatures)
+
+def test_read_only_and_strided_inputs_take_the_compiled_path():
+    """The dispatch hands the loops C-contiguous float64 / int64 arrays, read-only or not."""
+    graph = _graph(3, num_poses=30)
+    poses = np.asfortranarray(graph.poses)
+    poses.flags.writeable = False
+    edge_i = graph.edge_i.astype(np.int32)
+    reference = residuals.edge_terms(3, graph.poses, graph.edge_i, graph.edge_j,
+                                     graph.measurements, True)
+    got = residuals.edge_terms(3, poses, edge_i, graph.edge_j, graph.measurements, True)
+    for x, y in zip(reference, got, strict=True):
+        _close(x, y)
 
 
 def _run(code: str, **env: str) -> dict:
@@ -133,18 +148,20 @@ def _run(code: str, **env: str) -> dict:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=REPO, env=environment, timeout=300)
     assert done.returncode == 0, done.stderr
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    out = json.loads(done.stdout.strip().splitlines()[-1])
+    out["stderr"] = done.stderr
+    return out
 
 
-OPTIMIZE_WITHOUT_NUMBA = """
+OPTIMIZE_WITHOUT_COMPILED = """
 import json, logging, sys
-sys.modules["numba"] = None  # numba blocked: every import of it fails
-logging.basicConfig(level=logging.WARNING)
-import graph_slam_backend.solver.compiled_kernels as ck
+for name in ("edge_loops", "fill_loops", "tree_loops"):  # blocked: every import of them fails
+    sys.modules["graph_slam_backend.solver." + name] = None
+logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.solver import kernel_dispatch
 from graph_slam_backend.solver.optimizer import optimize
-out = {"available": ck.AVAILABLE}
+out = {}
 for scenario in ("manhattan", "helix"):
     result = optimize(simulate(SimulationConfig(scenario=scenario, num_poses=80, seed=1)).graph)
     out[scenario] = [result.status, result.chi2_final]
@@ -153,72 +170,48 @@ print(json.dumps(out))
 """
 
 
-@pytest.mark.parametrize("mode", ["auto", "numba"])
-def test_the_package_optimizes_with_numba_blocked(mode):
-    out = _run(OPTIMIZE_WITHOUT_NUMBA, GRAPH_SLAM_BACKEND_KERNELS=mode)
-    assert out["available"] is False
+@pytest.mark.parametrize("mode", ["auto", "compiled"])
+def test_the_package_optimizes_without_the_compiled_loops(mode):
+    out = _run(OPTIMIZE_WITHOUT_COMPILED, GRAPH_SLAM_BACKEND_KERNELS=mode)
     assert out["status"]["active"] == "numpy"
+    assert "not built" in out["status"]["reason"], out["status"]
     for scenario in ("manhattan", "helix"):
         status, chi2 = out[scenario]
         assert status == "converged" and np.isfinite(chi2)
+    lines = [line for line in out["stderr"].splitlines() if "solver kernels:" in line]
+    assert len(lines) == 1, out["stderr"]  # one line at start says which kernels run and why
+    assert lines[0].startswith("WARNING" if mode == "compiled" else "INFO"), lines
 
 
 STATUS = """
-import json
+import json, logging
+logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 from graph_slam_backend.solver import kernel_dispatch
 print(json.dumps(kernel_dispatch.kernel_status()))
 """
 
 
 def test_numpy_mode_is_honoured():
-    assert _run(STATUS, GRAPH_SLAM_BACKEND_KERNELS="numpy")["active"] == "numpy"
+    out = _run(STATUS, GRAPH_SLAM_BACKEND_KERNELS="numpy")
+    assert out["active"] == "numpy"
+    assert "solver kernels: numpy (GRAPH_SLAM_BACKEND_KERNELS=numpy)" in out["stderr"]
 
 
-def test_auto_with_a_cold_cache_keeps_numpy_for_the_process(tmp_path):
-    """A cold cache is not compiled in the foreground: numpy, the same for the whole run."""
-    pytest.importorskip("numba", reason=NUMBA_MISSING)
-    out = _run(STATUS, GRAPH_SLAM_BACKEND_KERNELS="auto", NUMBA_CACHE_DIR=str(tmp_path))
-    assert out["active"] == "numpy" and "cold" in out["reason"], out
+@needs_compiled
+def test_a_fresh_process_uses_the_compiled_loops():
+    """No warm-up and no cache: the first process of an install runs the compiled loops."""
+    out = _run(STATUS)
+    assert out["active"] == "compiled" and out["mode"] == "auto", out
+    assert "solver kernels: compiled (built with the package)" in out["stderr"]
 
 
-def test_auto_uses_a_warm_cache():
-    pytest.importorskip("numba", reason=NUMBA_MISSING)
-    if not kernel_cache.cache_is_warm():
-        pytest.skip("the kernel cache is cold here (run make, or "
-                    "python -m graph_slam_backend.solver.compiled_kernels --warm)")
-    out = _run(STATUS, GRAPH_SLAM_BACKEND_KERNELS="auto")
-    assert out["active"] == "numba", out
-
-
-def test_cache_goes_to_a_user_directory_when_the_package_is_read_only(tmp_path, monkeypatch):
-    in_tree = kernel_cache.KERNEL_SOURCE.parent / "__pycache__"
-    real_writable = kernel_cache._writable
-    monkeypatch.setattr(kernel_cache, "_writable",
-                        lambda path: path != in_tree and real_writable(path))
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    location = kernel_cache.cache_location()
-    assert location.origin == "user"
-    assert location.directory == tmp_path / "graph_slam_backend" / "numba"
-    assert location.numba_cache_dir == str(location.directory)
-    monkeypatch.setattr(kernel_cache, "_writable", lambda path: False)
-    nowhere = kernel_cache.cache_location()
-    assert nowhere.directory is None and not kernel_cache.cache_is_warm(nowhere)
-    assert not kernel_cache.write_warm_stamp(nowhere)
-
-
-def test_warm_stamp_records_source_and_versions(tmp_path, monkeypatch):
-    location = kernel_cache.CacheLocation(tmp_path, str(tmp_path), "user")
-    monkeypatch.setattr(kernel_cache, "build_identity",
-                        lambda: {"source_sha256": "abc", "numba": "1", "llvmlite": "2",
-                                 "python": "3"})
-    assert not kernel_cache.cache_is_warm(location)
-    assert kernel_cache.write_warm_stamp(location)
-    assert kernel_cache.cache_is_warm(location)
-    monkeypatch.setattr(kernel_cache, "build_identity",
-                        lambda: {"source_sha256": "changed", "numba": "1", "llvmlite": "2",
-                                 "python": "3"})
-    assert not kernel_cache.cache_is_warm(location)  # edited kernels: the stamp is stale
+def test_numba_is_a_deprecated_name_of_compiled(monkeypatch, caplog):
+    monkeypatch.setenv(kernel_dispatch.ENV_VARIABLE, "numba")
+    with caplog.at_level(logging.WARNING, logger=kernel_dispatch.LOG.name):
+        assert kernel_dispatch.requested_mode() == "compiled"
+    assert "deprecated" in caplog.text
+    with kernel_dispatch.using_kernels("numba") as active:
+        assert active == ("compiled" if BUILT else "numpy")
 
 
 def test_unknown_mode_is_refused_by_select_and_ignored_in_the_environment(monkeypatch):

@@ -95,7 +95,8 @@ def test_a_singular_complex_system_is_reported(solver_name):
 
 @pytest.mark.parametrize("d", [1, 2])
 def test_fused_kernels_for_the_chordal_sizes_match_numpy(d):
-    pytest.importorskip("numba", reason="numba is not installed (optional accelerator)")
+    if kernel_dispatch.load_compiled()[0] is None:
+        pytest.skip("the compiled loops were not built with the package: nothing to compare")
     graph = _graph(False)
     fixed = gauge_fixed(graph)
     blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
@@ -115,8 +116,8 @@ def test_fused_kernels_for_the_chordal_sizes_match_numpy(d):
 
     with kernel_dispatch.using_kernels("numpy"):
         reference = run()
-    with kernel_dispatch.using_kernels("numba") as active:
-        assert active == "numba", kernel_dispatch.kernel_status()
+    with kernel_dispatch.using_kernels("compiled") as active:
+        assert active == "compiled", kernel_dispatch.kernel_status()
         fast = run()
     for x, y in zip(reference, fast, strict=True):
         assert x.shape == y.shape

@@ -17,13 +17,15 @@ from graph_slam_backend.backend.facade import Backend, run_optimization
 from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
-from graph_slam_backend.solver.jit import AVAILABLE
+from graph_slam_backend.solver.kernel_dispatch import load_compiled
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.residuals import chi2
 
-# Without numba the tree's kernels run as plain Python: right, but minutes for these streams.
-pytestmark = pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: the tree's "
-                                "plain-Python kernels are too slow for these streams")
+# Without the compiled loops the tree's kernels run as plain Python: right, but minutes for
+# these streams.
+pytestmark = pytest.mark.skipif(load_compiled()[0] is None, reason="the compiled loops were not "
+                                "built with the package: the tree's plain-Python kernels are "
+                                "too slow for these streams")
 
 COV = {2: np.diag([2.5e-3, 2.5e-3, 1e6, 1e6, 1e6, 1e-4]).tolist(),
        3: np.diag([2.5e-3, 2.5e-3, 2.5e-3, 1e-4, 1e-4, 1e-4]).tolist()}

@@ -24,10 +24,11 @@ from graph_slam_backend.solver.incremental import (
     IncrementalSmoother,
     SmootherConfig,
 )
-from graph_slam_backend.solver.jit import AVAILABLE
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.residuals import chi2, linearize
+
+BUILT = kernel_dispatch.load_compiled()[0] is not None
 
 
 def _graph(dim: int, num_poses: int = 160, seed: int = 3) -> PoseGraph:
@@ -157,20 +158,21 @@ def test_a_robust_kernel_reaches_a_batch_robust_optimum() -> None:
     np.testing.assert_allclose(sm.estimate(), batch.poses, atol=1e-3)  # a flat valley
 
 
-@pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: no compiled path to compare")
+@pytest.mark.skipif(not BUILT, reason="the compiled loops were not built with the package: "
+                    "no compiled path to compare")
 @pytest.mark.parametrize("dim", [2, 3])
 def test_numpy_path_gives_the_compiled_results(dim: int) -> None:
     graph = _graph(dim, 100)
     results = {}
-    for mode in ("numpy", "numba"):
+    for mode in ("numpy", "compiled"):
         with kernel_dispatch.using_kernels(mode):
             sm = IncrementalSmoother(dim)
             _stream(graph, sm, every=20)
             middle = sm.estimate()
             sm.refine()
             results[mode] = (middle, sm.estimate())
-    np.testing.assert_allclose(results["numpy"][0], results["numba"][0], atol=1e-9)
-    np.testing.assert_allclose(results["numpy"][1], results["numba"][1], atol=1e-9)
+    np.testing.assert_allclose(results["numpy"][0], results["compiled"][0], atol=1e-9)
+    np.testing.assert_allclose(results["numpy"][1], results["compiled"][1], atol=1e-9)
 
 
 def test_removing_an_edge_re_eliminates_its_poses_exactly() -> None:
@@ -219,7 +221,8 @@ def test_an_update_that_climbs_relinearizes_until_it_does_not() -> None:
         assert r.chi2 <= start + CLIMB_TOLERANCE * abs(start) + 1e-12, r.chi2_history
 
 
-@pytest.mark.skipif(not AVAILABLE, reason="numba is not importable: plain-Python tree kernels")
+@pytest.mark.skipif(not BUILT, reason="the compiled loops were not built with the package: "
+                    "the plain-Python tree kernels are too slow here")
 @pytest.mark.parametrize("dim", [2, 3])
 def test_disabled_closures_leave_the_objective_and_come_back(dim: int) -> None:
     """Closures disabled in place: the refined estimate is the optimum without them; put

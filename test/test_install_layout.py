@@ -86,6 +86,33 @@ def test_installed_package_is_imported(installed_prefix) -> None:
         assert Path(package_dir).is_relative_to(installed_prefix.site_packages), package_dir
 
 
+KERNELS_PROBE = (
+    "import json; from graph_slam_backend.solver import kernel_dispatch, tree_loops; "
+    "print(json.dumps([kernel_dispatch.kernel_status(), tree_loops.__file__]))"
+)
+
+
+def test_first_process_of_the_install_uses_the_compiled_loops(installed_prefix) -> None:
+    """pip built the compiled loops into the install: its first process runs them.
+
+    No warm-up, no cache, nothing compiled at run time (the test interpreter's own checkout
+    must have them, else this machine cannot build them and the test is skipped).
+    """
+    from graph_slam_backend.solver.kernel_dispatch import ENV_VARIABLE, load_compiled
+
+    if load_compiled()[0] is None:
+        pytest.skip("the compiled loops are not built here either (no Cython or no compiler)")
+    env = {k: v for k, v in installed_prefix.env.items() if k != ENV_VARIABLE}
+    found = subprocess.run(
+        [sys.executable, "-c", KERNELS_PROBE], env=env, cwd=installed_prefix.prefix,
+        capture_output=True, text=True, timeout=60,
+    )
+    assert found.returncode == 0, found.stderr
+    status, module_file = json.loads(found.stdout)
+    assert status["active"] == "compiled", status
+    assert Path(module_file).is_relative_to(installed_prefix.site_packages), module_file
+
+
 def test_optimize_json_on_small_graph(installed_prefix, small_g2o_2d: Path) -> None:
     optimize = installed_prefix.ros2_run("optimize")
     out = subprocess.run(

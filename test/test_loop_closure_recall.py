@@ -22,7 +22,7 @@ from graph_slam_backend.eval.long_loops import LongLoopConfig, simulate_long_loo
 from graph_slam_backend.eval.simulation import add_wrong_closures
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
-from graph_slam_backend.solver.jit import AVAILABLE
+from graph_slam_backend.solver.kernel_dispatch import load_compiled
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 
 SHIPPED = {f.name: f.default for f in dataclasses.fields(BackendConfig)
@@ -47,8 +47,8 @@ def stream(request):
 @pytest.mark.parametrize("wrong_fraction", [0.0, 0.25])
 @pytest.mark.parametrize("optimizer", [
     "batch", pytest.param("incremental", marks=pytest.mark.skipif(
-        not AVAILABLE, reason="numba is not importable: the tree's plain-Python kernels "
-        "are too slow for these streams"))])
+        load_compiled()[0] is None, reason="the compiled loops were not built with the "
+        "package: the tree's plain-Python kernels are too slow for these streams"))])
 def test_long_loops_keep_their_closures(stream, optimizer, wrong_fraction, tmp_path):
     sim, optimum_ate = stream
     graph, wrong = sim.graph, np.zeros(sim.graph.num_edges, bool)

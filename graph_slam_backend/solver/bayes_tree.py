@@ -1,7 +1,7 @@
 """A Bayes tree over pose blocks: partial re-elimination of the top, cached subtrees below.
 
 The square-root information ``L`` of a linearized pose graph is stored clique by clique
-(supernodes of consecutive columns, :mod:`~graph_slam_backend.solver.compiled_tree`).  Each
+(supernodes of consecutive columns, :mod:`~graph_slam_backend.solver.tree_elimination`).  Each
 clique keeps its factor rows ``[L11; L21]``, its forward solution ``y`` and its *update*
 ``(U, u)``: the Schur complement of its whole subtree onto its separator, which is what a
 multifrontal factorization passes to the parent.  Every factor (edge) is assembled, whole,
@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from graph_slam_backend.graph.growable import GrowableArray
-from graph_slam_backend.solver import compiled_tree
+from graph_slam_backend.solver import tree_elimination
 from graph_slam_backend.solver.clique_chunks import CliqueChunks
 from graph_slam_backend.solver.kernel_dispatch import compiled
 from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
@@ -48,11 +48,9 @@ _KERNELS = ("symbolic_structure", "elimination_tree", "postorder", "find_cliques
 
 
 def tree_kernels() -> dict[str, object]:
-    """Return the tree kernels: compiled when the compiled kernels are in use, else Python."""
+    """Return the tree kernels: the compiled loops when they are in use, else plain Python."""
     module = compiled()
-    if module is not None:
-        return {name: getattr(module, name) for name in _KERNELS}
-    return {name: getattr(getattr(compiled_tree, name), "py_func", getattr(compiled_tree, name))
+    return {name: getattr(tree_elimination if module is None else module, name)
             for name in _KERNELS}
 
 
@@ -380,15 +378,7 @@ class BayesTree(CliqueChunks):
         order = self.top_down()
         return self.kernels["back_substitute"](
             self.d, order, self.nf, self.ns, self.var_off, self.chunk, self.mat_off,
-            self.var_pool.view(), self._chunk_list(), delta)
-
-    def _chunk_list(self):  # noqa: ANN202 - a list, or numba's typed List of arrays
-        """Return the ``L`` chunks as the kernels take them."""
-        if compiled() is None:
-            return self.l_chunks
-        from numba.typed import List
-
-        return List(self.l_chunks)
+            self.var_pool.view(), self.l_chunks, delta)
 
 
 def _firsts(positions: np.ndarray, ptr: np.ndarray) -> np.ndarray:

@@ -17,8 +17,8 @@ factorization held by a :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`
 :meth:`IncrementalSmoother.refine` relinearizes every pose each round until chi2 stops
 falling by more than ``relative_tolerance``: Gauss-Newton to batch precision on the kept
 tree (the batch optimizer's optimum).  Fixed poses are not variables; edges to them enter
-as unary factors.  Nothing here imports ROS; the tree kernels are compiled (numba) or plain
-Python (:mod:`~graph_slam_backend.solver.compiled_tree`).
+as unary factors.  Nothing here imports ROS; the tree kernels are compiled loops built with
+the package (:mod:`~graph_slam_backend.solver.tree_loops`) or plain Python (``tree_elimination``).
 """
 
 from __future__ import annotations

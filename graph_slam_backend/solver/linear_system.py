@@ -6,8 +6,8 @@ the values with one ``bincount`` over all block entries. ``H`` is stored as a fu
 CSC matrix (rows sorted within each column) over the free poses only: the rows and columns of
 poses held fixed are suppressed.
 
-The block products and fills run the compiled kernels of
-:mod:`~graph_slam_backend.solver.compiled_kernels` when
+The block products and fills run the compiled loops of
+:mod:`~graph_slam_backend.solver.fill_loops` when
 :mod:`~graph_slam_backend.solver.kernel_dispatch` says they are in use (same results to
 rounding; the fill adds the same terms in the same order). :func:`hessian_values` and
 :func:`gradient_values` are the fused forms the optimizer's iterations use: with the

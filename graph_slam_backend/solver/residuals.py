@@ -6,8 +6,8 @@ part (see :mod:`graph_slam_backend.geometry.conventions`). ``A`` is ``de/d(dx_i)
 ``de/d(dx_j)``, both at ``dx = 0``.
 
 The graph-level functions (:func:`edge_errors`, :func:`linearize`, :func:`evaluate`,
-:func:`weighted_squares`, :func:`retract`) run the compiled kernels of
-:mod:`~graph_slam_backend.solver.compiled_kernels` when
+:func:`weighted_squares`, :func:`retract`) run the compiled loops of
+:mod:`~graph_slam_backend.solver.edge_loops` when
 :mod:`~graph_slam_backend.solver.kernel_dispatch` says they are in use; the numpy functions
 here are the reference and the fallback (same results to rounding).
 """

@@ -1,12 +1,13 @@
-"""Kernels of the Bayes tree: symbolic elimination, cliques, multifrontal factorization, solve.
+"""The Bayes tree's elimination in plain Python: symbolic structure, cliques, fronts, solve.
 
 Everything here works on *poses* (one variable of ``d`` scalars each) in elimination
 positions ``0..n-1``; :mod:`~graph_slam_backend.solver.bayes_tree` keeps the tree and calls
-these.  Each kernel is compiled by numba when the compiled kernels are in use
-(:mod:`~graph_slam_backend.solver.kernel_dispatch`) and run as plain Python otherwise
-(``.py_func``): the same operations in the same order, so the two agree to rounding.  The
-small helpers they call (``_collect_rows``, ``_children``, ``_extend_add``) are compiled
-whenever numba is importable.
+these.  This is the reference and the fallback of the compiled loops in
+:mod:`~graph_slam_backend.solver.tree_loops` (built with the package; which set runs is
+decided by :mod:`~graph_slam_backend.solver.kernel_dispatch`): the same operations in the
+same order, so the two agree to rounding.  Loops over scalars in Python are slow (a stream
+takes minutes, not seconds), which is why ``optimizer: auto`` takes the batch solver
+without the compiled loops.
 
 Conventions
 -----------
@@ -17,20 +18,42 @@ Conventions
   partial factorization the clique keeps ``[L11; L21]`` (``m x f``, row-major), the forward
   solution ``y = L11^-1 r1`` and the update ``U = F22 - L21 L21^T`` (lower triangle),
   ``u = r2 - L21 y`` that it passes to its parent.
+* A front is stored row-major in a flat buffer with row length ``m = f + s``, **lower
+  triangle only** (the upper one is neither read nor written): :func:`partial_cholesky`
+  overwrites it with ``L11`` (lower, ``L11 L11^T = F11``), ``L21 = F21 L11^-T`` in the
+  separator rows' frontal columns and the lower triangle of ``U`` in the separator block.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from graph_slam_backend.solver.front_lapack import partial_cholesky
-from graph_slam_backend.solver.jit import jit as _jit
+from scipy.linalg import LinAlgError, cholesky, solve_triangular
 
 __all__ = ["back_substitute", "copy_runs", "elimination_tree", "factor_cliques", "find_cliques",
-           "postorder", "symbolic_structure"]
+           "partial_cholesky", "postorder", "symbolic_structure"]
 
 
-@_jit
+def partial_cholesky(buf: np.ndarray, f: int, s: int) -> int:
+    """Factor the front in ``buf[:(f+s)**2]`` in place (module doc); return an info code.
+
+    ``0``: done; ``1``: ``F11`` is not positive definite.
+    """
+    m = f + s
+    front = buf[:m * m].reshape(m, m)
+    if not f:
+        return 0
+    try:
+        l11 = cholesky(front[:f, :f], lower=True, check_finite=False)
+    except LinAlgError:
+        return 1
+    front[:f, :f] = np.tril(l11) + np.triu(front[:f, :f], 1)
+    if s:
+        l21t = solve_triangular(l11, front[f:, :f].T, lower=True, check_finite=False)
+        front[f:, :f] = l21t.T
+        front[f:, f:] -= np.tril(l21t.T @ l21t)
+    return 0
+
+
 def _collect_rows(rows, mark, j, buf, cnt):  # noqa: ANN001, ANN202
     """Append to ``buf[cnt:]`` the ``rows`` not yet marked for column ``j``; return the count."""
     for r in rows:
@@ -41,8 +64,7 @@ def _collect_rows(rows, mark, j, buf, cnt):  # noqa: ANN001, ANN202
     return cnt
 
 
-@_jit
-def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
+def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201
     """Return the elimination tree and the row structure of every column of ``L``.
 
     Parameters are the strictly lower pattern (rows ``> j`` of column ``j``, duplicates
@@ -80,8 +102,7 @@ def symbolic_structure(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
     return parent, sptr, sidx[:sptr[n]].copy()
 
 
-@_jit
-def elimination_tree(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
+def elimination_tree(n, ptr, idx):  # noqa: ANN001, ANN201
     """Return the elimination tree alone (``parent``, ``-1`` at roots), by Liu's algorithm.
 
     Takes the pattern transposed: ``idx[ptr[i]:ptr[i + 1]]`` the columns ``k < i`` of row
@@ -102,8 +123,7 @@ def elimination_tree(n, ptr, idx):  # noqa: ANN001, ANN201 - compiled
     return parent
 
 
-@_jit
-def copy_runs(dst, dst_start, src, src_start, sizes):  # noqa: ANN001, ANN201 - compiled
+def copy_runs(dst, dst_start, src, src_start, sizes):  # noqa: ANN001, ANN201
     """Copy ``src[src_start[k]:][:sizes[k]]`` to ``dst[dst_start[k]:]`` for every ``k``."""
     for k in range(sizes.shape[0]):
         a, b = dst_start[k], src_start[k]
@@ -111,7 +131,6 @@ def copy_runs(dst, dst_start, src, src_start, sizes):  # noqa: ANN001, ANN201 - 
     return dst
 
 
-@_jit
 def _children(parent):  # noqa: ANN001, ANN202
     """Return child lists of a forest: ``head[p]`` the first child, ``nxt[c]`` the next one.
 
@@ -128,8 +147,7 @@ def _children(parent):  # noqa: ANN001, ANN202
     return head, nxt
 
 
-@_jit
-def postorder(parent):  # noqa: ANN001, ANN201 - compiled
+def postorder(parent):  # noqa: ANN001, ANN201
     """Return a postorder of a forest (``order[k]``: the node visited ``k``-th).
 
     Children are visited in increasing index order, so an order that already is a
@@ -159,8 +177,7 @@ def postorder(parent):  # noqa: ANN001, ANN201 - compiled
     return order
 
 
-@_jit
-def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - compiled
+def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201
     """Group postordered columns into cliques; return each column's clique and the firsts.
 
     Column ``j`` joins the clique of ``j - 1`` when ``j - 1`` is a child of ``j`` (in a
@@ -186,7 +203,6 @@ def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201 - c
     return clique_of, first[:ncl].copy()
 
 
-@_jit
 def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, PLR0913
     """Add an update ``U`` (``s x s`` at ``pool[base:]``, lower triangle) then ``u`` into a front.
 
@@ -222,7 +238,6 @@ def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, P
             rhs[at[ka] + a] += pool[ubase + ka * d + a]
 
 
-@_jit
 def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, ANN201, PLR0913
                    blk_ptr, blk_row, blk_col, blk_val, vec_ptr, vec_pos, vec_val,
                    orph_ptr, orph_sep_ptr, orph_sep_pos, orph_off, orph_size, orph_pool,
@@ -238,8 +253,7 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
     ``L11``'s diagonal) then ``y`` (``f``) at ``l_off[c]`` of the first, ``U`` (``s x s``,
     its lower triangle only: nothing reads above it) then ``u`` (``s``) at ``u_off[c]`` of
     the second, with ``f = d * nf``, ``s = d * ns``, ``m = f + s``.  Fronts are assembled
-    in their lower triangles and factored in place by
-    :func:`~graph_slam_backend.solver.front_lapack.partial_cholesky`; one that is not
+    in their lower triangles and factored in place by :func:`partial_cholesky`; one that is not
     positive definite raises ``np.linalg.LinAlgError``.
     """
     ncl = first.shape[0]
@@ -263,7 +277,7 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
         for k in range(ns):
             loc[sep_idx[sep_ptr[c] + k]] = f + k * d
         flat = buf[:m * m]
-        for i in range(m):  # the lower triangle alone is assembled and read (front_lapack)
+        for i in range(m):  # the lower triangle alone is assembled and read
             flat[i * m:i * m + i + 1] = 0.0
         front = flat.reshape(m, m)
         rhs = np.zeros(m)
@@ -315,7 +329,6 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
     return out_l, out
 
 
-@_jit
 def back_substitute(d, order, nf, ns, var_off, chunk, mat_off, var_pool, chunks, delta):  # noqa: ANN001, ANN201, PLR0913
     """Solve ``L^T x = y`` clique by clique, parents first; write ``delta[pose]`` in place.
 
