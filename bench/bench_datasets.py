@@ -86,7 +86,10 @@ OUR_VARIANTS: dict[str, dict[str, object]] = {
     "ours-noinit": {"initialization": "none"},
     "ours-scipy": {"linear_solver": "scipy"},
 }
-ALL_SOLVERS = [*OUR_VARIANTS, *peers.PEERS]
+#: Our command line, in a process of its own per run: ``optimize FILE --json`` with the
+#: shared stopping rule; its own ``time_s`` is the time (the process wall time is noted).
+CLI_VARIANT = "ours-cli"
+ALL_SOLVERS = [*OUR_VARIANTS, CLI_VARIANT, *peers.PEERS]
 
 
 # --------------------------------------------------------------------------------------
@@ -284,6 +287,33 @@ def run_ours(solver: str, graph: object, config: object) -> peers.PeerResult:
     )
 
 
+def run_cli(path: Path, max_iterations: int, rel_tol: float) -> peers.PeerResult:
+    """Run ``python -m graph_slam_backend.optimize`` on ``path`` once; its ``time_s``."""
+    import subprocess
+    import tempfile
+
+    from graph_slam_backend.io.g2o import read_g2o
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out.g2o"
+        command = [sys.executable, "-m", "graph_slam_backend.optimize", str(path), "--json",
+                   "-o", str(out), "--max-iterations", str(max_iterations),
+                   "--relative-tolerance", repr(rel_tol)]
+        start = time.perf_counter()
+        done = subprocess.run(command, capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - start
+        report = json.loads(done.stdout)
+        poses = np.asarray(read_g2o(str(out)).poses)
+    return peers.PeerResult(
+        solver=CLI_VARIANT, time_s=float(report["time_s"]), iterations=int(report["iterations"]),
+        chi2_initial=float(report["chi2_initial"]), chi2_final=float(report["chi2_final"]),
+        status=str(report["status"]), vertex_ids=None, poses=poses,
+        chi2_history=[float(c) for c in report["chi2_history"]],
+        detail=f"process wall {wall:.3f} s, {report['algorithm']}, "
+        f"init {report['initialization']}, {report['linear_solver']}",
+        notes="")
+
+
 def align_poses(graph: object, vertex_ids: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Reorder a peer's poses (given by vertex id) into our graph's internal order."""
     ours = np.asarray(graph.vertex_ids)
@@ -392,6 +422,9 @@ def run_solver(solver: str, info: DatasetInfo, graph: object | None,
             except (ImportError, TypeError) as exc:
                 return _skip_row(info, solver, str(exc))
             outcome, times = best_of(lambda: run_ours(solver, graph, config), args.repeat)
+        elif solver == CLI_VARIANT:
+            outcome, times = best_of(
+                lambda: run_cli(path, args.max_iterations, args.rel_tol), args.repeat)
         else:
             if info.vertices > args.peer_max_vertices:
                 return _skip_row(info, solver, f"> --peer-max-vertices {args.peer_max_vertices}")
@@ -489,6 +522,26 @@ def format_results(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
+def format_peer_ratios(rows: list[Row]) -> str:
+    """Render ours over the faster of g2o GN and GTSAM GN, in-process and as the CLI's time."""
+    lines = ["| dataset | in-process [s] | CLI time_s [s] | CLI process wall [s] | faster peer "
+             "| peer [s] | ratio in-process | ratio CLI |",
+             "|---|---:|---:|---:|---|---:|---:|---:|"]
+    for name in dict.fromkeys(r.dataset for r in rows):
+        by_solver = {r.solver: r for r in rows if r.dataset == name}
+        gn = [by_solver[s] for s in ("g2o-gn", "gtsam-gn") if s in by_solver
+              and by_solver[s].time_s and by_solver[s].status in ("converged", "max_iterations")]
+        ours, cli = by_solver.get("ours"), by_solver.get(CLI_VARIANT)
+        if not gn or ours is None or cli is None or not ours.time_s or not cli.time_s:
+            continue
+        peer = min(gn, key=lambda r: r.time_s)
+        wall = cli.detail.split(",")[0].removeprefix("process wall ").removesuffix(" s")
+        lines.append(f"| {name} | {ours.time_s:.4f} | {cli.time_s:.4f} | {wall} | "
+                     f"{peer.solver} | {peer.time_s:.4f} | {ours.time_s / peer.time_s:.2f} | "
+                     f"{cli.time_s / peer.time_s:.2f} |")
+    return "\n".join(lines)
+
+
 def format_datasets(infos: list[DatasetInfo]) -> str:
     """Render the dataset facts (and the chi2 sanity check) as a markdown table."""
     lines = ["| dataset | dim | vertices | edges | chi2 initial (ours) | chi2 initial (g2o) "
@@ -583,6 +636,9 @@ def main(argv: list[str] | None = None) -> int:
     print("\n## Datasets\n\n" + format_datasets(infos))
     print(f"\n## Results (best of {args.repeat}; rel. tol {args.rel_tol:g}, "
           f"max {args.max_iterations} iterations)\n\n" + format_results(rows))
+    if CLI_VARIANT in args.solvers:
+        print("\n## Ours over the faster of g2o GN and GTSAM GN (in-process, and the CLI's "
+              "time_s)\n\n" + format_peer_ratios(rows))
     if args.json:
         write_json(args.json, env, args, infos, rows)
         print(f"\nJSON written to {args.json}")

@@ -404,8 +404,12 @@ def targets(run: DatasetRun, after: int) -> list[str]:
     batch = float(run.batch["chi2"])
     rel = _rel(run.final["ours"], batch)
     excess, at = max_excess(run, "ours", after)
-    lines = [f"- p95 per tick {p95:.1f} ms; target <= {TARGET_P95_MS:.0f} ms: "
-             f"{_met(p95 <= TARGET_P95_MS)}"]
+    lines = [f"- p95 per tick {p95:.1f} ms (every tick, the first of the stream too); target "
+             f"<= {TARGET_P95_MS:.0f} ms: {_met(p95 <= TARGET_P95_MS)}"]
+    if ow.size:  # nothing is loaded or compiled at the first use: it costs what the next do
+        median = float(np.median(ow))
+        lines.append(f"- first tick {ow[0]:.1f} ms, median {median:.1f} ms; target first <= "
+                     f"2x median: {_met(ow[0] <= 2.0 * median)}")
     if run.isam2:
         total_i = sum(t.wall_ms for t in run.isam2)
         lines.append(f"- total {ow.sum() / 1e3:.2f} s vs iSAM2's {total_i / 1e3:.2f} s "

@@ -5,6 +5,7 @@ import pytest
 
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.io import g2o
 from graph_slam_backend.io.g2o import (
     G2oParseError,
     G2oReport,
@@ -125,3 +126,39 @@ def test_every_shared_dataset_parses(shared_datasets):
         assert graph.num_poses == report.vertices > 0
         assert np.isfinite(chi2(graph)), path.name
         assert report.unknown_tags == {}, path.name
+
+
+GRAPH_FIELDS = ("poses", "edge_i", "edge_j", "measurements", "information", "edge_kind",
+                "fixed", "vertex_ids")
+
+
+def _line_by_line(text, monkeypatch):  # the reader without its whole-table path
+    with monkeypatch.context() as patch:
+        patch.setattr(g2o, "_whole_tables", lambda lines: None)
+        return parse_g2o(text)
+
+
+@pytest.mark.parametrize("scenario", ["manhattan", "helix"])
+def test_whole_tables_read_plain_files_as_the_line_by_line_reader(scenario, monkeypatch):
+    """A plain file takes the whole-table path and gives the same graph, value for value."""
+    text = format_g2o(simulate(SimulationConfig(scenario=scenario, num_poses=120)).graph)
+    text = text.replace("FIX 0\n", "") + "\n  \n"  # plain: no FIX, a blank line
+    assert g2o._whole_tables(text.splitlines()) is not None
+    fast, fast_report = parse_g2o(text)
+    slow, slow_report = _line_by_line(text, monkeypatch)
+    assert fast_report == slow_report
+    for name in GRAPH_FIELDS:
+        assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
+
+
+@pytest.mark.parametrize("text", [
+    SE2_TEXT,  # a comment and FIX
+    "VERTEX_SE2 0 0 0 0 VERTEX_SE2 1 0 0 0\n",  # two vertices on one line
+    "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 0 0\nVERTEX_SE2 2 0 0 0 0\n",  # counts that compensate
+    "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 -1 0 0 0\n",
+    "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 0 0 inf\n",
+    "VERTEX_SE2 0 0 0 0\nVERTEX_SE2\t1 0 0 0\n",
+    "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 99999999999999999999 0 0 0\n",
+])
+def test_whole_tables_leave_anything_else_to_the_line_by_line_reader(text):
+    assert g2o._whole_tables(text.splitlines()) is None

@@ -93,6 +93,64 @@ def _check_quaternions(q: np.ndarray, lines: list[int], what: str) -> np.ndarray
     return se3.renormalize_quat(q)
 
 
+_TAG_PAIRS = {2: ("VERTEX_SE2", "EDGE_SE2"), 3: ("VERTEX_SE3:QUAT", "EDGE_SE3:QUAT")}
+
+
+def _whole_tables(lines: list[str]) -> tuple | None:
+    """Read a plain g2o file (one vertex and one edge tag, nothing else) as whole tables.
+
+    Returns ``(dim, ids, values, lines, edge_ids, edge_values, edge_lines)`` or ``None``
+    whenever the file is anything else: other tags, ``FIX``, comments, a wrong count, a
+    field that does not parse, a non-finite value, an id out of range.  The line-by-line
+    reader then reads it and names what is wrong.  For a plain file both return the same
+    graph, value for value: the same lines (``splitlines``), the same tokens (``split``),
+    the same ``float`` and ``int`` conversions, here over whole columns at once.
+    """
+    dim = next((d for d, (vtag, _) in _TAG_PAIRS.items()
+                if any(line.startswith(vtag + " ") for line in lines)), None)
+    if dim is None:
+        return None
+    vtag, etag = _TAG_PAIRS[dim]
+    is_vertex = np.fromiter((line.startswith(vtag + " ") for line in lines), bool, len(lines))
+    is_edge = np.fromiter((line.startswith(etag + " ") for line in lines), bool, len(lines))
+    if any(lines[k].strip() for k in np.flatnonzero(~(is_vertex | is_edge)).tolist()):
+        return None
+    p = _POSE_FIELDS[dim]
+    vertices = _columns([lines[k] for k in np.flatnonzero(is_vertex).tolist()], vtag, 1, p)
+    edges = _columns([lines[k] for k in np.flatnonzero(is_edge).tolist()], etag, 2,
+                     p + _TRIANGLE_FIELDS[dim])
+    if vertices is None or edges is None:
+        return None
+    return (dim, vertices[0][:, 0], vertices[1], (np.flatnonzero(is_vertex) + 1).tolist(),
+            edges[0], edges[1], (np.flatnonzero(is_edge) + 1).tolist())
+
+
+def _columns(rows: list[str], tag: str, num_ids: int, num_values: int
+             ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return the ids ``(n, num_ids)`` and values ``(n, num_values)`` of rows, else None.
+
+    Every row must be ``tag``, ``num_ids`` ids in ``0..MAX_VERTEX_ID`` and ``num_values``
+    finite numbers.  The tokens of all rows are split at once; with ``tag`` exactly once per
+    row and first in every row of the reshaped table, every row has the right count.
+    """
+    width = 1 + num_ids + num_values
+    text = " ".join(rows)
+    tokens = np.array(text.split(), dtype=object)
+    if tokens.shape[0] != len(rows) * width or text.count(tag) != len(rows):
+        return None
+    table = tokens.reshape(len(rows), width)
+    if not (table[:, 0] == tag).all():
+        return None
+    try:
+        ids = np.array(list(map(int, table[:, 1:1 + num_ids].ravel())), np.int64)
+        values = np.array(list(map(float, table[:, 1 + num_ids:].ravel())), np.float64)
+    except (ValueError, OverflowError):
+        return None
+    if (ids < 0).any() or not np.isfinite(values).all():
+        return None
+    return ids.reshape(len(rows), num_ids), values.reshape(len(rows), num_values)
+
+
 def parse_g2o(text: str, indefinite: str = "repair") -> tuple[PoseGraph, G2oReport]:
     """Parse g2o text into a :class:`PoseGraph`.
 
@@ -109,11 +167,17 @@ def parse_g2o(text: str, indefinite: str = "repair") -> tuple[PoseGraph, G2oRepo
     if indefinite not in INDEFINITE_POLICIES:
         raise ValueError(f"indefinite must be one of {INDEFINITE_POLICIES}, got {indefinite!r}")
     report = G2oReport()
+    lines = text.splitlines()
+    tables = _whole_tables(lines)
+    if tables is not None:  # a plain file: column by column, not line by line
+        graph = _build_graph(*tables, [], report, indefinite)
+        report.vertices, report.edges = graph.num_poses, graph.num_edges
+        return graph, report
     dim = None
     v_ids, v_vals, v_lines = [], [], []
     e_ids, e_vals, e_lines = [], [], []
     fixed_ids: list[tuple[int, int]] = []
-    for number, raw in enumerate(text.splitlines(), start=1):
+    for number, raw in enumerate(lines, start=1):
         tokens = raw.split()
         if not tokens or tokens[0].startswith("#"):
             continue

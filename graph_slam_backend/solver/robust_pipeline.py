@@ -26,7 +26,6 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.stats import chi2 as chi2_distribution
 
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels, RobustPipelineConfig
@@ -94,6 +93,8 @@ def optimize_robust(graph: PoseGraph, config: SolverConfig | None = None,
         stage_config = replace(config, kernels=kernels,
                                initialization=config.initialization if stage == 0 else "none")
         work.set_poses(optimizer.optimize(work, config=stage_config).poses)
+    from scipy.stats import chi2 as chi2_distribution  # here: scipy.stats takes ~1 s to import
+
     threshold = chi2_distribution.ppf(pipeline.inlier_probability, graph.tangent_size)
     plain = replace(config, kernels=RobustKernels(), initialization="none")
     inliers = np.zeros(graph.num_edges, dtype=bool)

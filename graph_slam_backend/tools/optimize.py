@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--algorithm", choices=("auto", "gn", "lm"), default="auto",
                         help="auto: Gauss-Newton with a Levenberg-Marquardt fallback (default)")
     parser.add_argument("--max-iterations", type=int, default=100, metavar="N")
+    parser.add_argument("--relative-tolerance", type=float, default=None, metavar="X",
+                        help="stop when chi2 falls by less than this fraction (default 1e-9)")
     parser.add_argument("--initialization", choices=("chordal", "none"), default="chordal",
                         help="chordal (default) or none: start from the file's estimate")
     parser.add_argument("--linear-solver", choices=("auto", "scipy", "cholmod"), default="auto")
@@ -96,9 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, never a traceback
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
+    tolerance = {} if args.relative_tolerance is None else {
+        "relative_tolerance": args.relative_tolerance}
     config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
                           initialization=args.initialization, linear_solver=args.linear_solver,
-                          kernels=RobustKernels(args.odometry_kernel, args.loop_kernel))
+                          kernels=RobustKernels(args.odometry_kernel, args.loop_kernel),
+                          **tolerance)
     rejected = None
     if args.robust:
         robust = optimize_robust(graph, config)
