@@ -29,7 +29,7 @@ $(VPY):
 		{ echo "error: $(PYTHON) is older than Python 3.11 (set PYTHON=python3.11 or newer)" >&2; exit 1; }
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): $(VPY) $(REQUIREMENTS) setup.py setup.cfg pyproject.toml $(wildcard graph_slam_backend/solver/*.pyx)
+$(STAMP): $(VPY) $(REQUIREMENTS) setup.py setup.cfg pyproject.toml $(wildcard graph_slam_backend/solver/*.pyx graph_slam_backend/solver/*.pxi)
 	$(PIP) install $(addprefix -r ,$(REQUIREMENTS))
 	$(PIP) install --no-deps --no-build-isolation -e .
 	@touch $@

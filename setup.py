@@ -34,12 +34,13 @@ rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch
 
 Compiled solver loops
 ---------------------
-``graph_slam_backend/solver/*.pyx`` (errors and Jacobians edge by edge, the fill of ``H``
-and ``b``, the Bayes tree's elimination with LAPACK from ``scipy.linalg.cython_lapack``) are
-compiled here, by Cython, whenever the package is built: ``pip install``, ``colcon build``
-and ``make venv`` all run this file, so nothing is compiled at run time. They are optional
-extensions: without Cython, without scipy's ``.pxd`` files or without a C compiler the build
-says so in one line and goes on, and the package runs its numpy reference kernels
+``graph_slam_backend/solver/loops.pyx`` (errors and Jacobians edge by edge, the fill of
+``H`` and ``b``, the Bayes tree's elimination with LAPACK from
+``scipy.linalg.cython_lapack``; one ``.pxi`` each) is compiled here, by Cython, whenever the
+package is built: ``pip install``, ``colcon build`` and ``make venv`` all run this file, so
+nothing is compiled at run time. It is an optional extension: without Cython, without
+scipy's ``.pxd`` files or without a C compiler the build says so in one line and goes on,
+and the package runs its numpy reference kernels
 (``graph_slam_backend.solver.kernel_dispatch`` logs which ones run and why). Build
 requirements: ``pyproject.toml`` (pip), ``package.xml`` (rosdep: cython3, python3-dev),
 ``requirements/dev.txt`` (the venv).
@@ -52,12 +53,13 @@ from setuptools import Extension, find_packages, setup
 
 PACKAGE = "graph_slam_backend"
 ROS_EXECUTABLES = ("optimize", "node", "replay", "play", "make_bag")
-COMPILED = ("edge_loops", "fill_loops", "tree_loops")
-"""The extension modules of ``graph_slam_backend/solver`` (one ``.pyx`` each)."""
+COMPILED = ("loops",)
+"""The extension modules of ``graph_slam_backend/solver`` (one ``.pyx`` each; ``loops.pyx``
+includes ``edge_loops.pxi``, ``fill_loops.pxi`` and ``tree_loops.pxi``)."""
 
 
 def compiled_extensions() -> list[Extension]:
-    """Return the solver's Cython extensions, or none (with one line saying why)."""
+    """Return the solver's Cython extension, or none (with one line saying why)."""
     try:
         from Cython.Build import cythonize
     except ImportError:
@@ -69,11 +71,14 @@ def compiled_extensions() -> list[Extension]:
     extensions = [Extension(f"{PACKAGE}.solver.{name}", [f"{PACKAGE}/solver/{name}.pyx"],
                             extra_compile_args=flags, optional=True) for name in COMPILED]
     try:
-        return cythonize(extensions, language_level=3, quiet=True)
+        extensions = cythonize(extensions, language_level=3, quiet=True)
     except Exception as exc:  # noqa: BLE001 - e.g. scipy's .pxd files missing: numpy runs
         print(f"{PACKAGE}: Cython could not translate the solver loops ({exc}): building "
               "without them (the numpy kernels will run)", file=sys.stderr)
         return []
+    for extension in extensions:  # cythonize's copies drop the flag
+        extension.optional = True  # no compiler: setuptools warns and goes on
+    return extensions
 
 
 setup(

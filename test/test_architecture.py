@@ -151,18 +151,18 @@ def test_module_size_limits(module, path):
     assert not too_long, f"{module}: {too_long}"
 
 
-#: What the compiled loops (``.pyx``) may import or cimport: numpy, scipy's LAPACK / BLAS
-#: declarations, the C library and Cython's own modules.
+#: What the compiled loops (``.pyx`` and the ``.pxi`` files it includes) may import or
+#: cimport: numpy, scipy's LAPACK / BLAS declarations, the C library and Cython's own modules.
 PYX_IMPORTS = {"numpy", "scipy", "libc", "cython"}
 
 
 def _pyx_modules() -> list[Path]:
-    return sorted(PACKAGE.rglob("*.pyx"))
+    return sorted(PACKAGE.rglob("*.pyx")) + sorted(PACKAGE.rglob("*.pxi"))
 
 
-@pytest.mark.parametrize("path", _pyx_modules(), ids=[p.stem for p in _pyx_modules()])
+@pytest.mark.parametrize("path", _pyx_modules(), ids=[p.name for p in _pyx_modules()])
 def test_compiled_modules_keep_the_same_limits(path):
-    """A ``.pyx`` module: at most 500 lines, only numpy, scipy and C imports, in the solver."""
+    """``.pyx`` / ``.pxi``: at most 500 lines, only numpy, scipy and C imports, in the solver."""
     text = path.read_text(encoding="utf-8")
     assert text.count("\n") <= 500, f"{path.name}: {text.count(chr(10))} lines"
     assert path.parent == PACKAGE / "solver", f"{path}: compiled loops belong to the solver"

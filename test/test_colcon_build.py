@@ -37,8 +37,8 @@ RESOLVE = (
 PROBE = f"import {PACKAGE} as p; print(list(p.__path__)[0])"
 # Which kernels the first process of the workspace runs, and where the compiled loops live.
 KERNELS = (
-    "import json; from graph_slam_backend.solver import kernel_dispatch, tree_loops; "
-    "print(json.dumps([kernel_dispatch.kernel_status(), tree_loops.__file__]))"
+    "import json; from graph_slam_backend.solver import kernel_dispatch, loops; "
+    "print(json.dumps([kernel_dispatch.kernel_status(), loops.__file__]))"
 )
 # What the launch file's default params_file resolves to, inside the sourced workspace.
 LAUNCH_DEFAULT = (

@@ -155,8 +155,7 @@ def _run(code: str, **env: str) -> dict:
 
 OPTIMIZE_WITHOUT_COMPILED = """
 import json, logging, sys
-for name in ("edge_loops", "fill_loops", "tree_loops"):  # blocked: every import of them fails
-    sys.modules["graph_slam_backend.solver." + name] = None
+sys.modules["graph_slam_backend.solver.loops"] = None  # blocked: every import of it fails
 logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.solver import kernel_dispatch

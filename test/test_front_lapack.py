@@ -1,11 +1,11 @@
 """The partial Cholesky of a clique's front (LAPACK in place) against a dense reference.
 
-Two implementations, side by side: the compiled loops' (``tree_loops``: scipy's LAPACK and
-BLAS through ``scipy.linalg.cython_lapack`` / ``cython_blas``, skipped when the package was
-built without them) and the plain-Python reference's (``tree_elimination``: ``scipy.linalg``).
-Both must give ``L11``, ``L21`` and the lower triangle of ``U = F22 - L21 L21^T``, read from
-the lower triangle alone, say when ``F11`` is not positive definite, and agree with each
-other to rounding.
+Two implementations, side by side: the compiled loops' (``loops``, ``tree_loops.pxi``:
+scipy's LAPACK and BLAS through ``scipy.linalg.cython_lapack`` / ``cython_blas``, skipped
+when the package was built without them) and the plain-Python reference's
+(``tree_elimination``: ``scipy.linalg``). Both must give ``L11``, ``L21`` and the lower
+triangle of ``U = F22 - L21 L21^T``, read from the lower triangle alone, say when ``F11`` is
+not positive definite, and agree with each other to rounding.
 """
 
 from __future__ import annotations

@@ -87,8 +87,8 @@ def test_installed_package_is_imported(installed_prefix) -> None:
 
 
 KERNELS_PROBE = (
-    "import json; from graph_slam_backend.solver import kernel_dispatch, tree_loops; "
-    "print(json.dumps([kernel_dispatch.kernel_status(), tree_loops.__file__]))"
+    "import json; from graph_slam_backend.solver import kernel_dispatch, loops; "
+    "print(json.dumps([kernel_dispatch.kernel_status(), loops.__file__]))"
 )
 
 
@@ -127,3 +127,31 @@ def test_optimize_json_on_small_graph(installed_prefix, small_g2o_2d: Path) -> N
     assert report["status"] == "converged"
     assert report["chi2_initial"] > 0.0
     assert math.isfinite(report["chi2_final"]) and report["chi2_final"] < 1e-6
+
+
+BLOCK_CYTHON = (
+    "import sys; sys.modules['Cython'] = None; sys.argv = ['setup.py', *sys.argv[1:]]; "
+    "exec(compile(open('setup.py').read(), 'setup.py', 'exec'))"
+)
+
+
+@pytest.mark.parametrize("missing", ["Cython", "compiler"])
+def test_the_build_succeeds_without_cython_or_a_compiler(missing, tmp_path, copy_package):
+    """No Cython, or no C compiler: the build says so and succeeds, without the extension."""
+    import os
+
+    source = copy_package(tmp_path / "src")
+    build = tmp_path / "build"
+    if missing == "Cython":
+        command = [sys.executable, "-c", BLOCK_CYTHON, "build", "--build-base", str(build)]
+        env = dict(os.environ)
+    else:
+        command = [sys.executable, "setup.py", "build", "--build-base", str(build)]
+        env = dict(os.environ, CC="false", LDSHARED="false")
+    done = subprocess.run(command, cwd=source, env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, f"stdout:\n{done.stdout}\nstderr:\n{done.stderr}"
+    said = "Cython is not installed" if missing == "Cython" else "building extension"
+    assert said in done.stdout + done.stderr, done.stderr
+    assert not list(build.rglob("*.so"))
+    assert list(build.rglob("kernel_dispatch.py"))  # the package itself is built

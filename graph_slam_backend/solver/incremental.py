@@ -18,7 +18,7 @@ factorization held by a :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`
 falling by more than ``relative_tolerance``: Gauss-Newton to batch precision on the kept
 tree (the batch optimizer's optimum).  Fixed poses are not variables; edges to them enter
 as unary factors.  Nothing here imports ROS; the tree kernels are compiled loops built with
-the package (:mod:`~graph_slam_backend.solver.tree_loops`) or plain Python (``tree_elimination``).
+the package (``tree_loops.pxi`` in ``loops``) or plain Python (``tree_elimination``).
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Which per-edge kernels the solver uses: numpy (the reference) or the compiled loops.
 
-The compiled loops are the extension modules :mod:`~graph_slam_backend.solver.edge_loops`,
-:mod:`~graph_slam_backend.solver.fill_loops` and :mod:`~graph_slam_backend.solver.tree_loops`,
-built by Cython when the package is built (``setup.py``): importing them costs milliseconds,
-and nothing is compiled, cached or locked at run time. ``GRAPH_SLAM_BACKEND_KERNELS``
+The compiled loops are the extension module :mod:`~graph_slam_backend.solver.loops`
+(``loops.pyx`` and the ``.pxi`` files it includes), built by Cython when the package is
+built (``setup.py``): importing it costs milliseconds, and nothing is compiled, cached or
+locked at run time. ``GRAPH_SLAM_BACKEND_KERNELS``
 chooses, read once per process at the first use:
 
 * ``auto`` (default): the compiled loops when the package was built with them, else numpy;
@@ -37,7 +37,7 @@ ENV_VARIABLE = "GRAPH_SLAM_BACKEND_KERNELS"
 MODES = ("auto", "numpy", "compiled")
 ALIASES = {"numba": "compiled"}
 """Former mode names, accepted with a deprecation warning."""
-COMPILED_MODULES = ("edge_loops", "fill_loops", "tree_loops")
+COMPILED_MODULES = ("loops",)
 """The extension modules of ``graph_slam_backend.solver`` that make up the compiled loops."""
 
 

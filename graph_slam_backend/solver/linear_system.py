@@ -7,7 +7,7 @@ CSC matrix (rows sorted within each column) over the free poses only: the rows a
 poses held fixed are suppressed.
 
 The block products and fills run the compiled loops of
-:mod:`~graph_slam_backend.solver.fill_loops` when
+``fill_loops.pxi`` (:mod:`~graph_slam_backend.solver.loops`) when
 :mod:`~graph_slam_backend.solver.kernel_dispatch` says they are in use (same results to
 rounding; the fill adds the same terms in the same order). :func:`hessian_values` and
 :func:`gradient_values` are the fused forms the optimizer's iterations use: with the

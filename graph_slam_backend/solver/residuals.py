@@ -7,7 +7,7 @@ part (see :mod:`graph_slam_backend.geometry.conventions`). ``A`` is ``de/d(dx_i)
 
 The graph-level functions (:func:`edge_errors`, :func:`linearize`, :func:`evaluate`,
 :func:`weighted_squares`, :func:`retract`) run the compiled loops of
-:mod:`~graph_slam_backend.solver.edge_loops` when
+``edge_loops.pxi`` (:mod:`~graph_slam_backend.solver.loops`) when
 :mod:`~graph_slam_backend.solver.kernel_dispatch` says they are in use; the numpy functions
 here are the reference and the fallback (same results to rounding).
 """

@@ -2,8 +2,8 @@
 
 Everything here works on *poses* (one variable of ``d`` scalars each) in elimination
 positions ``0..n-1``; :mod:`~graph_slam_backend.solver.bayes_tree` keeps the tree and calls
-these.  This is the reference and the fallback of the compiled loops in
-:mod:`~graph_slam_backend.solver.tree_loops` (built with the package; which set runs is
+these.  This is the reference and the fallback of the compiled loops in ``tree_loops.pxi``
+(:mod:`~graph_slam_backend.solver.loops`, built with the package; which set runs is
 decided by :mod:`~graph_slam_backend.solver.kernel_dispatch`): the same operations in the
 same order, so the two agree to rounding.  Loops over scalars in Python are slow (a stream
 takes minutes, not seconds), which is why ``optimizer: auto`` takes the batch solver

@@ -1,13 +1,7 @@
-# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False
-# cython: cdivision=True
-"""Edge errors, Jacobians, weighted squares and SE(3) retraction: one loop over the edges.
-
-The same formulas as :mod:`~graph_slam_backend.solver.residuals` (the numpy reference and
-fallback), edge by edge with the poses gathered inside the loop: no temporaries, no
-per-call overhead of batched numpy.  Built with the package (``setup.py``); which
-implementation runs is decided by :mod:`~graph_slam_backend.solver.kernel_dispatch`.
-Arguments are C-contiguous float64 / int64 arrays (``kernel_floats``, ``kernel_indices``).
-"""
+# Edge errors, Jacobians, weighted squares and SE(3) retraction: one loop over the edges
+# (included by loops.pyx).  The same formulas as solver/residuals.py (the numpy reference and
+# fallback), edge by edge with the poses gathered inside the loop: no temporaries, no
+# per-call overhead of batched numpy.
 
 from libc.math cimport M_PI, copysign, cos, fmod, sin, sqrt
 from libc.stdint cimport int64_t
@@ -67,7 +61,7 @@ cdef inline void _skew(double x, double y, double z, double[:, ::1] out) noexcep
 cdef inline double _wrap(double angle) noexcept nogil:
     """Return ``(angle + pi) % 2 pi - pi`` with Python's (and numpy's) floor modulo."""
     cdef double two_pi = 2.0 * M_PI
-    cdef double r = fmod(angle + M_PI, two_pi)
+    cdef double r = fmod(angle + M_PI, two_pi)  # then Python's sign rule, as numpy's %
     if r != 0.0:
         if r < 0.0:
             r = r + two_pi

@@ -1,14 +1,9 @@
-# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False
-# cython: cdivision=True
-"""The Bayes tree's elimination, loop by loop: symbolic structure, cliques, fronts, solve.
-
-The twins of :mod:`~graph_slam_backend.solver.tree_elimination` (plain Python, the
-reference and fallback; its module doc states the conventions): the same operations in the
-same order, so the two agree to rounding.  Each clique's front is factored in place by
-LAPACK and BLAS from scipy (``scipy.linalg.cython_lapack`` / ``cython_blas``: ``dpotrf``,
-``dtrsm``, ``dsyrk``), see :func:`partial_cholesky`.  Built with the package
-(``setup.py``); :mod:`~graph_slam_backend.solver.kernel_dispatch` says which runs.
-"""
+# The Bayes tree's elimination, loop by loop: symbolic structure, cliques, fronts, solve
+# (included by loops.pyx).  The twins of solver/tree_elimination.py (plain Python, the
+# reference and fallback; its module doc states the conventions): the same operations in the
+# same order, so the two agree to rounding.  Each clique's front is factored in place by
+# LAPACK and BLAS from scipy (scipy.linalg.cython_lapack / cython_blas: dpotrf, dtrsm,
+# dsyrk), see partial_cholesky.
 
 from libc.stdint cimport int64_t
 from libc.stdlib cimport free, malloc, qsort
@@ -46,7 +41,7 @@ cdef int _partial_cholesky(double* buf, int f, int s) noexcept nogil:
 
 
 def partial_cholesky(double[::1] buf, int f, int s):
-    """Factor the front in ``buf[:(f+s)**2]`` in place (see the module doc); return info."""
+    """Factor the front in ``buf[:(f+s)**2]`` in place (see ``_partial_cholesky``); return info."""
     if buf.shape[0] < (f + s) * (f + s):
         raise ValueError("the buffer is smaller than the front")
     if buf.shape[0] == 0:

@@ -1,21 +1,15 @@
-# cython: language_level=3, boundscheck=False, wraparound=False, initializedcheck=False
-# cython: cdivision=True
-"""The fill of ``H`` and ``b`` and the scalar sparsity pattern: one loop over the edges.
-
-The twins of :mod:`~graph_slam_backend.solver.linear_system`'s numpy functions (the
-reference and fallback):
-
-* :func:`hessian_values`, :func:`gradient_values`: ``J^T W J`` and ``J^T W e`` per edge
-  (``W = w Omega``), summed straight into the CSC values of ``H`` and into ``b`` through
-  the pattern's index maps: the same additions, in the same order, as the reference
-  ``bincount``.  The edge loop is written once and instantiated for ``d`` = 2, 3, 6 (sizes
-  known to the C compiler, which unrolls the ``d x d`` products) and for any ``d``;
-* :func:`hessian_blocks`, :func:`gradient_blocks` (the same loops with the identity map:
-  every entry in its own slot) and :func:`scatter_add`, for the public block functions;
-* :func:`expand_pattern`: a block structure's scalar CSC pattern and index maps.
-
-Arguments are C-contiguous float64 / int64 arrays (``kernel_floats``, ``kernel_indices``).
-"""
+# The fill of H and b and the scalar sparsity pattern: one loop over the edges (included by
+# loops.pyx).  The twins of solver/linear_system.py's numpy functions (the reference and
+# fallback):
+#
+# * hessian_values, gradient_values: J^T W J and J^T W e per edge (W = w Omega), summed
+#   straight into the CSC values of H and into b through the pattern's index maps: the same
+#   additions, in the same order, as the reference bincount.  The edge loop is written once
+#   (inline) and instantiated for d = 2, 3, 6 (sizes known to the C compiler, which unrolls
+#   the d x d products) and for any d;
+# * hessian_blocks, gradient_blocks (the same loops with the identity map: every entry in
+#   its own slot) and scatter_add, for the public block functions;
+# * expand_pattern: a block structure's scalar CSC pattern and index maps.
 
 from libc.stdint cimport int32_t, int64_t
 
