@@ -11,12 +11,11 @@
   <maintainer email="maintainer@example.com">graph_slam_backend maintainers</maintainer>
   <license>Apache-2.0</license>
 
-  <!-- setup.py compiles the solver's loops (graph_slam_backend/solver/*.pyx) with Cython
-       against scipy's cython_lapack / cython_blas declarations; without them the build
-       still succeeds and the numpy kernels run. -->
+  <!-- setup.py compiles the solver's loops (graph_slam_backend/solver/loops.pyx) with
+       Cython and the C compiler; without them the build still succeeds and the numpy
+       kernels run. -->
   <build_depend>cython3</build_depend>
   <build_depend>python3-dev</build_depend>
-  <build_depend>python3-scipy</build_depend>
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
@@ -30,6 +29,7 @@
   <!-- Optional at run time: used when importable (pip-only installs have no tf2_ros). -->
   <exec_depend>tf2_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- also what the compiled loops call for LAPACK (scipy.linalg.cython_lapack) -->
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <!-- launch/backend.launch.py (ros2 launch); not needed by the executables themselves. -->

@@ -35,11 +35,10 @@ rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch
 Compiled solver loops
 ---------------------
 ``graph_slam_backend/solver/loops.pyx`` (errors and Jacobians edge by edge, the fill of
-``H`` and ``b``, the Bayes tree's elimination with LAPACK from
-``scipy.linalg.cython_lapack``; one ``.pxi`` each) is compiled here, by Cython, whenever the
-package is built: ``pip install``, ``colcon build`` and ``make venv`` all run this file, so
-nothing is compiled at run time. It is an optional extension: without Cython, without
-scipy's ``.pxd`` files or without a C compiler the build says so in one line and goes on,
+``H`` and ``b``, the Bayes tree's elimination with scipy's LAPACK; one ``.pxi`` each) is
+compiled here, by Cython, whenever the package is built: ``pip install``, ``colcon build``
+and ``make venv`` all run this file, so nothing is compiled at run time. It is an optional
+extension: without Cython or without a C compiler the build says so in one line and goes on,
 and the package runs its numpy reference kernels
 (``graph_slam_backend.solver.kernel_dispatch`` logs which ones run and why). Build
 requirements: ``pyproject.toml`` (pip), ``package.xml`` (rosdep: cython3, python3-dev),
@@ -72,7 +71,7 @@ def compiled_extensions() -> list[Extension]:
                             extra_compile_args=flags, optional=True) for name in COMPILED]
     try:
         extensions = cythonize(extensions, language_level=3, quiet=True)
-    except Exception as exc:  # noqa: BLE001 - e.g. scipy's .pxd files missing: numpy runs
+    except Exception as exc:  # noqa: BLE001 - a Cython too old for the sources: numpy runs
         print(f"{PACKAGE}: Cython could not translate the solver loops ({exc}): building "
               "without them (the numpy kernels will run)", file=sys.stderr)
         return []

@@ -153,7 +153,7 @@ def test_module_size_limits(module, path):
 
 #: What the compiled loops (``.pyx`` and the ``.pxi`` files it includes) may import or
 #: cimport: numpy, scipy's LAPACK / BLAS declarations, the C library and Cython's own modules.
-PYX_IMPORTS = {"numpy", "scipy", "libc", "cython"}
+PYX_IMPORTS = {"numpy", "scipy", "libc", "cpython", "cython"}
 
 
 def _pyx_modules() -> list[Path]:

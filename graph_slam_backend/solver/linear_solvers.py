@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from graph_slam_backend.solver.linear_system import SparsityPattern
 from graph_slam_backend.solver.ordering import minimum_degree
@@ -87,9 +86,11 @@ class ScipyCholesky(SparseCholesky):
             return
         a = sp.csc_matrix((data[self._map], self._indices, self._indptr),
                           shape=(self._n, self._n))
+        from scipy.sparse.linalg import splu  # here: with CHOLMOD, never imported
+
         try:
-            self._lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                                 options={"SymmetricMode": True})
+            self._lu = splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                            options={"SymmetricMode": True})
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise NotPositiveDefiniteError(str(exc)) from None
         diag_u = self._lu.U.diagonal().real  # Hermitian: the pivots are real

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from graph_slam_backend.solver.linear_system import BlockStructure
 
@@ -46,8 +45,10 @@ def minimum_degree(structure: sp.csc_matrix) -> np.ndarray:
     ones = sp.csc_matrix((np.ones(structure.nnz), structure.indices, structure.indptr),
                          shape=(n, n))
     ones = ones + sp.identity(n, format="csc") * (float(abs(ones).sum(0).max()) + 1.0)
-    lu = spla.splu(ones.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                   options={"SymmetricMode": True})
+    from scipy.sparse.linalg import splu  # here: with cvxopt's AMD, never imported
+
+    lu = splu(ones.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options={"SymmetricMode": True})
     # perm_c maps new to old columns the other way round from fancy indexing.
     return np.argsort(lu.perm_c).astype(np.int64)
 

@@ -2,19 +2,52 @@
 # (included by loops.pyx).  The twins of solver/tree_elimination.py (plain Python, the
 # reference and fallback; its module doc states the conventions): the same operations in the
 # same order, so the two agree to rounding.  Each clique's front is factored in place by
-# LAPACK and BLAS from scipy (scipy.linalg.cython_lapack / cython_blas: dpotrf, dtrsm,
-# dsyrk), see partial_cholesky.
+# LAPACK and BLAS from scipy (the dpotrf, dtrsm, dsyrk that scipy.linalg.cython_lapack /
+# cython_blas export), see partial_cholesky.
 
+from cpython.pycapsule cimport PyCapsule_GetName, PyCapsule_GetPointer
 from libc.stdint cimport int64_t
 from libc.stdlib cimport free, malloc, qsort
 from libc.string cimport memcpy
-from scipy.linalg.cython_blas cimport dsyrk, dtrsm
-from scipy.linalg.cython_lapack cimport dpotrf
 
 import numpy as np
 
 
 # ----------------------------------------------------------------- front factorization
+# scipy's LAPACK and BLAS (the functions scipy.linalg.cython_lapack / cython_blas export),
+# bound at the first factorization rather than cimported: a cimport would import
+# scipy.linalg with this module, which costs a batch ``optimize`` 50-100 ms of start-up
+# for routines only the Bayes tree calls.
+ctypedef void (*_dpotrf_t)(char* uplo, int* n, double* a, int* lda, int* info) noexcept nogil
+ctypedef void (*_dtrsm_t)(char* side, char* uplo, char* transa, char* diag, int* m, int* n,
+                          double* alpha, double* a, int* lda, double* b,
+                          int* ldb) noexcept nogil
+ctypedef void (*_dsyrk_t)(char* uplo, char* trans, int* n, int* k, double* alpha, double* a,
+                          int* lda, double* beta, double* c, int* ldc) noexcept nogil
+cdef _dpotrf_t dpotrf = NULL
+cdef _dtrsm_t dtrsm = NULL
+cdef _dsyrk_t dsyrk = NULL
+
+
+cdef void* _scipy_routine(module, str name) except NULL:
+    """Return the address of ``name`` that a scipy Cython module exports."""
+    capsule = module.__pyx_capi__[name]
+    return PyCapsule_GetPointer(capsule, PyCapsule_GetName(capsule))
+
+
+cdef int _bind_lapack() except -1:
+    """Bind ``dpotrf``, ``dtrsm`` and ``dsyrk`` (once per process)."""
+    global dpotrf, dtrsm, dsyrk
+    if dpotrf != NULL:
+        return 0
+    from scipy.linalg import cython_blas, cython_lapack
+
+    dtrsm = <_dtrsm_t>_scipy_routine(cython_blas, "dtrsm")
+    dsyrk = <_dsyrk_t>_scipy_routine(cython_blas, "dsyrk")
+    dpotrf = <_dpotrf_t>_scipy_routine(cython_lapack, "dpotrf")
+    return 0
+
+
 cdef int _partial_cholesky(double* buf, int f, int s) noexcept nogil:
     """Factor the front in ``buf[:(f+s)**2]`` in place; return LAPACK's info.
 
@@ -44,6 +77,7 @@ def partial_cholesky(double[::1] buf, int f, int s):
     """Factor the front in ``buf[:(f+s)**2]`` in place (see ``_partial_cholesky``); return info."""
     if buf.shape[0] < (f + s) * (f + s):
         raise ValueError("the buffer is smaller than the front")
+    _bind_lapack()
     if buf.shape[0] == 0:
         return 0
     return _partial_cholesky(&buf[0], f, s)
@@ -278,6 +312,7 @@ def factor_cliques(Py_ssize_t d, const int64_t[::1] first, const int64_t[::1] la
     """
     cdef Py_ssize_t ncl = first.shape[0], n = last[ncl - 1] + 1 if ncl else 0
     cdef Py_ssize_t c, widest = 0, width, widest_sep = 1
+    _bind_lapack()
     for c in range(ncl):
         width = (last[c] - first[c] + 1 + sep_ptr[c + 1] - sep_ptr[c]) * d
         widest = max(widest, width)
