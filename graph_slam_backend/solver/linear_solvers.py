@@ -172,6 +172,7 @@ class CholmodCholesky(SparseCholesky):
 def cholmod_available() -> bool:
     """Return whether the optional CHOLMOD back-end (cvxopt) can be imported."""
     try:
+        import cvxopt.amd  # noqa: F401  (the ordering's AMD, loaded with it)
         import cvxopt.cholmod  # noqa: F401
     except ImportError:
         return False
