@@ -20,7 +20,6 @@ planar chordal stages of :mod:`~graph_slam_backend.solver.complex_stage`).
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from graph_slam_backend.solver.linear_system import SparsityPattern
 from graph_slam_backend.solver.ordering import minimum_degree
@@ -84,9 +83,11 @@ class ScipyCholesky(SparseCholesky):
         """Factor with the stored ordering; raise on a zero or negative pivot."""
         if self._n == 0:
             return
+        import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+        from scipy.sparse.linalg import splu
+
         a = sp.csc_matrix((data[self._map], self._indices, self._indptr),
                           shape=(self._n, self._n))
-        from scipy.sparse.linalg import splu  # here: with CHOLMOD, never imported
 
         try:
             self._lu = splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0,

@@ -17,11 +17,14 @@ compiled kernels no ``(M, 4, d, d)`` block array is made at all.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from graph_slam_backend.solver.kernel_dispatch import compiled, kernel_floats, kernel_indices
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,8 @@ class SparsityPattern:
 
     def to_csc(self, data: np.ndarray) -> sp.csc_matrix:
         """Wrap values in this pattern as a scipy CSC matrix (no copy of the structure)."""
+        import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+
         return sp.csc_matrix((data, self.indices, self.indptr),
                              shape=(self.num_vars, self.num_vars))
 

@@ -12,10 +12,14 @@ initialization's ``d = 2 / 3`` stages (see :func:`expand_ordering`).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import scipy.sparse as sp
 
 from graph_slam_backend.solver.linear_system import BlockStructure
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 def _lower_blocks(blocks: BlockStructure) -> tuple[np.ndarray, np.ndarray]:
@@ -41,12 +45,13 @@ def minimum_degree(structure: sp.csc_matrix) -> np.ndarray:
     Returns ``order`` with ``order[k]`` the column eliminated ``k``-th. Only the structure
     matters: a diagonally dominant matrix with it is factored once.
     """
+    import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+    from scipy.sparse.linalg import splu
+
     n = structure.shape[0]
     ones = sp.csc_matrix((np.ones(structure.nnz), structure.indices, structure.indptr),
                          shape=(n, n))
     ones = ones + sp.identity(n, format="csc") * (float(abs(ones).sum(0).max()) + 1.0)
-    from scipy.sparse.linalg import splu  # here: with cvxopt's AMD, never imported
-
     lu = splu(ones.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
               options={"SymmetricMode": True})
     # perm_c maps new to old columns the other way round from fancy indexing.
@@ -55,6 +60,8 @@ def minimum_degree(structure: sp.csc_matrix) -> np.ndarray:
 
 def _superlu_order(blocks: BlockStructure) -> np.ndarray:
     """Minimum degree on the node graph."""
+    import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+
     n = blocks.num_free
     return minimum_degree(sp.csc_matrix((np.ones(blocks.block_row.shape[0]),
                                          (blocks.block_row, blocks.block_col)), shape=(n, n)))
@@ -111,5 +118,7 @@ def pose_ordering(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     order = _amd(n, hi, lo)
     if order is not None:
         return order
+    import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+
     structure = sp.csc_matrix((np.ones(lo.size), (hi, lo)), shape=(n, n))
     return minimum_degree((structure + structure.T).tocsc())
