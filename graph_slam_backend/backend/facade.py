@@ -138,9 +138,8 @@ class Backend:
         return self._counters.copy()
 
     # ----------------------------------------------------------------- odometry
-    def count_rejected_odometry(
-        self, reason: str, message: str = "", detail: str | None = None
-    ) -> OdometryOutcome:
+    def count_rejected_odometry(self, reason: str, message: str = "",
+                                detail: str | None = None) -> OdometryOutcome:
         """Record an odometry message rejected before it reached :meth:`add_odometry`.
 
         For callers that parse messages first (the node, bag replay: e.g. a message that
@@ -240,23 +239,20 @@ class Backend:
 
     # ----------------------------------------------------------------- loop closures
     def end_of_input(self) -> int:
-        """No more odometry comes (the end of a bag): insert every waiting closure it covers.
+        """No more odometry comes (a bag's end): insert the waiting closures it covers.
 
-        Those whose anchor a later keyframe could still have changed go to the keyframes
-        there are (:mod:`.closure_anchoring`).  Returns the closures added.
+        On the keyframes there are (:mod:`.closure_anchoring`); returns how many.
         """
-        if not (self._closures.queue and self._intake.last_stamp is not None):
-            return 0
-        return self._closures.drain(self._intake.last_stamp, final=True)
+        last = self._intake.last_stamp
+        return 0 if last is None else self._closures.drain(last, final=True)
 
     @property
     def pending_closures(self) -> int:
         """Closures waiting for odometry to cover their newer stamp."""
         return len(self._closures.queue)
 
-    def count_rejected_closure(
-        self, reason: str, message: str = "", detail: str | None = None
-    ) -> ClosureOutcome:
+    def count_rejected_closure(self, reason: str, message: str = "",
+                               detail: str | None = None) -> ClosureOutcome:
         """Record a loop closure rejected before it reached :meth:`add_loop_closure`.
 
         As :meth:`count_rejected_odometry` (e.g. ``reason='bad_frame_id_stamp'`` when the
@@ -291,9 +287,8 @@ class Backend:
         -------
         ClosureOutcome
         """
-        return self._closures.add(
-            stamp_i_ns, stamp_j_ns, rel_pose7, cov6, frame_id, self._intake.last_stamp
-        )
+        return self._closures.add(stamp_i_ns, stamp_j_ns, rel_pose7, cov6, frame_id,
+                                  self._intake.last_stamp)
 
     # ----------------------------------------------------------------- optimization
     @property
@@ -355,10 +350,9 @@ class Backend:
     def graph(self) -> PoseGraph:
         """The complete pose graph (keyframe ``k`` is pose/vertex ``k``); treat as read-only.
 
-        Reading it flushes the keyframes still pending into it
-        (:meth:`~graph_slam_backend.backend.keyframe_store.KeyframeStore.flush`, the same
-        explicit flush every operation that needs the whole graph runs): the internal
-        graph object grows, what the back-end represents does not change.
+        Reading it flushes the pending keyframes into it (:meth:`KeyframeStore.flush
+        <graph_slam_backend.backend.keyframe_store.KeyframeStore.flush>`, as every operation
+        on the whole graph does): the graph object grows, what it represents does not.
         """
         return self._keyframes.flush()
 

@@ -20,8 +20,6 @@ planar chordal stages of :mod:`~graph_slam_backend.solver.complex_stage`).
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from graph_slam_backend.solver.linear_system import SparsityPattern
 from graph_slam_backend.solver.ordering import minimum_degree
@@ -85,11 +83,15 @@ class ScipyCholesky(SparseCholesky):
         """Factor with the stored ordering; raise on a zero or negative pivot."""
         if self._n == 0:
             return
+        import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+        from scipy.sparse.linalg import splu
+
         a = sp.csc_matrix((data[self._map], self._indices, self._indptr),
                           shape=(self._n, self._n))
+
         try:
-            self._lu = spla.splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0,
-                                 options={"SymmetricMode": True})
+            self._lu = splu(a, permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                            options={"SymmetricMode": True})
         except RuntimeError as exc:  # "Factor is exactly singular"
             raise NotPositiveDefiniteError(str(exc)) from None
         diag_u = self._lu.U.diagonal().real  # Hermitian: the pivots are real
@@ -171,6 +173,7 @@ class CholmodCholesky(SparseCholesky):
 def cholmod_available() -> bool:
     """Return whether the optional CHOLMOD back-end (cvxopt) can be imported."""
     try:
+        import cvxopt.amd  # noqa: F401  (the ordering's AMD, loaded with it)
         import cvxopt.cholmod  # noqa: F401
     except ImportError:
         return False

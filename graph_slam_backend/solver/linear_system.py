@@ -6,8 +6,8 @@ the values with one ``bincount`` over all block entries. ``H`` is stored as a fu
 CSC matrix (rows sorted within each column) over the free poses only: the rows and columns of
 poses held fixed are suppressed.
 
-The block products and fills run the compiled kernels of
-:mod:`~graph_slam_backend.solver.compiled_kernels` when
+The block products and fills run the compiled loops of
+``fill_loops.pxi`` (:mod:`~graph_slam_backend.solver.loops`) when
 :mod:`~graph_slam_backend.solver.kernel_dispatch` says they are in use (same results to
 rounding; the fill adds the same terms in the same order). :func:`hessian_values` and
 :func:`gradient_values` are the fused forms the optimizer's iterations use: with the
@@ -17,11 +17,14 @@ compiled kernels no ``(M, 4, d, d)`` block array is made at all.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 
 from graph_slam_backend.solver.kernel_dispatch import compiled, kernel_floats, kernel_indices
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,8 @@ class SparsityPattern:
 
     def to_csc(self, data: np.ndarray) -> sp.csc_matrix:
         """Wrap values in this pattern as a scipy CSC matrix (no copy of the structure)."""
+        import scipy.sparse as sp  # here: slow to import, unused with CHOLMOD
+
         return sp.csc_matrix((data, self.indices, self.indptr),
                              shape=(self.num_vars, self.num_vars))
 
