@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import msg_adapters as ma
+from graph_slam_backend.backend.closure_anchoring import ANCHOR_HORIZON_NS
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.geometry import pose_to_pose7, se2, se3
@@ -391,7 +392,10 @@ def test_closure_slightly_in_the_future_waits_then_goes_in(dim):
         == "duplicate"
     added = [b.add_odometry(stamp(k), pose_to_pose7(truth[k], dim), cov6(dim)).closures_added
              for k in range(N, N + 40)]
-    assert sum(added) == 1 and added[30] == 1 and b.pending_closures == 0
+    # in once covered and its anchor settled (a keyframe at or after its newer stamp, or
+    # ANCHOR_HORIZON_NS of odometry past it: closure_anchoring)
+    assert sum(added) == 1 and b.pending_closures == 0
+    assert 30 <= added.index(1) <= 30 + ANCHOR_HORIZON_NS // DT
     assert b.optimize_now().closures_rejected == 0
 
 

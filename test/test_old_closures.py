@@ -93,7 +93,8 @@ def test_closures_far_back_between_messages_are_reanchored_exactly(dim):
     accepted = 0
     for back_s in (130.0, 250.0, 395.0):  # all far beyond the former 120 s horizon
         i = newest - int(back_s * 20 * SUB) + 1  # a quarter period after a message
-        j = newest - 2 - 40 * accepted  # near the end, also between messages
+        # near the end (2 s before it: its anchor settled), also between messages
+        j = newest - 2 - 40 * SUB - 40 * accepted
         assert T0 + i * DT // SUB not in kf and (i % SUB) and (j % SUB)
         out = closure(b, fine, i, j)
         assert out.accepted, out

@@ -102,7 +102,8 @@ def test_loop_closures_trigger_the_graph_once_decided() -> None:
     assert ahead.status == "queued" and not s.pending.graph
     bad = s.loop_closure(T0 + 19 * DT, "not-a-stamp", _pose(1.9), COV)
     assert bad.reason == Reason.BAD_FRAME_ID_STAMP and not s.pending.graph
-    ok = s.loop_closure(T0 + 19 * DT, _stamp_text(T0), _pose(1.9), COV)
+    # a newer stamp a later keyframe can no longer be nearer to (closure_anchoring)
+    ok = s.loop_closure(T0 + 10 * DT, _stamp_text(T0), _pose(1.0), COV)
     assert ok.accepted and s.pending == Outputs(graph=True, pose=False)
     c = s.counters()
     assert c["closures_received"] == c["loop_closure_messages"] == 3
@@ -262,6 +263,9 @@ def test_node_intake_and_replay_count_the_same(tmp_path) -> None:
             session.reject_error(role, exc, undecodable=True)
             continue
         feed_message(session, role, msg, limits, contextlib.nullcontext())
+    # the stream ends: replay inserts the closures still waiting for a later keyframe (a
+    # node takes them with its next odometry)
+    session.backend.end_of_input()
     session.optimize_now(force=True)
     node_stats = session.stats()
 
