@@ -72,3 +72,22 @@ def test_limit_blas_threads_without_threadpoolctl_sets_the_variables_before_nump
                          check=True).stdout.splitlines()
     assert out[1] == "1"
     assert "numpy already imported" in out[2]
+
+
+def test_libraries_loaded_after_the_cap_are_capped_too():
+    """scipy's own OpenBLAS loads with scipy.linalg, after the CLIs' cap: it must be capped."""
+    pytest.importorskip("threadpoolctl")
+    code = ("import os, sys\n"
+            "for v in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):\n"
+            "    os.environ.pop(v, None)\n"
+            "import numpy\n"
+            "from graph_slam_backend.solver.blas_threads import limit_blas_threads\n"
+            "limit_blas_threads(1)\n"
+            "import scipy.linalg\n"
+            "from threadpoolctl import threadpool_info\n"
+            "print([(p['filepath'], p['num_threads']) for p in threadpool_info()\n"
+            "       if p['internal_api'] in ('openblas', 'mkl')])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    pools = eval(out)  # noqa: S307 - our own child's repr of a list of tuples
+    assert len(pools) >= 1 and all(n == 1 for _, n in pools), pools

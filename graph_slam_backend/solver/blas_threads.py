@@ -18,18 +18,19 @@ def limit_blas_threads(n: int = 1) -> str:
 
     What it can do:
 
-    * before numpy is imported: set ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and
-      ``MKL_NUM_THREADS`` (unless already set by the user), which the libraries read when
-      they load;
+    * set ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and ``MKL_NUM_THREADS`` (unless
+      already set by the user), which each library reads when it loads: numpy's if numpy is
+      not imported yet, and any loaded later, whenever this is called (scipy's own OpenBLAS
+      loads with ``scipy.linalg``, which the compiled loops and the solver import on first
+      use: left at its default pool, its small factorizations ran ten times slower on two
+      busy cores, the demo's replay 27 s instead of 2.3 s);
     * with ``threadpoolctl`` importable (optional, pinned in requirements/runtime.txt): also
       set the pool size of every BLAS/OpenMP library already loaded (numpy's, which it loads
       first, and scipy's and cvxopt's OpenBLAS when loaded), at any time, also after numpy
       has started its threads.
 
     What it cannot do: without threadpoolctl, once numpy is imported its BLAS has read the
-    variables and keeps its pool; the call then changes nothing (and says so). Libraries
-    loaded after a threadpoolctl call keep their own default; call it again after importing
-    them. It never raises.
+    variables and keeps its pool (the call says so). It never raises.
 
     Parameters
     ----------
@@ -44,17 +45,17 @@ def limit_blas_threads(n: int = 1) -> str:
     """
     n = max(int(n), 1)
     numpy_loaded = "numpy" in sys.modules
-    if not numpy_loaded:
-        for name in _THREAD_VARIABLES:
-            os.environ.setdefault(name, str(n))
+    for name in _THREAD_VARIABLES:
+        os.environ.setdefault(name, str(n))
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:
         if numpy_loaded:
-            return ("threadpoolctl not installed and numpy already imported: "
-                    "BLAS thread pools left as they are")
+            return ("threadpoolctl not installed and numpy already imported: numpy's BLAS "
+                    f"pool left as it is, libraries loaded later capped at {n} thread(s)")
         return f"{', '.join(_THREAD_VARIABLES)} set to {n} (unless already set)"
     import numpy  # noqa: F401  (loads numpy's BLAS so that its pool is seen)
 
     threadpool_limits(limits=n)
-    return f"threadpoolctl: every loaded BLAS pool capped at {n} thread(s)"
+    return (f"threadpoolctl: every loaded BLAS pool capped at {n} thread(s), libraries loaded "
+            "later by the variables")
