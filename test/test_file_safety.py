@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from recording_logger import Logger
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
@@ -34,17 +35,6 @@ from msg_adapters import parse_frame_id_stamp
 
 COV6 = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.001]).ravel()
 USER_DATA = "my notes: not a map\n"
-
-
-class Logger:
-    def __init__(self) -> None:
-        self.lines: list[tuple[str, str]] = []
-
-    def __getattr__(self, level):
-        return lambda text: self.lines.append((level, text))
-
-    def count(self, level: str, words: str = "") -> int:
-        return sum(1 for lv, text in self.lines if lv == level and words in text)
 
 
 def grown(session_or_backend, first: int, count: int) -> None:

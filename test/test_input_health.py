@@ -6,6 +6,7 @@ import threading
 from types import SimpleNamespace
 
 import numpy as np
+from recording_logger import Logger
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
@@ -16,17 +17,6 @@ from graph_slam_backend.ros.input_health import LOSS_LOG_PERIOD_S, InputHealth
 from msg_adapters import parse_frame_id_stamp
 
 COV6 = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.001]).ravel()
-
-
-class Logger:
-    def __init__(self) -> None:
-        self.lines: list[tuple[str, str]] = []
-
-    def __getattr__(self, level):
-        return lambda text: self.lines.append((level, text))
-
-    def count(self, level: str, words: str = "") -> int:
-        return sum(1 for lv, text in self.lines if lv == level and words in text)
 
 
 def test_stamp_gaps_count_every_missing_message_of_a_regular_stream():
