@@ -29,7 +29,8 @@ from graph_slam_backend.eval.simulation import SimulatedGraph, noisy_graph, simu
 from graph_slam_backend.geometry import se3
 from graph_slam_backend.graph.pose_graph import EdgeKind
 
-__all__ = ["LONG_LOOP_KINDS", "LongLoopConfig", "simulate_long_loops"]
+__all__ = ["LONG_LOOP_KINDS", "LongLoopConfig", "edge_noise", "revisit_pairs",
+           "simulate_long_loops"]
 
 LONG_LOOP_KINDS = {"corridor": 2, "outdoor": 2, "garage": 3}
 """The kinds and their dimension."""
@@ -178,24 +179,30 @@ def _garage_drive(n: int, step: float, rng: np.random.Generator) -> np.ndarray:
     return np.column_stack([xy, z, q])
 
 
-def _closure_pairs(positions: np.ndarray, step: float, cfg: LongLoopConfig) -> np.ndarray:
-    """``(L, 2)`` pairs ``(older, newer)``: each newer pose's nearest earlier revisited one."""
+def revisit_pairs(positions: np.ndarray, travel_m: np.ndarray, radius: float, min_gap_m: float,
+                  every: int = 1) -> np.ndarray:
+    """``(L, 2)`` pairs ``(older, newer)``: each newer pose's nearest earlier revisited one.
+
+    A pose revisits an earlier one that lies within ``radius`` (m, KD-tree) and at least
+    ``min_gap_m`` of travel before it (``travel_m``: the distance travelled at each pose,
+    ``(N,)`` non-decreasing); of the poses that revisit, every ``every``-th (counted along
+    the drive) keeps its pair, as a throttled front-end would.
+    """
     tree = cKDTree(positions)
-    near = tree.sparse_distance_matrix(tree, cfg.closure_radius, output_type="coo_matrix")
+    near = tree.sparse_distance_matrix(tree, radius, output_type="coo_matrix")
     newer, older, dist = near.row, near.col, near.data
-    keep = (newer - older) * step >= cfg.min_gap_m
+    keep = travel_m[newer] - travel_m[older] >= min_gap_m
     newer, older, dist = newer[keep], older[keep], dist[keep]
     order = np.lexsort((dist, newer))
     newer, older = newer[order], older[order]
     first = np.concatenate([[True], newer[1:] != newer[:-1]]) if newer.size else newer.astype(bool)
     newer, older = newer[first], older[first]
-    # every closure_every-th qualifying pose, counted along the drive
-    keep = np.arange(newer.size) % max(int(cfg.closure_every), 1) == 0
+    keep = np.arange(newer.size) % max(int(every), 1) == 0
     return np.column_stack([older[keep], newer[keep]])
 
 
-def _noise(dim: int, count: int, sigma: tuple[float, float],
-           rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def edge_noise(dim: int, count: int, sigma: tuple[float, float],
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Tangent noise ``(count, d)`` and the information it was drawn from (g2o chart)."""
     s = simulation_sigmas(dim, *sigma)
     noise = rng.normal(size=(count, s.size)) * s
@@ -228,9 +235,10 @@ def simulate_long_loops(config: LongLoopConfig | None = None) -> SimulatedGraph:
         truth = _planar_drive(_wavy_loop(), n, step, 0.4, False, rng)
     else:
         truth = _garage_drive(n, step, rng)
-    pairs = _closure_pairs(truth[:, :dim], step, cfg)
-    odo_noise, odo_info = _noise(dim, n - 1, cfg.odometry_sigma, rng)
-    loop_noise, loop_info = _noise(dim, pairs.shape[0], cfg.closure_sigma, rng)
+    pairs = revisit_pairs(truth[:, :dim], np.arange(n) * step, cfg.closure_radius, cfg.min_gap_m,
+                          cfg.closure_every)
+    odo_noise, odo_info = edge_noise(dim, n - 1, cfg.odometry_sigma, rng)
+    loop_noise, loop_info = edge_noise(dim, pairs.shape[0], cfg.closure_sigma, rng)
     kind = np.concatenate([np.full(n - 1, EdgeKind.ODOMETRY),
                            np.full(pairs.shape[0], EdgeKind.LOOP_CLOSURE)]).astype(np.int8)
     return noisy_graph(truth, np.concatenate([np.arange(n - 1), pairs[:, 0]]),

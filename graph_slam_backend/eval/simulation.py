@@ -168,6 +168,24 @@ def simulate(config: SimulationConfig | None = None) -> SimulatedGraph:
     return noisy_graph(truth, i, j, kind.astype(np.int8), noise, info)
 
 
+def dead_reckoning(start: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Return the poses ``(K + 1, p)`` reached from ``start`` through the relative ``steps``.
+
+    Pose ``k`` is ``start * steps[0] * ... * steps[k - 1]`` (2D or 3D, by the pose size).  The
+    running products are formed by doubling (pass ``d`` composes each product with the one
+    ``2^d`` steps before it): ``ceil(log2 K)`` batched compositions, no loop over poses.
+    Rounding differs from composing one step at a time by a few ulps, not more.
+    """
+    steps = np.asarray(steps, float)
+    lie = se2 if steps.shape[-1] == 3 else se3
+    out = np.concatenate([np.asarray(start, float)[None], steps])
+    shift = 1
+    while shift < out.shape[0]:
+        out[shift:] = lie.compose(out[:-shift], out[shift:])
+        shift *= 2
+    return out
+
+
 def noisy_graph(truth: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, kind: np.ndarray,
                 noise: np.ndarray, information: np.ndarray) -> SimulatedGraph:
     """Return the graph of the true relative poses perturbed by ``noise``, and the truth.
@@ -178,10 +196,7 @@ def noisy_graph(truth: np.ndarray, edge_i: np.ndarray, edge_j: np.ndarray, kind:
     dim = 2 if truth.shape[1] == 3 else 3
     lie = se2 if dim == 2 else se3
     meas = perturb_measurements(dim, lie.between(truth[edge_i], truth[edge_j]), noise)
-    initial = np.empty_like(truth)
-    initial[0] = truth[0]
-    for k in range(1, truth.shape[0]):  # composing odometry is sequential (setup, not hot)
-        initial[k] = lie.compose(initial[k - 1], meas[k - 1])
+    initial = dead_reckoning(truth[0], meas[:truth.shape[0] - 1])
     graph = PoseGraph(dim)
     graph.add_poses(initial)
     graph.add_edges(edge_i, edge_j, meas, information, kind)
