@@ -68,7 +68,7 @@ from incremental_feeds import (  # noqa: E402
     gtsam_factors,
     gtsam_values,
     load_stream,
-    parse_override,
+    override_argument,
     prefix_graph,
     tick_boundaries,
 )
@@ -597,13 +597,6 @@ def _dataset_path(text: str) -> Path:
     return path if path.suffix == ".g2o" else DATASET_DIR / f"{text}.g2o"
 
 
-def _override(text: str) -> tuple[str, object]:
-    try:
-        return parse_override(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command line."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -614,7 +607,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-poses", type=int, default=None,
                    help="stream only the first N poses of each file (and the edges among them)")
     p.add_argument("--every", type=int, default=100, help="a tick every K keyframes (100)")
-    p.add_argument("--set", action="append", default=[], type=_override,
+    p.add_argument("--set", action="append", default=[], type=override_argument,
                    metavar="NAME=VALUE",
                    help="override a BackendConfig field (repeatable; parsed by its type)")
     p.add_argument("--isam2-relinearize-threshold", type=float, default=0.1)

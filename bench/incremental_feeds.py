@@ -9,6 +9,7 @@ the tests imports it.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 import time
@@ -250,6 +251,14 @@ def parse_override(text: str) -> tuple[str, object]:
     if kind.startswith("list"):
         return name, [float(v) for v in value.strip("[]").split(",") if v.strip()]
     return name, value
+
+
+def override_argument(text: str) -> tuple[str, object]:
+    """:func:`parse_override` as an argparse ``type`` (``--set``): errors as usage errors."""
+    try:
+        return parse_override(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def backend_config(dim: int, overrides: dict[str, object]) -> tuple[BackendConfig, dict]:
