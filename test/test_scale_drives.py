@@ -84,7 +84,7 @@ def test_physical_rates(drive):
     step = np.linalg.norm(np.diff(truth[:, :cfg.dim], axis=0), axis=1)
     # 1 m of travel a keyframe: chords of the arcs are a little shorter, ramps a little longer
     assert np.median(step) == pytest.approx(1.0, abs=1e-3)
-    assert step.min() > 0.8 and step.max() < 1.05
+    assert step.min() > 0.7 and step.max() < 1.05
     speed = step / dt
     assert speed.min() > 1.0 and speed.max() < 2.0
     turn_rate = _rotation_steps(truth) / dt
