@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.backend.counters import LOG, Counters
+from graph_slam_backend.backend.counters import Counters, WarnOnce
 from graph_slam_backend.backend.odometry_history import format_stamp
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.consistency import edge_distances
@@ -39,7 +39,7 @@ class DirectionCheck:
 
     def __init__(self, counters: Counters) -> None:
         self._counters = counters
-        self._warned = False
+        self._warn_once = WarnOnce()
 
     def check(self, graph: PoseGraph, poses: np.ndarray, edges: np.ndarray,
               inverted: dict[int, np.ndarray], stamps: dict[int, tuple[int, int]],
@@ -59,16 +59,15 @@ class DirectionCheck:
         if not found:
             return 0
         self._counters.count(COUNTER, found)
-        if not self._warned:
-            self._warned = True
-            edge = int(edges[fits][0])
-            ti, tj = stamps.get(edge, (-1, -1))
-            LOG.warning(
-                "loop closure %s -> %s was rejected, but its pose inverted fits the map "
-                "(%.3g standard deviations): the closure pose must be the robot at "
-                "header.stamp (newer) in the robot's frame at the frame_id stamp (older); "
-                "some detectors give the inverse: send inverse(T) (README, 'Loop closures: "
-                "direction'). Counted as %s; warned once.",
-                format_stamp(ti), format_stamp(tj), float(d[fits][0]), COUNTER,
-            )
+        edge = int(edges[fits][0])
+        ti, tj = stamps.get(edge, (-1, -1))
+        self._warn_once(
+            COUNTER,
+            "loop closure %s -> %s was rejected, but its pose inverted fits the map "
+            "(%.3g standard deviations): the closure pose must be the robot at "
+            "header.stamp (newer) in the robot's frame at the frame_id stamp (older); "
+            "some detectors give the inverse: send inverse(T) (README, 'Loop closures: "
+            "direction'). Counted as %s; warned once.",
+            format_stamp(ti), format_stamp(tj), float(d[fits][0]), COUNTER,
+        )
         return found

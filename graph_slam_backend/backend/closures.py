@@ -375,9 +375,8 @@ class ClosureBook(BackendPart):
         early = self._early_stamp_problem(c.stamp_i, c.epoch_i)
         if early is not None:
             return self.reject(early[0], early[1], c.stamp_i, c.stamp_j)
-        store_history = self._store, self._history
-        l_ = keyframe_near(*store_history, c.stamp_j, c.epoch_j, ANCHOR_HORIZON_NS)
-        k = keyframe_near(*store_history, c.stamp_i, c.epoch_i)
+        l_ = keyframe_near(store, self._history, c.stamp_j, c.epoch_j, ANCHOR_HORIZON_NS)
+        k = keyframe_near(store, self._history, c.stamp_i, c.epoch_i)
         k = k if k is None or l_ is None else min(k, l_)
         if k is None or l_ is None:
             return self.reject(
