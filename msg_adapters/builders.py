@@ -25,6 +25,7 @@ from .stamps import NS_PER_S, ns_to_sec_nanosec, ns_to_stamp
 __all__ = [
     "MARKER_NAMESPACES",
     "MarkerStyle",
+    "graph_marker_points",
     "make_clock",
     "make_header",
     "make_marker_array",
@@ -34,6 +35,8 @@ __all__ = [
     "make_pose_with_covariance_stamped",
     "make_tf_message",
     "make_transform_stamped",
+    "marker_array_of",
+    "marker_points",
 ]
 
 RGBA = tuple[float, float, float, float]
@@ -244,20 +247,42 @@ class MarkerStyle:
 DEFAULT_MARKER_STYLE = MarkerStyle()
 
 
-def _points(types: Any, xyz: ArrayLike, what: str, segments: bool) -> list[Any]:
+def marker_points(xyz: ArrayLike, what: str, segments: bool) -> np.ndarray:
+    """Return ``xyz`` as the ``(M, 3)`` float64 points of a marker (segments: ``(K, 2, 3)``).
+
+    Raises
+    ------
+    ValueError
+        Naming ``what``, if the shape is not ``(N, 3)`` (``(K, 2, 3)`` for ``segments``);
+        empty arrays of any shape are allowed.
+    """
     a = np.asarray(xyz, dtype=np.float64)
-    if segments:
-        if a.size == 0:
-            return []
-        if a.ndim != 3 or a.shape[1:] != (2, 3):
-            raise ValueError(f"{what}: expected shape (K, 2, 3), got {a.shape}")
-    elif a.size == 0:
-        return []
-    elif a.ndim != 2 or a.shape[1] != 3:
+    if a.size == 0:
+        return np.zeros((0, 3))
+    if segments and (a.ndim != 3 or a.shape[1:] != (2, 3)):
+        raise ValueError(f"{what}: expected shape (K, 2, 3), got {a.shape}")
+    if not segments and (a.ndim != 2 or a.shape[1] != 3):
         raise ValueError(f"{what}: expected shape (N, 3), got {a.shape}")
+    return a.reshape(-1, 3)
+
+
+def _point_list(types: Any, points: np.ndarray) -> list[Any]:
     Point = types.Point  # noqa: N806 - class
     with _gc_paused():
-        return [Point(x=x, y=y, z=z) for x, y, z in a.reshape(-1, 3).tolist()]
+        return [Point(x=x, y=y, z=z) for x, y, z in points.tolist()]
+
+
+def graph_marker_points(
+    keyframe_positions: ArrayLike, odometry_segments: ArrayLike, loop_segments: ArrayLike,
+    rejected_segments: ArrayLike,
+) -> list[np.ndarray]:
+    """Return the four graph markers' points, in :data:`MARKER_NAMESPACES` order (validated)."""
+    return [
+        marker_points(keyframe_positions, "keyframe_positions", segments=False),
+        marker_points(odometry_segments, "odometry_segments", segments=True),
+        marker_points(loop_segments, "loop_segments", segments=True),
+        marker_points(rejected_segments, "rejected_segments", segments=True),
+    ]
 
 
 def _marker(
@@ -313,22 +338,23 @@ def make_marker_array(
     style
         Sizes and colours.
     """
-    kf = _points(types, keyframe_positions, "keyframe_positions", segments=False)
-    odo = _points(types, odometry_segments, "odometry_segments", segments=True)
-    loop = _points(types, loop_segments, "loop_segments", segments=True)
-    rej = _points(types, rejected_segments, "rejected_segments", segments=True)
+    points = graph_marker_points(keyframe_positions, odometry_segments, loop_segments,
+                                 rejected_segments)
+    return marker_array_of(types, stamp_ns, frame_id,
+                           [_point_list(types, p) for p in points], style)
+
+
+def marker_array_of(types: Any, stamp_ns: int, frame_id: str, point_lists: list[list[Any]],
+                    style: MarkerStyle = DEFAULT_MARKER_STYLE) -> Any:
+    """Return the graph's ``MarkerArray`` from the four markers' ``Point`` lists.
+
+    As :func:`make_marker_array`; an empty list makes a ``DELETE`` marker.
+    """
+    kf, odo, loop, rej = point_lists
     lw, t, f = style.line_width, stamp_ns, frame_id
     markers = [
-        _marker(
-            types,
-            t,
-            f,
-            "keyframes",
-            _SPHERE_LIST,
-            kf,
-            style.keyframe_diameter,
-            style.keyframe_color,
-        ),
+        _marker(types, t, f, "keyframes", _SPHERE_LIST, kf, style.keyframe_diameter,
+                style.keyframe_color),
         _marker(types, t, f, "odometry", _LINE_LIST, odo, lw, style.odometry_color),
         _marker(types, t, f, "loops", _LINE_LIST, loop, lw, style.loop_color),
         _marker(types, t, f, "rejected", _LINE_LIST, rej, lw, style.rejected_color),

@@ -85,6 +85,26 @@ def test_coalescing_interval_and_duty() -> None:
     assert s.outputs_due(now + 51 * MS) and s.take_outputs() == Outputs(True, True)
 
 
+def test_coalescing_by_bytes_on_the_wire() -> None:
+    s = _session(publish_min_interval_s=0.05, publish_max_duty=0.2,
+                 publish_max_bytes_per_s=8e6)
+    s.odometry(T0, IDENTITY, COV, frame_id="odom")
+    now = 1_000 * MS
+    s.take_outputs()
+    s.published(now, took_ns=30 * MS, size_bytes=16_000_000)  # 16 MB at 8 MB/s: 2 s
+    s.odometry(T0 + DT, _pose(0.1), COV, frame_id="odom")
+    assert not s.outputs_due(now + 1_999 * MS) and s.wait_ns(now + 1_999 * MS) == MS
+    assert s.outputs_due(now + 2_000 * MS)
+    s.take_outputs()
+    s.published(now + 2_000 * MS, took_ns=30 * MS, size_bytes=100_000)  # the duty's 150 ms
+    s.odometry(T0 + 2 * DT, _pose(0.2), COV, frame_id="odom")
+    assert not s.outputs_due(now + 2_149 * MS) and s.outputs_due(now + 2_150 * MS)
+    s.request_outputs(now=True)  # an optimization, a reset: at once, whatever the size
+    assert s.outputs_due(now + 2_151 * MS)
+    with pytest.raises(ValueError, match="publish_max_bytes_per_s"):
+        SessionConfig(publish_max_bytes_per_s=0.0)
+
+
 def test_outputs_only_after_optimizations() -> None:
     s = _session(outputs_on_input=False)
     _drive(s, 20)

@@ -23,9 +23,10 @@ what each event triggers:
   ``odometry_missing_estimate``; :mod:`~graph_slam_backend.backend.stamp_gaps`).
 
 Outputs triggered by messages are coalesced: at most one publication per
-:attr:`SessionConfig.publish_min_interval_s` and, with a measured publication time, at
-most :attr:`SessionConfig.publish_max_duty` of the time; an optimization, a reset or a
-resume makes them due at once.  The caller asks :meth:`Session.outputs_due` /
+:attr:`SessionConfig.publish_min_interval_s` and, with a measured publication time and
+size, at most :attr:`SessionConfig.publish_max_duty` of the time and
+:attr:`SessionConfig.publish_max_bytes_per_s`; an optimization, a reset or a resume makes
+them due at once.  The caller asks :meth:`Session.outputs_due` /
 :meth:`Session.wait_ns`, publishes what :meth:`Session.take_outputs` returns and reports
 it with :meth:`Session.published`.
 
@@ -50,7 +51,6 @@ from graph_slam_backend.backend.facade import (
     OptimizationSummary,
 )
 from graph_slam_backend.backend.output_pacing import (
-    PUBLISH_MAX_DUTY,
     PUBLISH_MIN_INTERVAL_S,
     Outputs,
     SessionConfig,
@@ -64,7 +64,6 @@ from graph_slam_backend.validation.reasons import Reason
 __all__ = [
     "LOOP_CLOSURE",
     "ODOMETRY",
-    "PUBLISH_MAX_DUTY",
     "PUBLISH_MIN_INTERVAL_S",
     "Outputs",
     "PreparedOptimization",
@@ -448,9 +447,15 @@ class Session:
         self._graph = self._pose = self._now = False
         return out
 
-    def published(self, began_ns: int, took_ns: int = 0) -> None:
-        """Record outputs published at ``began_ns`` that took ``took_ns`` to build and send."""
-        spacing = max(self._interval_ns, int(took_ns / self.config.publish_max_duty))
+    def published(self, began_ns: int, took_ns: int = 0, size_bytes: int = 0) -> None:
+        """Record outputs published at ``began_ns`` that took ``took_ns`` to build and send.
+
+        ``size_bytes``: what went on the wire; the next coalesced outputs wait for the
+        interval, the duty and the byte rate of :class:`SessionConfig`, whichever is longest.
+        """
+        cfg = self.config
+        spacing = max(self._interval_ns, int(took_ns / cfg.publish_max_duty),
+                      int(size_bytes / cfg.publish_max_bytes_per_s * _NS))
         self._next_publish = began_ns + spacing
 
     # ----------------------------------------------------------------- counters

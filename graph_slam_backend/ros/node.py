@@ -26,7 +26,9 @@ Subscriptions (types, QoS, drains, QoS and type warnings and lost-message counti
 Publications (all in ``map_frame``):
 
 * ``optimized_path`` (``nav_msgs/Path``; reliable, transient local, depth 1): keyframe
-  poses, after every optimization and on new keyframes.
+  poses, after every optimization and on new keyframes (paced by
+  :mod:`~graph_slam_backend.backend.output_pacing`; sent as CDR bytes,
+  :mod:`msg_adapters.serialized`).
 * ``corrected_pose`` (``PoseWithCovarianceStamped``): one per odometry message (at most
   ``corrected_pose_max_rate``), in the map with the marginal covariance of its keyframe
   carried forward.

@@ -33,7 +33,8 @@ class Publishers:
     Attributes
     ----------
     path, markers, pose, map_to_odom
-        ``optimized_path``, ``graph_markers``, ``corrected_pose``, ``map_to_odom``.
+        ``optimized_path``, ``graph_markers``, ``corrected_pose``, ``map_to_odom``; the
+        first two are handed CDR bytes of their type (``rclpy`` publishes them as they are).
     tf_broadcaster
         ``tf2_ros.TransformBroadcaster`` (``sendTransform``), or ``None``.
     """
@@ -109,17 +110,17 @@ class OutputPublisher:
         self._monotonic = monotonic
         self.stamps = TransformStamps()
 
-    def publish(self, outputs: Outputs) -> None:
+    def publish(self, outputs: Outputs) -> int:
         """Copy the outputs under the lock, build and publish the messages without it.
 
         ``map_to_odom`` goes with :attr:`Outputs.graph` and :attr:`Outputs.pose`; the
-        per-message :attr:`Outputs.poses` are published alone.
+        per-message :attr:`Outputs.poses` are published alone.  Returns the bytes of the
+        path and markers sent (0 without :attr:`Outputs.graph`), for the pacing.
         """
         graph, pose = outputs.graph, outputs.pose
         for corrected in outputs.poses:
             self._publish_pose(corrected)
-        if graph or pose:
-            self._publish_graph(graph, pose)
+        return self._publish_graph(graph, pose) if graph or pose else 0
 
     def publish_transform(self) -> None:
         """Publish ``map_to_odom`` (and ``/tf``) alone: the periodic republication."""
@@ -131,7 +132,7 @@ class OutputPublisher:
             corrected.pose, corrected.covariance,
         ))
 
-    def _publish_graph(self, graph: bool, pose: bool) -> None:
+    def _publish_graph(self, graph: bool, pose: bool) -> int:
         with self._lock:
             backend = self._session.backend
             cfg = backend.config
@@ -148,15 +149,18 @@ class OutputPublisher:
             arrival = self._arrival()
             since = 0.0 if arrival is None else self._monotonic() - arrival
             tf_stamp = self.stamps.stamp(stamp, since, self._timeout())
-        types, pubs = self._types, self._pubs
+        types, pubs, size = self._types, self._pubs, 0
         if graph:
-            pubs.path.publish(
-                msg_adapters.make_path(types, stamp, cfg.map_frame, kf_stamps, kf_poses)
-            )
-            pubs.markers.publish(msg_adapters.make_marker_array(
+            # CDR bytes built with numpy (msg_adapters.serialized): at 100k keyframes the
+            # message objects took 2.3 s to build and serialize, the bytes 25 ms.
+            path = msg_adapters.encode_path(stamp, cfg.map_frame, kf_stamps, kf_poses)
+            pubs.path.publish(path)
+            markers = msg_adapters.encode_marker_array(
                 types, stamp, cfg.map_frame, segments.positions, segments.odometry,
                 segments.loops, segments.rejected,
-            ))
+            )
+            pubs.markers.publish(markers)
+            size = len(path) + len(markers)
         if corrected is not None:
             self._publish_pose(corrected)
         transform = msg_adapters.make_transform_stamped(
@@ -165,3 +169,4 @@ class OutputPublisher:
         pubs.map_to_odom.publish(transform)
         if pubs.tf_broadcaster is not None and self._publish_tf():
             pubs.tf_broadcaster.sendTransform(transform)
+        return size

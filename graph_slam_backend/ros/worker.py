@@ -33,7 +33,8 @@ class Worker:
     session, lock
         The driver and the lock that guards it.
     publish
-        Publishes the outputs (:meth:`~graph_slam_backend.ros.outputs.OutputPublisher.publish`).
+        Publishes the outputs and returns the bytes of the path and markers sent
+        (:meth:`~graph_slam_backend.ros.outputs.OutputPublisher.publish`; ``None``: 0).
     autosave
         Saves if the graph changed (called on the worker thread).
     wake_executor
@@ -47,7 +48,7 @@ class Worker:
     """
 
     def __init__(
-        self, session: Session, lock: threading.Lock, publish: Callable[[Outputs], None],
+        self, session: Session, lock: threading.Lock, publish: Callable[[Outputs], int | None],
         autosave: Callable[[], Any], wake_executor: Callable[[], None], logger: Any,
         running: Callable[[], bool], clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
@@ -130,11 +131,11 @@ class Worker:
                     outputs = self._session.take_outputs(self._clock_ns())
                 if outputs:
                     began = self._clock_ns()
-                    self._publish(outputs)
+                    size = self._publish(outputs)
                     took = self._clock_ns() - began
                     if outputs.graph or outputs.pose:  # not the per-message poses alone
                         with self._lock:
-                            self._session.published(began, took)
+                            self._session.published(began, took, size or 0)
                 if save:
                     self._autosave()
             except Exception as exc:
