@@ -422,12 +422,13 @@ class Session:
             return False
         return self._now or self._next_publish is None or now_ns >= self._next_publish
 
-    def wait_ns(self, now_ns: int) -> int | None:
+    def wait_ns(self, now_ns: int, optimization: bool = True) -> int | None:
         """Nanoseconds until something is due: 0 now, ``None`` when nothing is pending.
 
-        Due: a requested optimization, or pending outputs whose interval is over.
+        Due: a requested optimization (not with ``optimization=False``: the outputs alone),
+        or pending outputs whose interval is over.
         """
-        if self._optimize or self.outputs_due(now_ns) or len(self._poses):
+        if (optimization and self._optimize) or self.outputs_due(now_ns) or len(self._poses):
             return 0
         if self._graph or self._pose:
             return max(1, self._next_publish - now_ns)
@@ -484,9 +485,8 @@ class Session:
     def stats(self) -> dict[str, Any]:
         """Return :meth:`counters` plus the graph size, as in ``~/stats`` and ``summary.json``.
 
-        The graph size is ``keyframes``, ``edges``, ``pending_closures`` and
-        ``needs_optimization``; ``optimization_run_ms`` the optimizations' wall times
-        (:class:`~graph_slam_backend.backend.run_times.RunTimes`).
+        The size: ``keyframes``, ``edges``, ``pending_closures``, ``needs_optimization``;
+        ``optimization_run_ms``: wall times (:class:`~.run_times.RunTimes`).
         """
         b = self.backend
         out: dict[str, Any] = self.counters()

@@ -51,7 +51,8 @@ One :class:`~rclpy.executors.SingleThreadedExecutor` runs every ROS callback, in
 odometry is never reordered; each input callback also takes the messages already queued
 on its subscription (``take_message``, up to :data:`ODOMETRY_DRAIN_BATCH`), which raised
 the intake from 2-5 kHz to about 20 kHz on 2 cores.  The solver and the outputs run on
-the :class:`~graph_slam_backend.ros.worker.Worker` thread; the back-end lock is held only to
+the two :class:`~graph_slam_backend.ros.worker.Worker` threads, so no output waits for a solve
+(counted in ``~/stats`` as ``optimization_lag_ms``); the back-end lock is held only to
 hand a message to the session, to copy a snapshot, to apply a result, to copy outputs.
 ``~/optimize`` is a coroutine in its own reentrant callback group awaiting the worker.
 Timers and coalescing run on the steady clock; output stamps come from the message stamps.

@@ -363,7 +363,9 @@ class NodeCore:
         ``odometry_callback_seconds`` (time spent in odometry callbacks, in total) and
         ``last_odometry_callback_monotonic`` (``time.monotonic()`` at the end of the
         latest one; comparable between processes on one machine), for intake benchmarks;
-        ``active``: whether the inputs are subscribed (a managed node's state).
+        ``active``: whether the inputs are subscribed (a managed node's state);
+        ``optimization_lag_ms``: the optimizations during which outputs were published
+        ahead of their result (:attr:`~graph_slam_backend.ros.worker.Worker.lag`).
         """
         with self._lock:
             out = self._session.stats()
@@ -371,6 +373,8 @@ class NodeCore:
         out["odometry_callback_seconds"], out["last_odometry_callback_monotonic"] = (
             self._odometry_timing)
         out.update(self._health.stats(), **self._graph_file.counts, active=self.active)
+        if self._worker is not None:  # runs during which outputs went out ahead of the result
+            out["optimization_lag_ms"] = self._worker.lag.as_dict()
         out.update({f"service_calls_{name}": n for name, n in self._service_calls.items()})
         if self._inputs is not None:
             out.update(self._inputs.stats())

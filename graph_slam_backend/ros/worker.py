@@ -1,15 +1,23 @@
-"""The node's worker thread: optimizations off the lock, outputs, autosave (rclpy-free).
+"""The node's worker threads: optimizations off the lock, outputs, autosave (rclpy-free).
 
-The worker waits until the :class:`~graph_slam_backend.backend.session.Session` has
-something due (a timer-requested optimization, outputs whose coalescing interval is over,
-outputs requested at once), an ``~/optimize`` future, an autosave, or the stop.  Then it
-optimizes (snapshot under the lock, :func:`~graph_slam_backend.backend.facade.run_optimization`
-without it, result applied under it), publishes the pending outputs, saves, and completes
-the ``~/optimize`` futures after publishing (so the caller's next read sees the new path),
-waking the executor.
+Two threads, so that no output waits for a solve:
 
-Lock order: ``_wake`` may be held while taking the back-end lock, never the reverse (the
-callbacks release the back-end lock before :meth:`Worker.notify`).
+* ``optimizer`` waits for a timer-requested optimization or an ``~/optimize`` future,
+  optimizes (snapshot under the lock,
+  :func:`~graph_slam_backend.backend.facade.run_optimization` without it, result applied
+  under it), publishes the result at once and completes the futures after that (so the
+  caller's next read sees the new path), waking the executor.
+* ``publisher`` waits until the :class:`~graph_slam_backend.backend.session.Session` has
+  outputs due (the per-message ``corrected_pose``, outputs whose coalescing interval is
+  over), an autosave, or the stop, and publishes or saves, while a solve runs too: then the
+  graph outputs hold the last applied estimate with the keyframes since placed by odometry
+  (never an estimate worse than the last one published), and the run is counted as
+  *lagging* (:attr:`Worker.lag`, ``optimization_lag_ms`` in ``~/stats``: how often and for
+  how long the published map trailed the exact one).
+
+One publication at a time (both threads publish). Lock order: ``_wake`` may be held while
+taking the back-end lock, never the reverse (the callbacks release the back-end lock before
+:meth:`Worker.notify`); the publication lock is taken before the back-end lock.
 """
 
 from __future__ import annotations
@@ -20,13 +28,14 @@ from collections.abc import Callable
 from typing import Any
 
 from graph_slam_backend.backend.facade import OptimizationSummary, run_optimization
+from graph_slam_backend.backend.run_times import RunTimes
 from graph_slam_backend.backend.session import Outputs, Session, StaleOptimization
 
 __all__ = ["Worker", "describe"]
 
 
 class Worker:
-    """The worker thread of the node (see the module docstring).
+    """The worker threads of the node (see the module docstring).
 
     Parameters
     ----------
@@ -45,6 +54,12 @@ class Worker:
         False once ROS shuts down (errors are then expected and not logged).
     clock_ns
         The session's clock (monotonic nanoseconds).
+
+    Attributes
+    ----------
+    lag
+        Wall times (ms) of the optimizations during which outputs went out ahead of their
+        result.
     """
 
     def __init__(
@@ -61,83 +76,75 @@ class Worker:
         self._running = running
         self._clock_ns = clock_ns
         self._wake = threading.Condition()
+        self._publishing = threading.Lock()
         self._futures: list[Any] = []
         self._save = False
         self._stop = False
-        self._thread: threading.Thread | None = None
+        self._solving = False  # a solve is running ...
+        self._ahead = False  # ... and outputs went out before its result
+        self.lag = RunTimes()
+        self._threads: list[threading.Thread] = []
 
     # ----------------------------------------------------------------- requests
     def start(self) -> None:
-        """Start the thread (daemon, named ``optimizer``)."""
-        self._thread = threading.Thread(target=self._run, name="optimizer", daemon=True)
-        self._thread.start()
+        """Start the threads (daemons, named ``optimizer`` and ``publisher``)."""
+        for name, target in (("optimizer", self._solve_loop), ("publisher", self._output_loop)):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            self._threads.append(thread)
+            thread.start()
 
     def notify(self) -> None:
         """Tell the worker the session has news (call without holding the back-end lock)."""
         with self._wake:
-            self._wake.notify()
+            self._wake.notify_all()
 
     def submit(self, future: Any) -> None:
         """Optimize now (forced) and complete ``future`` with the summary or the error."""
         with self._wake:
             self._futures.append(future)
-            self._wake.notify()
+            self._wake.notify_all()
 
     def request_save(self) -> None:
         """Autosave (if the graph changed)."""
         with self._wake:
             self._save = True
-            self._wake.notify()
+            self._wake.notify_all()
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Stop the thread and wait for it (not from the worker itself)."""
+        """Stop the threads and wait for them (not from a worker thread)."""
         with self._wake:
             self._stop = True
-            self._wake.notify()
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join(timeout=timeout)
+            self._wake.notify_all()
+        for thread in self._threads:
+            if thread is not threading.current_thread():
+                thread.join(timeout=timeout)
 
-    # ----------------------------------------------------------------- the thread
-    def _wait(self) -> tuple[list[Any], bool] | None:
-        """Block until work is due: ``(futures, save)``, or ``None`` to stop."""
+    # ----------------------------------------------------------------- optimizer
+    def _wait_optimization(self) -> list[Any] | None:
+        """Block until a solve is due: the futures to complete, or ``None`` to stop."""
         with self._wake:
-            while True:
-                if self._stop:
-                    return None
-                if self._futures or self._save:
+            while not self._stop:
+                if self._futures:
                     break
                 with self._lock:
-                    wait = self._session.wait_ns(self._clock_ns())
-                if wait == 0:
-                    break
-                self._wake.wait(None if wait is None else wait / 1e9)
+                    if self._session.optimization_requested:
+                        break
+                self._wake.wait()
+            else:
+                return None
             futures, self._futures = self._futures, []
-            save, self._save = self._save, False
-        return futures, save
+        return futures
 
-    def _run(self) -> None:
+    def _solve_loop(self) -> None:
         while True:
-            work = self._wait()
-            if work is None:
+            futures = self._wait_optimization()
+            if futures is None:
                 return
-            futures, save = work
             summary: OptimizationSummary | Exception | None = None
             try:
                 summary = self._optimize(force=bool(futures))
-                with self._lock:
-                    if summary is not None:  # a run (even a failed one) publishes at once
-                        self._session.request_outputs(now=True)
-                    outputs = self._session.take_outputs(self._clock_ns())
-                if outputs:
-                    began = self._clock_ns()
-                    size = self._publish(outputs)
-                    took = self._clock_ns() - began
-                    if outputs.graph or outputs.pose:  # not the per-message poses alone
-                        with self._lock:
-                            self._session.published(began, took, size or 0)
-                if save:
-                    self._autosave()
+                if summary is not None:  # a run (even a failed one) publishes at once
+                    self._publish_due()
             except Exception as exc:
                 if not self._running():
                     return  # shutting down: publishers are gone
@@ -152,18 +159,72 @@ class Worker:
         """One optimization if due: snapshot under the lock, solve without it, apply under it."""
         with self._lock:
             prepared = self._session.prepare_optimization(force)
-        if prepared is None:
-            return None
+            if prepared is None:
+                return None
+            self._solving, self._ahead = True, False
+        began = self._clock_ns()
         try:
             result = run_optimization(prepared.snapshot)
         except Exception as exc:
             self._logger.error(f"optimization raised: {exc!r}")
             return exc
+        finally:
+            with self._lock:
+                self._solving = False
+                if self._ahead:
+                    self.lag.add((self._clock_ns() - began) / 1e6)
         with self._lock:
             try:
                 return self._session.apply_optimization(prepared, result)
             except StaleOptimization as exc:
                 return exc
+
+    # ----------------------------------------------------------------- publisher
+    def _wait_outputs(self) -> bool | None:
+        """Block until outputs are due or a save is asked: whether to save; ``None``: stop."""
+        with self._wake:
+            while not self._stop:
+                if self._save:
+                    break
+                with self._lock:
+                    wait = self._session.wait_ns(self._clock_ns(), optimization=False)
+                if wait == 0:
+                    break
+                self._wake.wait(None if wait is None else wait / 1e9)
+            else:
+                return None
+            save, self._save = self._save, False
+        return save
+
+    def _output_loop(self) -> None:
+        while True:
+            save = self._wait_outputs()
+            if save is None:
+                return
+            try:
+                self._publish_due()
+                if save:
+                    self._autosave()
+            except Exception as exc:
+                if not self._running():
+                    return
+                self._logger.error(f"worker: {exc!r}")
+
+    def _publish_due(self) -> None:
+        """Publish the outputs the session has due, and report them to its pacing."""
+        with self._publishing:
+            with self._lock:
+                outputs = self._session.take_outputs(self._clock_ns())
+                if outputs.graph or outputs.pose:
+                    self._ahead = self._ahead or self._solving
+            if not outputs:
+                return
+            began = self._clock_ns()
+            size = self._publish(outputs)
+            took = self._clock_ns() - began
+            if outputs.graph or outputs.pose:  # not the per-message poses alone
+                with self._lock:
+                    self._session.published(began, took, size or 0)
 
 
 def describe(summary: OptimizationSummary) -> str:
