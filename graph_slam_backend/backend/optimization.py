@@ -106,7 +106,7 @@ def run_optimization(
     try:
         if snapshot.incremental is not None:
             screened = screen_closures(graph, snapshot.new_closures, snapshot.max_error,
-                                       snapshot.verify)
+                                       snapshot.verify, snapshot.incremental.smoother)
             return run_incremental(snapshot.incremental, *screened)
         return gated_optimize(graph, config, snapshot.new_closures, snapshot.max_error,
                               snapshot.verify)

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -71,6 +72,10 @@ from graph_slam_backend.solver.residuals import (
     errors_se3,
     weighted_squares,
 )
+from graph_slam_backend.solver.tree_marginals import screen_pair_covariances
+
+if TYPE_CHECKING:
+    from graph_slam_backend.solver.incremental import IncrementalSmoother
 
 __all__ = ["SCREEN_FACTOR", "GatedOptimizationResult", "edge_distances", "gated_optimize",
            "screen_closures"]
@@ -151,7 +156,8 @@ def edge_distances(graph: PoseGraph, poses: np.ndarray, edges: np.ndarray,
 
 
 def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
-                    verify: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                    verify: bool = True, smoother: IncrementalSmoother | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """Return the candidates clearly refuted by the estimate they would join, and their scores.
 
     At ``graph``'s estimate (the last optimum, the keyframes since placed by odometry: the
@@ -167,6 +173,13 @@ def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
     more on the helix stream, and testing every true one cost city10000 half its time.
     Nothing is screened without ``verify`` or with the gate off.
 
+    With the incremental ``smoother`` that holds ``graph``'s prefix (the incremental
+    optimizer's tick), the covariances come from its Bayes tree, the new keyframes hung
+    from it through their odometry (:mod:`~graph_slam_backend.solver.tree_marginals`: two
+    walks up the tree per closure, no factorization, no graph copy); when the tree cannot
+    give them exactly, and in the batch gate, from a factorization of the graph without
+    the candidates (:func:`~graph_slam_backend.solver.marginals.pair_covariances`).
+
     Returns
     -------
     tuple of numpy.ndarray
@@ -180,9 +193,12 @@ def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
     far = candidates[edge_distances(graph, graph.poses, candidates) > SCREEN_FROM * max_error]
     if not far.size:
         return empty
-    without, _ = _without(graph, candidates)
-    score = innovation_distances(without, graph.poses, graph.edge_i[far], graph.edge_j[far],
-                                 graph.measurements[far], graph.information[far])
+    ends = graph.edge_i[far], graph.edge_j[far]
+    joint = None if smoother is None else screen_pair_covariances(smoother, graph,
+                                                                   candidates, *ends)
+    without = graph if joint is not None else _without(graph, candidates)[0]
+    score = innovation_distances(without, graph.poses, *ends, graph.measurements[far],
+                                 graph.information[far], joint)
     bad = score > bound
     return far[bad], score[bad]
 

@@ -179,6 +179,11 @@ class IncrementalSmoother:
         return self._enabled.view()
 
     @property
+    def pending(self) -> bool:
+        """Whether poses or edges changed since the last elimination (the tree is behind)."""
+        return bool(self._marked.view().any())
+
+    @property
     def weights(self) -> np.ndarray:
         """Per edge, the robust-kernel weight its linearization used."""
         return self._weights.view()
@@ -296,10 +301,6 @@ class IncrementalSmoother:
         """Return a mask over poses: free, with a ``delta`` component above ``threshold``."""
         return (np.abs(self.delta).max(axis=1, initial=0.0) > threshold) & ~self.fixed
 
-    def _over_threshold(self, threshold: float) -> int:
-        """Return how many poses have a ``delta`` component above ``threshold``."""
-        return int(self._over(threshold).sum())
-
     def _relinearize(self, count_limit: int, threshold: float) -> int:
         """Move ``theta`` of the poses whose ``delta`` exceeds ``threshold``; mark them."""
         over = np.flatnonzero(self._over(threshold))
@@ -378,7 +379,7 @@ class IncrementalSmoother:
         for round_ in range(max(cfg.max_rounds, 1)):
             began = time.perf_counter()
             if round_ and (began - start + longest > cfg.time_budget
-                           or self._over_threshold(threshold)
+                           or int(self._over(threshold).sum())
                            <= cfg.more_rounds_above * max(self._new_poses.size, 1)):
                 break
             squares = self.squared_errors(self.estimate())

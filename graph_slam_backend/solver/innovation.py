@@ -15,7 +15,7 @@ claims a place the map can refute: ``D`` is large.
 
 :func:`innovation_distances` returns ``sqrt(D)`` (a Mahalanobis distance, the unit of the
 consistency gate's ``max_error``).  Pure numpy and scipy; one factorization of the graph's
-information per call, ``2 d`` solves per closure.
+information per call, ``2 d`` solves per closure (none when the caller gives ``S``).
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ __all__ = ["innovation_distances"]
 
 def innovation_distances(graph: PoseGraph, poses: np.ndarray, edge_i: np.ndarray,
                          edge_j: np.ndarray, measurements: np.ndarray,
-                         information: np.ndarray) -> np.ndarray:
+                         information: np.ndarray, joint: np.ndarray | None = None
+                         ) -> np.ndarray:
     """Return ``sqrt(D)`` (module docstring) of closures not in ``graph``, at ``poses``.
 
     Parameters
@@ -43,6 +44,10 @@ def innovation_distances(graph: PoseGraph, poses: np.ndarray, edge_i: np.ndarray
         the module docstring says).
     edge_i, edge_j, measurements, information
         The closures, ``(K,)``, ``(K,)``, ``(K, pose_size)``, ``(K, d, d)``.
+    joint
+        ``S`` of the closures' pose pairs, ``(K, 2d, 2d)``, when the caller has it (the
+        Bayes tree's, :mod:`~graph_slam_backend.solver.tree_marginals`); default: from a
+        factorization of ``graph`` at ``poses``.
 
     Returns
     -------
@@ -55,14 +60,15 @@ def innovation_distances(graph: PoseGraph, poses: np.ndarray, edge_i: np.ndarray
     if not edge_i.size:
         return np.zeros(0)
     poses = np.asarray(poses, float)
-    work = graph
-    if not np.array_equal(graph.poses, poses):  # the marginals are taken at ``poses``
-        work = graph.copy()
-        work.set_poses(poses)
+    if joint is None:
+        work = graph
+        if not np.array_equal(graph.poses, poses):  # the marginals are taken at ``poses``
+            work = graph.copy()
+            work.set_poses(poses)
+        joint = pair_covariances(work, edge_i, edge_j)
     e, a, b = edge_terms(graph.dim, poses, edge_i, edge_j, np.asarray(measurements, float),
                          True)
     jac = np.concatenate([a, b], axis=2)  # (K, d, 2d)
-    joint = pair_covariances(work, edge_i, edge_j)
     with np.errstate(invalid="ignore", over="ignore"):
         s = np.linalg.inv(np.asarray(information, float)) + jac @ joint @ np.swapaxes(jac, 1, 2)
         s = 0.5 * (s + np.swapaxes(s, 1, 2))
