@@ -7,9 +7,10 @@ solve ``L y = E_a`` is non-zero only on the cliques from ``a``'s clique up to th
 clique's ``L21`` reaches only its separator, which lies in its ancestors), so a pair's
 ``2d x 2d`` joint covariance costs two walks up the tree, never a factorization:
 :func:`tree_pair_covariances` solves the columns of every pose asked for at once, clique by
-clique over the union of their paths (a Python loop over those cliques only: 4-25 on the
-10k-keyframe 3D scale drive, whose tree is at most 11 cliques deep), each step one
-triangular solve and one product over the columns whose path passes there.
+clique over the union of their paths (a Python loop over those cliques only: 2-35, median
+10, per screened tick of the 10k-keyframe 3D scale drive, whose tree is at most 18 cliques
+deep), each step one triangular solve and one product over the columns whose path passes
+there.
 
 What it is the covariance of
 ----------------------------
