@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from graph_slam_backend.solver.cvxopt_csc import spmatrix_from_csc
 from graph_slam_backend.solver.linear_system import SparsityPattern
 from graph_slam_backend.solver.ordering import minimum_degree
 
@@ -122,9 +123,12 @@ class CholmodCholesky(SparseCholesky):
                 complex_values: bool = False) -> None:
         """Build the cvxopt matrix of the lower triangle once and run the symbolic analysis.
 
-        The lower triangle's triplets are passed in CSC order, so cvxopt stores the values in
-        the order given and every ``factorize`` is one gather. With ``ordering`` CHOLMOD uses
-        it as its only method (``nmethods=1``); without it CHOLMOD runs its own AMD.
+        The lower triangle's CSC arrays go straight into a cvxopt matrix
+        (:mod:`~graph_slam_backend.solver.cvxopt_csc`), and every ``factorize`` gathers the
+        values into it in place; without cvxopt's C API the triplets are passed in CSC order
+        (cvxopt then stores the values in the order given) and each ``factorize`` sets them.
+        With ``ordering`` CHOLMOD uses it as its only method (``nmethods=1``); without it
+        CHOLMOD runs its own AMD.
         """
         cvxopt = self._cvxopt
         n = pattern.num_vars
@@ -133,11 +137,17 @@ class CholmodCholesky(SparseCholesky):
         if n == 0:
             return
         cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr))
-        self._lower = np.flatnonzero(pattern.indices >= cols)
+        self._lower = np.flatnonzero(pattern.indices >= cols)  # sorted positions
         rows_l = pattern.indices[self._lower].astype(np.int64)
-        self._matrix = cvxopt.spmatrix(0.0, cvxopt.matrix(rows_l),
-                                       cvxopt.matrix(cols[self._lower]), (n, n),
-                                       "z" if complex_values else "d")
+        indptr_l = np.searchsorted(self._lower, pattern.indptr).astype(np.int64)
+        made = spmatrix_from_csc(n, n, indptr_l, rows_l, complex_values)
+        if made is None:  # cvxopt's C API not usable: its triplet constructor
+            self._values = None
+            self._matrix = cvxopt.spmatrix(0.0, cvxopt.matrix(rows_l),
+                                           cvxopt.matrix(cols[self._lower]), (n, n),
+                                           "z" if complex_values else "d")
+        else:
+            self._matrix, self._values = made
         options = self._cholmod.options
         options["supernodal"] = 2
         if ordering is None:
@@ -154,7 +164,10 @@ class CholmodCholesky(SparseCholesky):
         """Numeric Cholesky with the stored symbolic analysis."""
         if self._n == 0:
             return
-        self._matrix.V = self._cvxopt.matrix(data[self._lower])
+        if self._values is None:
+            self._matrix.V = self._cvxopt.matrix(data[self._lower])
+        else:
+            np.take(data, self._lower, out=self._values)
         try:
             self._cholmod.numeric(self._matrix, self._factor)
         except ArithmeticError as exc:

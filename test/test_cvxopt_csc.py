@@ -1,0 +1,97 @@
+"""CHOLMOD's matrix made from CSC arrays through cvxopt's C API."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.solver import cvxopt_csc
+from graph_slam_backend.solver.linear_solvers import CholmodCholesky, cholmod_available
+from graph_slam_backend.solver.linear_system import (
+    block_structure,
+    edge_blocks,
+    expand_pattern,
+    fill,
+)
+from graph_slam_backend.solver.optimizer import gauge_fixed
+from graph_slam_backend.solver.ordering import expand_ordering, node_ordering
+from graph_slam_backend.solver.residuals import linearize
+
+needs_cvxopt = pytest.mark.skipif(not cholmod_available(), reason="cvxopt not installed")
+
+
+def _system(scenario: str = "helix", num_poses: int = 120):
+    graph = simulate(SimulationConfig(scenario=scenario, num_poses=num_poses, seed=3)).graph
+    blocks = block_structure(graph.edge_i, graph.edge_j, gauge_fixed(graph))
+    pattern = expand_pattern(blocks, graph.tangent_size)
+    errors, a, b = linearize(graph)
+    h_data, grad = fill(pattern, *edge_blocks(a, b, graph.information, errors))
+    return blocks, pattern, h_data, grad
+
+
+@needs_cvxopt
+@pytest.mark.parametrize("complex_values", [False, True])
+def test_matrix_from_csc_is_the_triplet_one(complex_values):
+    import cvxopt
+
+    rng = np.random.default_rng(0)
+    dense = np.tril(rng.random((40, 30)) < 0.2)
+    dense[[0, 5], :] = False  # empty rows; column 3 empty below
+    dense[:, 3] = False
+    rows, cols = np.nonzero(dense.T)[::-1]  # column-major, rows sorted in each column
+    indptr = np.concatenate([[0], np.cumsum(dense.sum(0))])
+    made = cvxopt_csc.spmatrix_from_csc(40, 30, indptr, rows, complex_values)
+    assert made is not None
+    matrix, values = made
+    assert values.shape == (rows.size,) and not values.any()
+    data = rng.random(rows.size) + (1j * rng.random(rows.size) if complex_values else 0.0)
+    values[:] = data
+    tc = "z" if complex_values else "d"
+    reference = cvxopt.spmatrix(cvxopt.matrix(data), cvxopt.matrix(rows), cvxopt.matrix(cols),
+                                (40, 30), tc)
+    assert matrix.size == (40, 30) and matrix.typecode == tc
+    for ours, theirs in zip(matrix.CCS, reference.CCS, strict=True):
+        assert np.array_equal(np.asarray(ours), np.asarray(theirs))
+    del matrix  # the values keep the matrix alive
+    values[0] = 7.0
+    assert values.base.matrix.CCS[2][0] == 7.0
+
+
+@needs_cvxopt
+def test_empty_matrix_from_csc():
+    matrix, values = cvxopt_csc.spmatrix_from_csc(3, 3, np.zeros(4, np.int64),
+                                                  np.zeros(0, np.int64))
+    assert matrix.size == (3, 3) and values.size == 0 and len(matrix.V) == 0
+
+
+@needs_cvxopt
+def test_cholmod_with_and_without_the_csc_matrix_agree(monkeypatch):
+    blocks, pattern, h_data, grad = _system()
+    order = expand_ordering(node_ordering(blocks), 6)
+    fast = CholmodCholesky()
+    fast.analyze(pattern, order)
+    assert fast._values is not None
+    fast.factorize(h_data)
+    monkeypatch.setitem(cvxopt_csc._state, "new", None)  # as if the C API were unusable
+    assert not cvxopt_csc.fast_path_available()
+    slow = CholmodCholesky()
+    slow.analyze(pattern, order)
+    assert slow._values is None
+    slow.factorize(h_data)
+    for ours, theirs in zip(fast._matrix.CCS, slow._matrix.CCS, strict=True):
+        assert np.array_equal(np.asarray(ours), np.asarray(theirs))
+    assert np.array_equal(fast.solve(-grad), slow.solve(-grad))
+    # New values go into the same matrix: a second factorization sees them.
+    fast.factorize(2.0 * h_data)
+    assert np.allclose(fast.solve(-grad), 0.5 * slow.solve(-grad), rtol=1e-9, atol=0.0)
+
+
+def test_a_failing_self_check_turns_the_fast_path_off(monkeypatch):
+    monkeypatch.delitem(cvxopt_csc._state, "new", raising=False)
+    monkeypatch.setattr(cvxopt_csc, "_self_check", lambda new: False)
+    assert cvxopt_csc.spmatrix_from_csc(1, 1, np.array([0, 1]), np.array([0])) is None
+    monkeypatch.delitem(cvxopt_csc._state, "new")
+    monkeypatch.setattr(cvxopt_csc, "_new_function", lambda: None)
+    assert not cvxopt_csc.fast_path_available()
+
