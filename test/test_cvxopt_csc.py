@@ -1,12 +1,15 @@
-"""CHOLMOD's matrix made from CSC arrays through cvxopt's C API."""
+"""CHOLMOD's matrix made from CSC arrays (cvxopt's C API), and glibc's malloc thresholds."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
-from graph_slam_backend.solver import cvxopt_csc
+from graph_slam_backend.solver import allocator, cvxopt_csc
 from graph_slam_backend.solver.linear_solvers import CholmodCholesky, cholmod_available
 from graph_slam_backend.solver.linear_system import (
     block_structure,
@@ -95,3 +98,18 @@ def test_a_failing_self_check_turns_the_fast_path_off(monkeypatch):
     monkeypatch.setattr(cvxopt_csc, "_new_function", lambda: None)
     assert not cvxopt_csc.fast_path_available()
 
+
+def test_tune_allocator_sets_glibc_thresholds_once_and_leaves_user_settings():
+    script = ("import os, sys; from graph_slam_backend.solver import allocator as a; "
+              "print(a.tune_allocator()); print(a.tune_allocator() is a._done[0])")
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": ":".join(sys.path)}
+    said = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, check=True).stdout.splitlines()
+    if allocator._mallopt() is not None:
+        assert said[0] == "malloc: mmap threshold 32 MiB, trim threshold 64 MiB"
+    else:
+        assert "left as they are" in said[0]
+    assert said[1] == "True"
+    user = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          env=dict(env, MALLOC_TRIM_THRESHOLD_="1000000"), check=True)
+    assert user.stdout.splitlines()[0] == "malloc left as set by MALLOC_TRIM_THRESHOLD_"
