@@ -63,6 +63,7 @@ STAGES = [
     (optimizer, "retract", "retract"),
     (initialization, "rotation_problem", "chordal: problems and projection"),
     (initialization, "translation_problem", "chordal: problems and projection"),
+    (initialization, "translation_laplacian_problem", "chordal: problems and projection"),
     (initialization, "rotations_from", "chordal: problems and projection"),
     (initialization, "planar_chordal", "chordal: problems and projection"),
     (initialization, "hessian_values", "chordal: blocks and fill"),

@@ -10,6 +10,12 @@ the rotations) sparse solves. This is the known cure for initial guesses from wh
 Gauss-Newton diverges (torus, cubicle, sphere with big noise). :meth:`LinearStage.solve`
 accepts per-edge weights, for reweighting schemes over these convex stages.
 
+In 3D, when every edge's translation information is ``s I`` (sphere2500, torus3d,
+smallgrid3d), the translations are solved over the pose graph's ``N x N`` weighted Laplacian
+with the three coordinates as right sides (:class:`SpatialStage`): sphere2500's second
+``d = 3`` factorization (8-9 ms) becomes a ``d = 1`` analysis and factorization of about
+2 ms.
+
 In 2D both stages run in complex form over the pose graph's own ``N x N`` pattern
 (:class:`PlanarStage`, :mod:`~graph_slam_backend.solver.complex_stage`): the same systems,
 one analysis and two complex factorizations of about half the work of the real ones. The
@@ -50,8 +56,9 @@ class LinearProblem:
         ``(M, d, d)`` per edge.
     known : list of np.ndarray
         One ``(N, d)`` array per right side; its rows for fixed poses are their values.
-    offset : np.ndarray or None
-        ``c``, ``(M, d)`` (the same for every right side), or ``None`` for zero.
+    offset : np.ndarray, list of np.ndarray or None
+        ``c``, ``(M, d)``: the same for every right side, or a list with one per right side;
+        ``None`` for zero.
 
     """
 
@@ -59,7 +66,7 @@ class LinearProblem:
     b: np.ndarray
     information: np.ndarray
     known: list[np.ndarray]
-    offset: np.ndarray | None = None
+    offset: np.ndarray | list[np.ndarray] | None = None
 
 
 class LinearStage:
@@ -92,11 +99,13 @@ class LinearStage:
         a, b = problem.a, problem.b
         self.solver.factorize(hessian_values(pattern, a, b, problem.information, weights))
         known = [np.where(fixed[:, None], u0, 0.0) for u0 in problem.known]
+        offsets = (problem.offset if isinstance(problem.offset, list)
+                   else [problem.offset] * len(known))
         grads = []
-        for u0 in known:
+        for u0, offset in zip(known, offsets, strict=True):
             e0 = (a @ u0[graph.edge_i][:, :, None] + b @ u0[graph.edge_j][:, :, None])[..., 0]
-            if problem.offset is not None:
-                e0 = e0 + problem.offset
+            if offset is not None:
+                e0 = e0 + offset
             grads.append(gradient_values(pattern, a, b, problem.information, e0, weights))
         steps = self.solver.solve(-np.stack(grads, 1))
         return [u0 + expand_step(pattern, steps[:, k], graph.num_poses)
@@ -173,6 +182,22 @@ def translation_problem(graph: PoseGraph, rotations: np.ndarray) -> LinearProble
     return LinearProblem(-rot, rot, info, [graph.poses[:, :d]], offset)
 
 
+def translation_laplacian_problem(graph: PoseGraph, rotations: np.ndarray) -> LinearProblem:
+    """Return the 3D translation problem for isotropic information ``s I``, one unknown a pose.
+
+    With ``Omega = s I`` the error ``R_z^T (R_i^T (t_j - t_i) - t_z)`` weighs as
+    ``s |t_j - t_i - R_i t_z|^2``: the system is the pose graph's weighted Laplacian, the same
+    for each coordinate, so it is solved over ``N`` scalars with three right sides (the
+    coordinates), each with its own offset ``-(R_i t_z)_k``, instead of over ``3 N``.
+    """
+    m = graph.num_edges
+    ones = np.ones((m, 1, 1))
+    offset = -(rotations[graph.edge_i] @ graph.measurements[:, :3, None])[..., 0]
+    return LinearProblem(-ones, ones.copy(), graph.information[:, :1, :1].copy(),
+                         [graph.poses[:, k:k + 1] for k in range(3)],
+                         [offset[:, k:k + 1] for k in range(3)])
+
+
 def poses_from(graph: PoseGraph, fixed: np.ndarray, rotations: np.ndarray,
                translations: np.ndarray) -> np.ndarray:
     """Assemble poses from rotations and translations; fixed poses keep their values."""
@@ -211,6 +236,44 @@ class PlanarStage:
         return self._real
 
 
+class SpatialStage:
+    """The 3D chordal stages: ``d = 3`` for the rotations (and anisotropic translations).
+
+    With every edge's translation information isotropic the translations are solved over
+    the ``N x N`` Laplacian (:func:`translation_laplacian_problem`): a ``d = 1`` stage over
+    the same blocks and pose order, built on first use with a solver of its own (its
+    analysis and factorization cost a ninth and about a twentieth of the ``d = 3`` ones).
+    """
+
+    def __init__(self, graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
+                 blocks: BlockStructure | None = None, order: np.ndarray | None = None
+                 ) -> None:
+        if blocks is None:
+            blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
+        if order is None:
+            order = node_ordering(blocks)
+        self.fixed, self.blocks, self.order, self.solver_name = fixed, blocks, order, solver.name
+        self.rotations = LinearStage(graph, fixed, 3, solver, blocks, order)
+        self._laplacian: LinearStage | None = None
+
+    def laplacian_stage(self, graph: PoseGraph) -> LinearStage:
+        """Return the ``d = 1`` stage (for translations with isotropic information)."""
+        if self._laplacian is None:
+            self._laplacian = LinearStage(graph, self.fixed, 1,
+                                          make_linear_solver(self.solver_name),
+                                          self.blocks, self.order)
+        return self._laplacian
+
+    def translations(self, graph: PoseGraph, rotations: np.ndarray) -> np.ndarray:
+        """Return the chordal translations ``(N, 3)`` given the rotations."""
+        if isotropic_translation_information(graph):
+            coordinates = self.laplacian_stage(graph).solve(
+                translation_laplacian_problem(graph, rotations))
+            return np.concatenate(coordinates, 1)
+        (translations,) = self.rotations.solve(translation_problem(graph, rotations))
+        return translations
+
+
 def _complex(real: np.ndarray, imag: np.ndarray) -> np.ndarray:
     """Return ``real + i imag`` (exactly: the parts are copied, not multiplied)."""
     out = np.empty(np.shape(real), complex)
@@ -243,15 +306,15 @@ def planar_chordal(graph: PoseGraph, stage: PlanarStage) -> np.ndarray:
 
 def chordal_stage(graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
                   blocks: BlockStructure | None = None, order: np.ndarray | None = None
-                  ) -> LinearStage | PlanarStage:
-    """Return the linear stages of the chordal initialization (planar in 2D, ``d = 3`` in 3D)."""
+                  ) -> SpatialStage | PlanarStage:
+    """Return the linear stages of the chordal initialization (planar in 2D, spatial in 3D)."""
     if graph.dim == 2:
         return PlanarStage(graph, fixed, solver, blocks, order)
-    return LinearStage(graph, fixed, 3, solver, blocks, order)
+    return SpatialStage(graph, fixed, solver, blocks, order)
 
 
 def chordal_initialization(graph: PoseGraph, fixed: np.ndarray,
-                           solver: SparseCholesky, stage: LinearStage | PlanarStage | None = None
+                           solver: SparseCholesky, stage: SpatialStage | PlanarStage | None = None
                            ) -> np.ndarray:
     """Return a chordal initial estimate of the graph's poses (2D or 3D).
 
@@ -262,6 +325,5 @@ def chordal_initialization(graph: PoseGraph, fixed: np.ndarray,
     if isinstance(stage, PlanarStage):
         return planar_chordal(graph, stage)
     problem, _ = rotation_problem(graph)
-    rotations = rotations_from(graph, fixed, stage.solve(problem))
-    (translations,) = stage.solve(translation_problem(graph, rotations))
-    return poses_from(graph, fixed, rotations, translations)
+    rotations = rotations_from(graph, fixed, stage.rotations.solve(problem))
+    return poses_from(graph, fixed, rotations, stage.translations(graph, rotations))

@@ -32,8 +32,8 @@ import numpy as np
 
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.initialization import (
-    LinearStage,
     PlanarStage,
+    SpatialStage,
     chordal_initialization,
     chordal_stage,
 )
@@ -200,7 +200,7 @@ class _Structure:
     blocks: BlockStructure
     order: np.ndarray
     pattern: SparsityPattern
-    init_stage: LinearStage | PlanarStage | None = None
+    init_stage: SpatialStage | PlanarStage | None = None
 
 
 class Optimizer:
