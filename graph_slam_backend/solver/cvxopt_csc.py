@@ -37,12 +37,12 @@ class _SpMatrixObject(ctypes.Structure):
                 ("obj", ctypes.POINTER(_CCS))]
 
 
-class _Values:
-    """The value array of a cvxopt matrix, for numpy; it keeps the matrix alive."""
+class _Array:
+    """One of a cvxopt matrix's arrays, for numpy; it keeps the matrix alive."""
 
-    def __init__(self, matrix: object, address: int, nnz: int, dtype: type) -> None:
+    def __init__(self, matrix: object, address: int, size: int, dtype: type) -> None:
         self.matrix = matrix
-        self.__array_interface__ = {"shape": (nnz,), "typestr": np.dtype(dtype).str,
+        self.__array_interface__ = {"shape": (size,), "typestr": np.dtype(dtype).str,
                                     "data": (address, False), "version": 3}
 
 
@@ -70,21 +70,18 @@ def _new_function():  # noqa: ANN202 - a ctypes function pointer, or None
     return prototype(table[4])
 
 
-def _build(new, n_rows: int, n_cols: int, indptr: np.ndarray, indices: np.ndarray,
-           complex_values: bool) -> tuple[object, np.ndarray]:
+def _build(new, n_rows: int, n_cols: int, indptr: np.ndarray,  # noqa: ANN001 - ctypes
+           indices: np.ndarray, complex_values: bool) -> tuple[object, np.ndarray]:
     """Make the matrix with ``new`` and fill its structure; return it and its values."""
     nnz = int(indptr[-1])
     matrix = new(n_rows, n_cols, nnz, _COMPLEX if complex_values else _DOUBLE)
     ccs = _SpMatrixObject.from_address(id(matrix)).obj.contents
-    colptr = np.ascontiguousarray(indptr, np.intp)
-    rows = np.ascontiguousarray(indices, np.intp)
-    ctypes.memmove(ccs.colptr, colptr.ctypes.data, colptr.nbytes)
-    if nnz:
-        ctypes.memmove(ccs.rowind, rows.ctypes.data, rows.nbytes)
+    np.asarray(_Array(matrix, ccs.colptr, n_cols + 1, np.intp))[:] = indptr
     dtype = np.complex128 if complex_values else np.float64
     if nnz == 0:
         return matrix, np.zeros(0, dtype)
-    values = np.asarray(_Values(matrix, ccs.values, nnz, dtype))
+    np.asarray(_Array(matrix, ccs.rowind, nnz, np.intp))[:] = indices  # cast in one pass
+    values = np.asarray(_Array(matrix, ccs.values, nnz, dtype))
     values[:] = 0.0
     return matrix, values
 
@@ -131,7 +128,8 @@ def spmatrix_from_csc(n_rows: int, n_cols: int, indptr: np.ndarray, indices: np.
                       complex_values: bool = False) -> tuple[object, np.ndarray] | None:
     """Return a cvxopt ``spmatrix`` with this CSC structure (values zero) and its values.
 
-    ``indices`` must be sorted and unique within each column (as cvxopt keeps them). The
+    ``indices`` (any integer type) must be sorted and unique within each column (as cvxopt
+    keeps them); they are cast into the matrix's own index array in one pass. The
     second item is a writable numpy view of the matrix's values, valid while the matrix
     lives. ``None`` when cvxopt's C API is not usable here (the caller then builds the
     matrix from triplets).

@@ -136,15 +136,16 @@ class CholmodCholesky(SparseCholesky):
         self._dtype = complex if complex_values else float
         if n == 0:
             return
-        cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr))
+        cols = np.repeat(np.arange(n, dtype=pattern.indices.dtype), np.diff(pattern.indptr))
         self._lower = np.flatnonzero(pattern.indices >= cols)  # sorted positions
-        rows_l = pattern.indices[self._lower].astype(np.int64)
-        indptr_l = np.searchsorted(self._lower, pattern.indptr).astype(np.int64)
+        rows_l = pattern.indices[self._lower]
+        indptr_l = np.searchsorted(self._lower, pattern.indptr)
         made = spmatrix_from_csc(n, n, indptr_l, rows_l, complex_values)
         if made is None:  # cvxopt's C API not usable: its triplet constructor
             self._values = None
-            self._matrix = cvxopt.spmatrix(0.0, cvxopt.matrix(rows_l),
-                                           cvxopt.matrix(cols[self._lower]), (n, n),
+            self._matrix = cvxopt.spmatrix(0.0, cvxopt.matrix(rows_l.astype(np.int64)),
+                                           cvxopt.matrix(cols[self._lower].astype(np.int64)),
+                                           (n, n),
                                            "z" if complex_values else "d")
         else:
             self._matrix, self._values = made
