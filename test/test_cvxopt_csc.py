@@ -24,6 +24,13 @@ from graph_slam_backend.solver.residuals import linearize
 needs_cvxopt = pytest.mark.skipif(not cholmod_available(), reason="cvxopt not installed")
 
 
+@pytest.fixture(autouse=True)
+def _fresh_check():
+    """Let every test (and the tests after these) decide the fast path anew."""
+    yield
+    cvxopt_csc._state.pop("new", None)
+
+
 def _system(scenario: str = "helix", num_poses: int = 120):
     graph = simulate(SimulationConfig(scenario=scenario, num_poses=num_poses, seed=3)).graph
     blocks = block_structure(graph.edge_i, graph.edge_j, gauge_fixed(graph))
@@ -97,6 +104,22 @@ def test_a_failing_self_check_turns_the_fast_path_off(monkeypatch):
     monkeypatch.delitem(cvxopt_csc._state, "new")
     monkeypatch.setattr(cvxopt_csc, "_new_function", lambda: None)
     assert not cvxopt_csc.fast_path_available()
+
+
+@needs_cvxopt
+def test_an_unexpected_object_layout_is_refused_before_any_write(monkeypatch):
+    import cvxopt
+
+    monkeypatch.delitem(cvxopt_csc._state, "new", raising=False)
+    monkeypatch.setattr(cvxopt_csc, "_new_function",
+                        lambda: lambda rows, cols, nnz, tc: cvxopt.matrix(0.0, (rows, cols)))
+    assert not cvxopt_csc.fast_path_available()  # not an spmatrix: refused, triplets used
+    monkeypatch.undo()
+    new = cvxopt_csc._new_function()
+    monkeypatch.delitem(cvxopt_csc._state, "new", raising=False)
+    monkeypatch.setattr(cvxopt_csc, "_new_function",
+                        lambda: lambda rows, cols, nnz, tc: new(rows + 1, cols, nnz, tc))
+    assert not cvxopt_csc.fast_path_available()  # sizes read back differ: refused
 
 
 def test_tune_allocator_sets_glibc_thresholds_once_and_leaves_user_settings():

@@ -11,10 +11,12 @@ returns the matrix's value array as a numpy view: a factorization then gathers `
 triangle into it in place (no triplets, no ``cvxopt.matrix`` per iteration).
 
 The layout of cvxopt's objects (``cvxopt.h``: ``spmatrix { PyObject_HEAD; ccs *obj; }``,
-``ccs { values, colptr, rowind, nrows, ncols, id }``) is read through :mod:`ctypes`. It is
-checked once per process on a small matrix against the triplet constructor; if anything
-differs or is missing, :func:`spmatrix_from_csc` returns ``None`` and the caller uses the
-triplets (:class:`~graph_slam_backend.solver.linear_solvers.CholmodCholesky` does).
+``ccs { values, colptr, rowind, nrows, ncols, id }``) is read through :mod:`ctypes`: every
+matrix's type pointer, sizes and type id are compared with what was asked for before
+anything is written, and the whole route is checked once per process on a small matrix
+against the triplet constructor; if anything differs or is missing,
+:func:`spmatrix_from_csc` returns ``None`` and the caller uses the triplets
+(:class:`~graph_slam_backend.solver.linear_solvers.CholmodCholesky` does).
 """
 
 from __future__ import annotations
@@ -75,7 +77,15 @@ def _build(new, n_rows: int, n_cols: int, indptr: np.ndarray,  # noqa: ANN001 - 
     """Make the matrix with ``new`` and fill its structure; return it and its values."""
     nnz = int(indptr[-1])
     matrix = new(n_rows, n_cols, nnz, _COMPLEX if complex_values else _DOUBLE)
-    ccs = _SpMatrixObject.from_address(id(matrix)).obj.contents
+    if type(matrix).__name__ != "spmatrix":
+        raise ValueError("cvxopt's SpMatrix_New did not return an spmatrix")
+    head = _SpMatrixObject.from_address(id(matrix))
+    if head.ob_type != id(type(matrix)) or not head.obj:  # another object header layout
+        raise ValueError("unexpected layout of cvxopt's spmatrix object")
+    ccs = head.obj.contents
+    type_id = _COMPLEX if complex_values else _DOUBLE
+    if (ccs.nrows, ccs.ncols, ccs.id) != (n_rows, n_cols, type_id):  # read before any write
+        raise ValueError("unexpected layout of cvxopt's ccs structure")
     np.asarray(_Array(matrix, ccs.colptr, n_cols + 1, np.intp))[:] = indptr
     dtype = np.complex128 if complex_values else np.float64
     if nnz == 0:
