@@ -74,10 +74,16 @@ from graph_slam_backend.backend.session import (
     SessionConfig,
 )
 from graph_slam_backend.bags.replay_cli import build_parser, main
-from graph_slam_backend.bags.replay_files import prepare_out_dir, write_files, write_tum
+from graph_slam_backend.bags.replay_files import (
+    png_worker,
+    prepare_out_dir,
+    write_files,
+    write_tum,
+)
 from graph_slam_backend.bags.replay_inputs import (
     NoInputMessagesError,
     OdometryRun,
+    decode_input,
     input_topics,
     stretches,
 )
@@ -86,7 +92,6 @@ from graph_slam_backend.bags.replay_params import ReplayTopics, load_parameters
 from graph_slam_backend.bags.replay_summary import RunRecord, build_summary
 from graph_slam_backend.bags.replay_truth import accuracy, read_ground_truth
 from graph_slam_backend.validation.reasons import Reason
-from msg_adapters import POSE_WITH_COVARIANCE_TYPE
 
 __all__ = [
     "PUBLISH_MIN_INTERVAL_S",
@@ -138,6 +143,10 @@ class ReplayOptions:
         whenever the node publishes them (the bag grows with the square of the duration).
     compression
         Chunk compression of the output bag (``'zstd'``, or ``None``).
+    png_worker
+        Draw the PNG in a child process started with the replay
+        (:class:`~graph_slam_backend.eval.plot_worker.PlotWorker`: matplotlib's import and the
+        drawing overlap the replay); ``False``: in this process, at the end.  Same file.
     fast_decode
         Decode odometry / closures with
         :func:`~graph_slam_backend.bags.bag_io.decode_pose_with_covariance` (else ``rosbags``'
@@ -156,6 +165,7 @@ class ReplayOptions:
     path_on_keyframes: bool = False
     path_budget: float = 1.0
     compression: str | None = "zstd"
+    png_worker: bool = True
 
     def __post_init__(self) -> None:
         if self.outputs not in ("node", "optimizations"):
@@ -277,7 +287,7 @@ class _Run:
                 slots.append(None)
                 continue
             try:
-                value = _decode(data, msgtype, store, fast)
+                value = decode_input(data, msgtype, store, fast)
             except Exception as exc:  # undecodable or invalid: counted, skipped
                 slots.append(exc)
                 continue
@@ -385,7 +395,7 @@ def replay(
     opts = options or ReplayOptions()
     wall_start = time.perf_counter()
     out_dir = None if opts.out_dir is None else Path(opts.out_dir)
-    with BagReader(bag) as reader:
+    with png_worker(out_dir, opts) as plotter, BagReader(bag) as reader:
         names = input_topics(reader, topics, config)
         if out_dir is not None:  # only once the bag opened: no empty folder on a bad input
             prepare_out_dir(out_dir, opts.overwrite)
@@ -415,13 +425,14 @@ def replay(
         run.timing["outputs"] += time.perf_counter() - t_close
         ground_truth = _ground_truth(run.gt_messages, reader.typestore)
         bag_duration_s = max(0, reader.end_time_ns - reader.start_time_ns) / NS
-    wall_s = time.perf_counter() - wall_start
-    optimize_s, output_s = run.timing["optimize"], run.timing["outputs"]
-    run.record.timing = {
-        "wall_s": wall_s, "optimize_s": optimize_s, "outputs_s": output_s,
-        "ingest_s": max(0.0, wall_s - optimize_s - output_s), "bag_duration_s": bag_duration_s,
-    }
-    return _result(run, ground_truth, out_dir)
+        wall_s = time.perf_counter() - wall_start
+        optimize_s, output_s = run.timing["optimize"], run.timing["outputs"]
+        run.record.timing = {
+            "wall_s": wall_s, "optimize_s": optimize_s, "outputs_s": output_s,
+            "ingest_s": max(0.0, wall_s - optimize_s - output_s),
+            "bag_duration_s": bag_duration_s,
+        }
+        return _result(run, ground_truth, out_dir, plotter)
 
 
 def _ground_truth(messages: list[tuple[str, bytes]], store: Any) -> Any:
@@ -448,7 +459,7 @@ def _progress_bar(opts: ReplayOptions, total: int) -> Any:
                 dynamic_ncols=True, delay=0.0 if opts.progress else _PROGRESS_DELAY_S)
 
 
-def _result(run: _Run, ground_truth: Any, out_dir: Path | None) -> ReplayResult:
+def _result(run: _Run, ground_truth: Any, out_dir: Path | None, plotter: Any) -> ReplayResult:
     """Build the result and the summary; write the files when ``out_dir`` is set."""
     backend = run.session.backend
     stamps = backend.keyframe_stamps()
@@ -467,31 +478,11 @@ def _result(run: _Run, ground_truth: Any, out_dir: Path | None) -> ReplayResult:
     run.record.paths_recorded = run.outputs.paths_recorded
     result.summary = build_summary(run.session, run.record)
     if out_dir is not None:
-        result.outputs = write_files(out_dir, result, run.opts)
+        result.outputs = write_files(out_dir, result, run.opts, plotter)
         result.summary["outputs"] = {k: str(v) for k, v in result.outputs.items()}
         (out_dir / "summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
         result.outputs["summary"] = out_dir / "summary.json"
     return result
-
-
-def _decode(data: bytes | memoryview, msgtype: str, store: Any, fast: bool) -> tuple:
-    """``(stamp_ns, frame_id, child_frame_id, pose7, cov)`` of an input message.
-
-    ``fast``: :func:`~graph_slam_backend.bags.bag_io.decode_pose_with_covariance` (the pose
-    is validated by the back-end); else rosbags + the :mod:`msg_adapters` readers (the
-    reference path; slower).  Raises on an undecodable or invalid message.
-    """
-    if fast:
-        from graph_slam_backend.bags.bag_io import decode_pose_with_covariance
-
-        return decode_pose_with_covariance(data, msgtype, store)
-    from msg_adapters import odometry_to_arrays, pose_with_covariance_to_arrays
-
-    msg = store.deserialize_cdr(data, msgtype)
-    if msgtype == POSE_WITH_COVARIANCE_TYPE:
-        stamp, frame, pose7, cov = pose_with_covariance_to_arrays(msg)
-        return stamp, frame, None, pose7, cov
-    return odometry_to_arrays(msg)
 
 
 if __name__ == "__main__":

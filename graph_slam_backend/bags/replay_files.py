@@ -3,18 +3,27 @@
 from __future__ import annotations
 
 import shutil
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from graph_slam_backend.eval.plot_worker import PlotWorker
 from graph_slam_backend.geometry import pose7_to_pose, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
 
 if TYPE_CHECKING:
     from graph_slam_backend.bags.replay import ReplayOptions, ReplayResult
 
-__all__ = ["plot_title", "prepare_out_dir", "reasons", "write_files", "write_tum"]
+__all__ = [
+    "plot_title",
+    "png_worker",
+    "prepare_out_dir",
+    "reasons",
+    "write_files",
+    "write_tum",
+]
 
 NS = 1_000_000_000
 
@@ -32,6 +41,15 @@ def write_tum(path: str | Path, stamps_ns: np.ndarray, poses7: np.ndarray) -> Pa
     path.write_text("# stamp_s x y z qx qy qz qw\n" + "\n".join(lines) + ("\n" if lines else ""))
     return path
 
+
+def png_worker(out_dir: Path | None, opts: ReplayOptions) -> PlotWorker | nullcontext:
+    """Return the PNG's :class:`PlotWorker` (its child started now if ``opts.png_worker``).
+
+    A context manager; ``nullcontext(None)`` when no PNG is written.
+    """
+    if out_dir is None or not opts.write_png:
+        return nullcontext(None)
+    return PlotWorker(start=opts.png_worker)
 
 
 def prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
@@ -52,7 +70,9 @@ def prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
             target.unlink()
 
 
-def write_files(out_dir: Path, result: ReplayResult, opts: ReplayOptions) -> dict[str, Path]:
+def write_files(out_dir: Path, result: ReplayResult, opts: ReplayOptions,
+                plotter: PlotWorker | None = None) -> dict[str, Path]:
+    """Write the graph, the TUM files and (with ``plotter``, or in this process) the PNG."""
     from graph_slam_backend.io.g2o import write_g2o
 
     b = result.backend
@@ -69,12 +89,11 @@ def write_files(out_dir: Path, result: ReplayResult, opts: ReplayOptions) -> dic
         files["ground_truth_tum"] = write_tum(out_dir / "ground_truth.tum",
                                               *result.ground_truth_at_keyframes)
     if opts.write_png:
-        files["png"] = _plot(out_dir / "trajectory.png", result)
+        files["png"] = _plot(out_dir / "trajectory.png", result, plotter or PlotWorker(False))
     return files
 
 
-def _plot(path: Path, result: ReplayResult) -> Path:
-    from graph_slam_backend.eval.plotting import plot_trajectory
+def _plot(path: Path, result: ReplayResult, plotter: PlotWorker) -> Path:
     from graph_slam_backend.eval.trajectory_metrics import (
         align_trajectory,
         interpolate_reference,
@@ -101,8 +120,8 @@ def _plot(path: Path, result: ReplayResult) -> Path:
     k = 2 if b.dim == 2 else 3
     n = optimized.shape[0]
     loops, rejected = _drawable(loops, n), _drawable(rejected, n)
-    return plot_trajectory(path, odometry[:, :k], optimized[:, :k], loops, rejected, truth,
-                           title=plot_title(n, len(loops), len(rejected), result.summary))
+    return plotter.plot(path, odometry[:, :k], optimized[:, :k], loops, rejected, truth,
+                        title=plot_title(n, len(loops), len(rejected), result.summary))
 
 
 def _drawable(pairs: np.ndarray, n: int) -> np.ndarray:

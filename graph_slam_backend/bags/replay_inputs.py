@@ -16,7 +16,14 @@ from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.bags.replay_truth import GROUND_TRUTH_TYPES
 from msg_adapters import ODOMETRY_TYPE, POSE_WITH_COVARIANCE_TYPE
 
-__all__ = ["NoInputMessagesError", "OdometryRun", "input_topics", "stretches", "topics_found"]
+__all__ = [
+    "NoInputMessagesError",
+    "OdometryRun",
+    "decode_input",
+    "input_topics",
+    "stretches",
+    "topics_found",
+]
 
 #: The bags.replay logger (warnings of a replay come from one logger).
 LOG = logging.getLogger("graph_slam_backend.bags.replay")
@@ -142,3 +149,23 @@ class OdometryRun:
     def taken(self) -> None:
         """Mark the run as put into the session: the next one starts after it."""
         self.start = self.stop
+
+
+def decode_input(data: bytes | memoryview, msgtype: str, store: Any, fast: bool) -> tuple:
+    """``(stamp_ns, frame_id, child_frame_id, pose7, cov)`` of an input message.
+
+    ``fast``: :func:`~graph_slam_backend.bags.bag_io.decode_pose_with_covariance` (the pose
+    is validated by the back-end); else rosbags + the :mod:`msg_adapters` readers (the
+    reference path; slower).  Raises on an undecodable or invalid message.
+    """
+    if fast:
+        from graph_slam_backend.bags.bag_io import decode_pose_with_covariance
+
+        return decode_pose_with_covariance(data, msgtype, store)
+    from msg_adapters import odometry_to_arrays, pose_with_covariance_to_arrays
+
+    msg = store.deserialize_cdr(data, msgtype)
+    if msgtype == POSE_WITH_COVARIANCE_TYPE:
+        stamp, frame, pose7, cov = pose_with_covariance_to_arrays(msg)
+        return stamp, frame, None, pose7, cov
+    return odometry_to_arrays(msg)

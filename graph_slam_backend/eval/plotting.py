@@ -1,5 +1,7 @@
 """PNG plots of a trajectory before and after optimization (matplotlib, Agg, no pyplot).
 
+:mod:`~graph_slam_backend.eval.plot_worker` draws them in a child process.
+
 The figure has two panels sharing their axes: the keyframes at their raw odometry poses
 (before) and at their optimized poses (after).  Accepted loop closures are drawn as lines
 between the keyframes they link, rejected ones (when known) in red, and the ground truth,
@@ -12,7 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_trajectory"]
+__all__ = ["import_matplotlib", "plot_trajectory"]
+
+
+def import_matplotlib() -> None:
+    """Import what :func:`plot_trajectory` draws with (most of its first call's time)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
+    from matplotlib.collections import LineCollection  # noqa: F401
+    from matplotlib.figure import Figure  # noqa: F401
 
 
 def _xy(points: np.ndarray | None) -> np.ndarray | None:
