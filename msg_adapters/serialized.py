@@ -7,6 +7,10 @@ throughout.  Here the bulk arrays go to CDR bytes in O(N) vector operations; a p
 takes the bytes as they are (``rclpy`` ``Publisher.publish(bytes)``) and a bag writer too.
 
 * :func:`encode_path`: byte-identical to ``rosbags`` ``serialize_cdr(make_path(...))``.
+* :func:`encode_pose_with_covariance_stamped`, :func:`encode_transform_stamped`,
+  :func:`encode_tf_message`: the small messages sent after every odometry message
+  (``corrected_pose``, ``map_to_odom``, ``/tf``), written with :mod:`struct` without a
+  message object; byte-identical to ``serialize_cdr`` of the builders' messages.
 * :func:`encode_marker_array`: the message family's own serializer writes every field of
   the markers but their points, each marker holding two sentinel points; the sentinels
   are then replaced by the points' bytes.  A ``Point`` sequence's element is 24 bytes of
@@ -25,10 +29,21 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .builders import DEFAULT_MARKER_STYLE, MarkerStyle, graph_marker_points, marker_array_of
+from .covariance import covariance_to_msg_array
+from .stamps import ns_to_sec_nanosec
 
-__all__ = ["encode_marker_array", "encode_path"]
+__all__ = [
+    "encode_marker_array",
+    "encode_path",
+    "encode_pose_with_covariance_stamped",
+    "encode_tf_message",
+    "encode_transform_stamped",
+]
 
 _U32 = struct.Struct("<I")
+_SEC_NSEC = struct.Struct("<iI")
+_POSE7 = struct.Struct("<7d")
+_CDR_LE = b"\x00\x01\x00\x00"
 #: Two points no graph holds (subnormal doubles), marking where a marker's points go.
 _SENTINELS = ((1.25e-310, -2.5e-310, 3.75e-310), (-5.0e-310, 6.25e-310, -7.5e-310))
 _SENTINEL_BYTES = np.asarray(_SENTINELS, dtype="<f8").tobytes()
@@ -157,3 +172,71 @@ def _count_offset(template: bytes, data: int) -> int:
     if len(found) != 1:
         raise ValueError("cannot place the marker points in the serialized message")
     return found[0]
+
+
+def _put_string(buf: bytearray, text: str) -> None:
+    """Append a CDR string at a 4-aligned place of ``buf`` (aligned here)."""
+    buf += b"\x00" * ((4 - len(buf)) % 4)  # offsets count from the end of the 4-byte header
+    buf += _cdr_string(text)
+
+
+def _put_header(buf: bytearray, stamp_ns: int, frame_id: str) -> None:
+    """Append a ``std_msgs/Header`` (the stamp checked as ``ns_to_stamp`` checks it)."""
+    buf += b"\x00" * ((4 - len(buf)) % 4)
+    buf += _SEC_NSEC.pack(*ns_to_sec_nanosec(stamp_ns))
+    _put_string(buf, frame_id)
+
+
+def _put_doubles(buf: bytearray, values: bytes) -> None:
+    """Append float64 values (their bytes) at an 8-aligned place."""
+    buf += b"\x00" * ((4 - len(buf)) % 8)
+    buf += values
+
+
+def _pose7_bytes(pose7: Any) -> bytes:
+    p = np.asarray(pose7, dtype=np.float64)
+    if p.shape != (7,):
+        raise ValueError(f"expected a pose of shape (7,), got {p.shape}")
+    return _POSE7.pack(*p.tolist())
+
+
+def encode_pose_with_covariance_stamped(stamp_ns: int, frame_id: str, pose7: Any,
+                                        cov6: Any) -> bytes:
+    """Serialize a ``geometry_msgs/PoseWithCovarianceStamped`` to little-endian CDR.
+
+    Byte-identical to ``serialize_cdr(make_pose_with_covariance_stamped(types, ...))``;
+    raises ``ValueError`` where that does (pose shape, covariance shape, stamp range).
+    """
+    cov = covariance_to_msg_array(cov6).astype("<f8", copy=False)
+    buf = bytearray(_CDR_LE)
+    _put_header(buf, stamp_ns, frame_id)
+    _put_doubles(buf, _pose7_bytes(pose7) + cov.tobytes())
+    return bytes(buf)
+
+
+def _put_transform(buf: bytearray, stamp_ns: int, parent: str, child: str, pose7: Any) -> None:
+    _put_header(buf, stamp_ns, parent)
+    _put_string(buf, child)
+    _put_doubles(buf, _pose7_bytes(pose7))
+
+
+def encode_transform_stamped(stamp_ns: int, parent: str, child: str, pose7: Any) -> bytes:
+    """Serialize a ``geometry_msgs/TransformStamped`` ``parent -> child`` to little-endian CDR.
+
+    Byte-identical to ``serialize_cdr(make_transform_stamped(types, ...))``.
+    """
+    buf = bytearray(_CDR_LE)
+    _put_transform(buf, stamp_ns, parent, child, pose7)
+    return bytes(buf)
+
+
+def encode_tf_message(transforms: list[tuple[int, str, str, Any]]) -> bytes:
+    """Serialize a ``tf2_msgs/TFMessage`` of ``(stamp_ns, parent, child, pose7)`` transforms.
+
+    Byte-identical to ``serialize_cdr(make_tf_message(types, [make_transform_stamped(...)]))``.
+    """
+    buf = bytearray(_CDR_LE)
+    buf += _U32.pack(len(transforms))
+    for stamp_ns, parent, child, pose7 in transforms:
+        _put_transform(buf, stamp_ns, parent, child, pose7)
+    return bytes(buf)

@@ -25,11 +25,13 @@ import numpy as np
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.geometry import pose_to_pose7
-from msg_adapters import (
-    POSE_WITH_COVARIANCE_TYPE,
-    make_pose_with_covariance_stamped,
-    make_tf_message,
-    make_transform_stamped,
+from msg_adapters import POSE_WITH_COVARIANCE_TYPE
+from msg_adapters.serialized import (
+    encode_marker_array,
+    encode_path,
+    encode_pose_with_covariance_stamped,
+    encode_tf_message,
+    encode_transform_stamped,
 )
 
 __all__ = ["TF_TOPIC", "GraphRecording", "_Outputs", "absolute", "open_output_bag"]
@@ -81,6 +83,8 @@ class _Outputs:
         self.writer = writer
         self.recording = recording or GraphRecording()
         self.types = RosbagsTypes(writer.typestore) if writer is not None else None
+        self._names = {"corrected_pose": absolute(topics.corrected_pose),
+                       "map_to_odom": absolute(topics.map_to_odom)}
         self.last_path: tuple[np.ndarray, np.ndarray] | None = None
         self.published = 0
         self.paths = 0
@@ -111,7 +115,10 @@ class _Outputs:
         ``graph``: ``optimized_path`` and ``graph_markers`` (as :class:`GraphRecording`
         allows; ``optimized``: right after an optimization, ``final``: the final one);
         ``pose``: ``corrected_pose``; always ``map_to_odom`` (and ``/tf``).  Header stamps
-        are the latest odometry stamp (``now_ns`` before any odometry).
+        are the latest odometry stamp (``now_ns`` before any odometry).  Those three are
+        serialized by the :mod:`msg_adapters.serialized` encoders (the bytes
+        ``serialize_cdr`` gives for the :mod:`msg_adapters` builders' messages), the path
+        and the markers too.
         """
         b = self.backend
         cfg = b.config
@@ -128,23 +135,18 @@ class _Outputs:
             else:
                 self.path_stale = True
 
-        w, t = self.writer, self.topics
+        w, names = self.writer, self._names
         corrected = b.corrected_pose() if pose else None
         if corrected is not None:
-            w.write(absolute(t.corrected_pose), now_ns, make_pose_with_covariance_stamped(
-                self.types, corrected.stamp_ns, cfg.map_frame, corrected.pose,
-                corrected.covariance))
-        transform = make_transform_stamped(self.types, stamp, cfg.map_frame, cfg.odom_frame,
-                                           b.map_to_odom())
-        w.write(absolute(t.map_to_odom), now_ns, transform)
+            w.write_raw(names["corrected_pose"], now_ns, encode_pose_with_covariance_stamped(
+                corrected.stamp_ns, cfg.map_frame, corrected.pose, corrected.covariance))
+        transform = (stamp, cfg.map_frame, cfg.odom_frame, b.map_to_odom())
+        w.write_raw(names["map_to_odom"], now_ns, encode_transform_stamped(*transform))
         if cfg.publish_tf:
-            w.write(TF_TOPIC, now_ns, make_tf_message(self.types, [transform]))
+            w.write_raw(TF_TOPIC, now_ns, encode_tf_message([transform]))
 
     def _write_graph(self, now_ns: int, stamp: int) -> None:
         """Record ``optimized_path`` and ``graph_markers`` as the node publishes them."""
-        from graph_slam_backend.bags.bag_io import encode_path
-        from msg_adapters import make_marker_array
-
         b, w, t = self.backend, self.writer, self.topics
         frame = b.config.map_frame
         stamps = b.keyframe_stamps()
@@ -154,9 +156,8 @@ class _Outputs:
         path = encode_path(stamp, frame, stamps, poses7)
         w.write_raw(absolute(t.optimized_path), now_ns, path)
         seg = b.graph_segments()
-        markers = w.typestore.serialize_cdr(make_marker_array(
-            self.types, stamp, frame, seg.positions, seg.odometry, seg.loops, seg.rejected),
-            "visualization_msgs/msg/MarkerArray")
+        markers = encode_marker_array(self.types, stamp, frame, seg.positions, seg.odometry,
+                                      seg.loops, seg.rejected)
         w.write_raw(absolute(t.graph_markers), now_ns, markers)
         self.graph_bytes += len(path) + len(markers)
         self.paths_recorded += 1
