@@ -81,7 +81,10 @@ def plot_trajectory(
     from matplotlib.figure import Figure
 
     before, after, truth = _xy(odometry), _xy(optimized), _xy(ground_truth)
-    fig = Figure(figsize=(12, 6.4), dpi=100, layout="constrained")
+    # Fixed margins (room for tick labels, the axis labels and a two-line title): the
+    # constrained layout engine found the same ones in ~40 % of the drawing time.
+    fig = Figure(figsize=(12, 6.4), dpi=100)
+    fig.subplots_adjust(left=0.065, right=0.99, bottom=0.085, top=0.87, wspace=0.08)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 2, sharex=True, sharey=True)
     for ax, xy, label in zip(axes, (before, after), labels, strict=True):
