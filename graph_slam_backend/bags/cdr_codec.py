@@ -63,20 +63,30 @@ def decode_pose_with_covariance(
     if buf[:2] != _CDR_LE or msgtype not in POSE_WITH_COVARIANCE_TYPES:
         return _decode_slow(buf, msgtype, typestore)
     try:
-        sec, nanosec, length = _SEC_NSEC_LEN.unpack_from(buf, 4)
-        off = 12 + length  # relative to the end of the 4-byte encapsulation header
-        frame = buf[16:16 + length - 1].decode()
-        child = None
-        if msgtype == ODOMETRY_TYPE:
-            off = (off + 3) & ~3
-            (clen,) = _U32.unpack_from(buf, 4 + off)
-            child = buf[8 + off:8 + off + clen - 1].decode()
-            off += 4 + clen
-        off = (off + 7) & ~7
-        values = np.frombuffer(buf, dtype="<f8", count=43, offset=4 + off)
+        sec, nanosec, frame, child, at = pose_layout(buf, msgtype)
+        values = np.frombuffer(buf, dtype="<f8", count=43, offset=at)
     except (struct.error, ValueError, UnicodeDecodeError):
         return _decode_slow(buf, msgtype, typestore)
     return sec * 1_000_000_000 + nanosec, frame, child, values[:7], values[7:]
+
+
+def pose_layout(buf: bytes, msgtype: str) -> tuple[int, int, str, str | None, int]:
+    """Read the header of a little-endian plain CDR message of :data:`POSE_WITH_COVARIANCE_TYPES`.
+
+    Returns ``(sec, nanosec, frame_id, child_frame_id, at)``: ``at`` is the offset in
+    ``buf`` of the 43 doubles (pose, covariance), which the caller reads.  Raises
+    ``struct.error``, ``UnicodeDecodeError`` (or ``ValueError``) on bytes that do not parse.
+    """
+    sec, nanosec, length = _SEC_NSEC_LEN.unpack_from(buf, 4)
+    off = 12 + length  # relative to the end of the 4-byte encapsulation header
+    frame = buf[16:16 + length - 1].decode()
+    child = None
+    if msgtype == ODOMETRY_TYPE:
+        off = (off + 3) & ~3
+        (clen,) = _U32.unpack_from(buf, 4 + off)
+        child = buf[8 + off:8 + off + clen - 1].decode()
+        off += 4 + clen
+    return sec, nanosec, frame, child, 4 + ((off + 7) & ~7)
 
 
 def _decode_slow(

@@ -83,7 +83,7 @@ from graph_slam_backend.bags.replay_files import (
 from graph_slam_backend.bags.replay_inputs import (
     NoInputMessagesError,
     OdometryRun,
-    decode_input,
+    decode_stretch,
     input_topics,
     stretches,
 )
@@ -280,16 +280,12 @@ class _Run:
         ``(decoded, row)``: ``row`` is the message's row in ``run`` (``None``: it goes in on
         its own, as a loop closure or an odometry message with an unknown covariance).
         """
-        fast, slots, rows = self.opts.fast_decode, [], []
-        for topic, msgtype, log_time, data in stretch:
+        slots, rows = [], []
+        values = decode_stretch(stretch, inputs, store, self.opts.fast_decode)
+        for (topic, _, log_time, _), value in zip(stretch, values, strict=True):
             role = inputs.get(topic)
-            if role is None:
-                slots.append(None)
-                continue
-            try:
-                value = decode_input(data, msgtype, store, fast)
-            except Exception as exc:  # undecodable or invalid: counted, skipped
-                slots.append(exc)
+            if value is None or isinstance(value, Exception):  # not an input; undecodable
+                slots.append(value)
                 continue
             row = None
             if role == ODOMETRY and run is not None and value[4] is not None:

@@ -6,12 +6,14 @@ A bag with nothing to replay is refused.
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
 
 from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.session import ODOMETRY
+from graph_slam_backend.bags.cdr_batch import decode_poses
 from graph_slam_backend.bags.replay_params import ReplayTopics
 from graph_slam_backend.bags.replay_truth import GROUND_TRUTH_TYPES
 from msg_adapters import ODOMETRY_TYPE, POSE_WITH_COVARIANCE_TYPE
@@ -20,6 +22,7 @@ __all__ = [
     "NoInputMessagesError",
     "OdometryRun",
     "decode_input",
+    "decode_stretch",
     "input_topics",
     "stretches",
     "topics_found",
@@ -169,3 +172,37 @@ def decode_input(data: bytes | memoryview, msgtype: str, store: Any, fast: bool)
         stamp, frame, pose7, cov = pose_with_covariance_to_arrays(msg)
         return stamp, frame, None, pose7, cov
     return odometry_to_arrays(msg)
+
+
+def decode_stretch(stretch: Sequence[Any], inputs: dict[str, str], store: Any,
+                   fast: bool) -> list[Any]:
+    """Decode the input messages of a stretch.
+
+    Per message: ``None`` (not an input), the exception decoding raised, or the tuple of
+    :func:`decode_input`.
+
+    ``fast``: each odometry topic's messages of one type at once
+    (:func:`~graph_slam_backend.bags.cdr_batch.decode_poses`, the values of
+    :func:`decode_input` on each), the others one at a time.
+    """
+    out: list[Any] = [None] * len(stretch)
+    groups: dict[tuple[str, str], list[int]] = {}
+    for k, (topic, msgtype, _, data) in enumerate(stretch):
+        role = inputs.get(topic)
+        if role is None:
+            continue
+        if fast and role == ODOMETRY:
+            groups.setdefault((topic, msgtype), []).append(k)
+            continue
+        try:
+            out[k] = decode_input(data, msgtype, store, fast)
+        except Exception as exc:  # undecodable or invalid: counted, skipped
+            out[k] = exc
+    for (_, msgtype), where in groups.items():
+        got = decode_poses([stretch[k][3] for k in where], msgtype, store)
+        poses, covs = got.poses, got.covariances
+        for j, k in enumerate(where):
+            error = got.errors.get(j)
+            out[k] = error if error is not None else (
+                got.stamps[j], got.frames[j], got.children[j], poses[j], covs[j])
+    return out

@@ -1,0 +1,150 @@
+"""The batched odometry decode gives the reference decoder's values on the same bytes.
+
+:func:`~graph_slam_backend.bags.cdr_batch.decode_poses` against
+:func:`~graph_slam_backend.bags.cdr_codec.decode_pose_with_covariance`, message by message, on
+stretches that mix what a bag can hold: both pose types, other frame names (another length, or
+the same length and other bytes), big-endian CDR, truncated and garbled payloads (also as the
+first message), NaN / inf / huge values, stamps before 1970; and
+:func:`~graph_slam_backend.bags.replay_inputs.decode_stretch` against :func:`decode_input` on a
+stretch with closures and other topics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from graph_slam_backend.bags import cdr_batch
+from graph_slam_backend.bags.bag_io import jazzy_typestore
+from graph_slam_backend.bags.cdr_batch import decode_poses
+from graph_slam_backend.bags.cdr_codec import decode_pose_with_covariance
+from graph_slam_backend.bags.replay_inputs import decode_input, decode_stretch
+from msg_adapters import RosbagsTypes, make_odometry, make_pose_with_covariance_stamped
+
+ODOM = "nav_msgs/msg/Odometry"
+PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
+
+
+def _message(types, msgtype, stamp, frame, child, rng, big=False, odd=False):
+    pose, cov = rng.normal(size=7), rng.normal(size=36)
+    if odd:
+        pose[rng.integers(7)] = rng.choice([np.nan, np.inf, -np.inf, 1e308])
+        cov[rng.integers(36)] = np.nan
+    msg = make_odometry(types, stamp, frame, child, pose, cov) if msgtype == ODOM else \
+        make_pose_with_covariance_stamped(types, stamp, frame, pose, cov)
+    return bytes(types.typestore.serialize_cdr(msg, msgtype, little_endian=not big))
+
+
+def _reference(datas, msgtype, store):
+    out = []
+    for data in datas:
+        try:
+            out.append(decode_pose_with_covariance(data, msgtype, store))
+        except Exception as exc:
+            out.append(exc)
+    return out
+
+
+def _assert_same(got, expected):
+    assert len(got.stamps) == len(expected)
+    for i, ref in enumerate(expected):
+        if isinstance(ref, Exception):
+            assert type(got.errors[i]) is type(ref) and str(got.errors[i]) == str(ref)
+            continue
+        assert i not in got.errors
+        assert (got.stamps[i], got.frames[i], got.children[i]) == ref[:3]
+        assert type(got.stamps[i]) is int
+        np.testing.assert_array_equal(got.poses[i], ref[3])
+        np.testing.assert_array_equal(got.covariances[i], ref[4])
+
+
+def _stretch(types, msgtype, rng, first_broken=False):
+    datas = []
+    for _ in range(60):
+        stamp = int(rng.integers(-(2**40), 2**50))
+        frame, child = "odom", "base_link"
+        kind = rng.integers(12)
+        if kind == 0:
+            frame = "odom_other"  # another length
+        elif kind == 1:
+            frame = "odox"  # same length, other bytes
+        elif kind == 2 and msgtype == ODOM:
+            child = "base_lank"
+        data = _message(types, msgtype, stamp, frame, child, rng, big=kind == 3, odd=kind == 4)
+        if kind == 5:
+            data = data[:len(data) // 2]  # truncated
+        elif kind == 6:
+            data = data[:16] + b"\xff\xfe" + data[18:]  # not UTF-8 in the frame name
+        elif kind == 7:
+            data = data + b"\x00" * 8  # a longer tail (other length, same header)
+        datas.append(data)
+    if first_broken:
+        datas[0] = datas[0][:20]
+    return datas
+
+
+@pytest.mark.parametrize("msgtype", [ODOM, PWC])
+@pytest.mark.parametrize("seed", range(4))
+def test_batch_equals_reference_on_the_same_bytes(msgtype, seed):
+    types = RosbagsTypes(jazzy_typestore())
+    store = types.typestore
+    rng = np.random.default_rng(seed)
+    for first_broken in (False, True):
+        datas = _stretch(types, msgtype, rng, first_broken)
+        expected = _reference(datas, msgtype, store)
+        assert any(isinstance(e, Exception) for e in expected)
+        _assert_same(decode_poses(datas, msgtype, store), expected)
+        views = [memoryview(d) for d in datas]
+        _assert_same(decode_poses(views, msgtype, store), expected)
+
+
+def test_batch_of_alike_messages_and_edge_sizes(monkeypatch):
+    types = RosbagsTypes(jazzy_typestore())
+    store = types.typestore
+    rng = np.random.default_rng(9)
+    alike = [_message(types, ODOM, 10**9 * k + 7, "odom", "base_link", rng) for k in range(50)]
+    alone = []
+
+    def counted(data, *args):
+        alone.append(data)
+        return decode_pose_with_covariance(data, *args)
+
+    monkeypatch.setattr(cdr_batch, "decode_pose_with_covariance", counted)
+    for datas in (alike, alike[:1], [], alike[:2]):
+        _assert_same(decode_poses(datas, ODOM, store), _reference(datas, ODOM, store))
+    assert alone == alike[:1]  # one message alone; the others as columns
+    other = "geometry_msgs/msg/PoseStamped"  # not a pose-with-covariance type: the reference
+    got = decode_poses(alike[:3], other, store)
+    assert set(got.errors) == {0, 1, 2}
+
+
+def test_decode_stretch_equals_decode_input():
+    types = RosbagsTypes(jazzy_typestore())
+    store = types.typestore
+    rng = np.random.default_rng(2)
+    stretch = []
+    for k in range(200):
+        if k % 17 == 3:
+            stretch.append(("loop_closure", PWC, k, _message(types, PWC, k, "12.5", None, rng)))
+        elif k % 23 == 5:
+            stretch.append(("ground_truth", PWC, k, b"\x00\x01\x00\x00garbage"))
+        elif k % 31 == 7:
+            stretch.append(("odometry", ODOM, k, b"\x00\x01\x00\x00short"))
+        else:
+            stretch.append(("odometry", ODOM, k,
+                            _message(types, ODOM, k * 10**8, "odom", "base_link", rng)))
+    inputs = {"odometry": "odometry", "loop_closure": "loop_closure"}
+    for fast in (True, False):
+        got = decode_stretch(stretch, inputs, store, fast)
+        for (topic, msgtype, _, data), value in zip(stretch, got, strict=True):
+            if topic not in inputs:
+                assert value is None
+                continue
+            try:
+                ref = decode_input(data, msgtype, store, fast)
+            except Exception as exc:
+                assert type(value) is type(exc) and str(value) == str(exc)
+                continue
+            assert value[:3] == ref[:3]
+            np.testing.assert_array_equal(value[3], ref[3])
+            np.testing.assert_array_equal(value[4], ref[4])
