@@ -14,8 +14,9 @@ around a child process (the process wall time a user waits for):
    (``--no-png``), without the output bag (``--no-bag``) and with neither; beside each,
    the solver's own time from the run's ``summary.json`` (``optimization.run_ms.total_ms``,
    snapshot to applied result) and the rest of the process time above it (target: at most 2 s
-   with every output).  Once more with ``GRAPH_SLAM_BACKEND_KERNELS=numpy`` (no compiled
-   loops);
+   with every output), and the CPU time (user + system) of the process and its children
+   (the PNG worker, which overlaps the replay on another core when one is free).  Once more
+   with ``GRAPH_SLAM_BACKEND_KERNELS=numpy`` (no compiled loops);
 2. the fixed costs of such a process, each in a child process of its own: the interpreter,
    the import of the replay module, the compiled loops imported and chosen,
    the rosbags Jazzy typestore, matplotlib's import and one PNG drawn;
@@ -37,6 +38,7 @@ import json
 import os
 import platform
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -93,14 +95,27 @@ def _env(kernels: str | None = None) -> dict[str, str]:
     return env
 
 
-def _timed(cmd: list[str], env: dict[str, str]) -> float:
-    """Run ``cmd`` to the end; return its wall time (s). Raises if it fails."""
+def _cpu_of_children() -> float:
+    """User + system CPU time (s) of the waited-for child processes and their children."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _timed(cmd: list[str], env: dict[str, str], cpu: list[float] | None = None) -> float:
+    """Run ``cmd`` to the end; return its wall time (s). Raises if it fails.
+
+    ``cpu``: the CPU time of the process and of its children (the PNG worker) is
+    appended to it.
+    """
+    c0 = _cpu_of_children()
     t0 = time.perf_counter()
     done = subprocess.run(cmd, env=env, cwd=REPO, stdout=subprocess.DEVNULL,
                           stderr=subprocess.PIPE, text=True, check=False)
     seconds = time.perf_counter() - t0
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}): {done.stderr[-2000:]}")
+    if cpu is not None:
+        cpu.append(_cpu_of_children() - c0)
     return seconds
 
 
@@ -132,14 +147,16 @@ def replay_runs(bag: dict, out: Path, options: list[str], repeat: int,
            str(bag["params"]), "--out", str(out), "--overwrite", "--quiet", *options]
     best = None
     for _ in range(max(1, repeat)):
-        seconds = _timed(cmd, _env(kernels))
+        cpu: list[float] = []
+        seconds = _timed(cmd, _env(kernels), cpu)
         summary = json.loads((out / "summary.json").read_text())
         if best is None or seconds < best["process_s"]:
-            best = {"process_s": seconds, "summary": summary}
+            best = {"process_s": seconds, "summary": summary, "cpu_s": cpu[0]}
     s = best["summary"]
     solver_s = s["optimization"]["run_ms"]["total_ms"] / 1e3
     return {
         "process_s": best["process_s"],
+        "process_cpu_s": best["cpu_s"],
         "solver_s": solver_s,
         "above_solver_s": best["process_s"] - solver_s,
         "replay_wall_s": s["timing"]["wall_s"],
@@ -245,13 +262,13 @@ def render(r: dict) -> str:
         f"{first['optimizations']} optimizations)",
         "",
         "| replay | process wall | solver (run_ms.total) | above the solver | in-run outputs "
-        "| in-run ingest |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| in-run ingest | process CPU (+ PNG worker) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for label, v in s["variants"].items():
         lines.append(f"| {label} | {v['process_s']:.2f} s | {v['solver_s']:.2f} s | "
                      f"{v['above_solver_s']:.2f} s | {v['outputs_s']:.2f} s | "
-                     f"{v['ingest_s']:.2f} s |")
+                     f"{v['ingest_s']:.2f} s | {v.get('process_cpu_s', float('nan')):.2f} s |")
     lines += ["", "Fixed costs, each a process of its own (wall time):", "",
               "| process | wall |", "|---|---:|"]
     lines += [f"| {label} | {sec:.2f} s |" for label, sec in r["fixed"].items()]
