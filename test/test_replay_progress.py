@@ -1,0 +1,44 @@
+"""Replay's progress bar (tqdm, on stderr): over every message read, held back on short runs.
+
+Forced on, it counts the messages read up to the total; ``quiet`` (and forced off) prints
+none; by default tqdm holds it back for ``_PROGRESS_DELAY_S`` (set beyond any run here, so
+no bar) and the replay's results do not depend on it.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from graph_slam_backend.bags import replay as replay_module
+from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
+from graph_slam_backend.bags.replay import ReplayOptions, replay
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    graph, truth = simulate_source("manhattan", 120, seed=6)
+    return write_bag(graph, tmp_path_factory.mktemp("progress") / "bag",
+                     MakeBagConfig(rate_hz=10.0, seed=6), truth)
+
+
+def test_forced_bar_counts_every_message(made, capsys):
+    result = replay(made.path, made.backend_config(), options=ReplayOptions(progress=True))
+    err = capsys.readouterr().err
+    total = result.summary["messages_read"]["total"]
+    assert total > replay_module._PROGRESS_STEP  # the bar is updated on the way, then at the end
+    counts = [int(n) for n in re.findall(rf"(\d+)/{total}\b", err)]
+    assert counts and counts[-1] == total and err.lstrip("\r").startswith("replay:")
+
+
+@pytest.mark.parametrize("options", [dict(quiet=True), dict(progress=False),
+                                     dict(quiet=False)])
+def test_no_bar_when_quiet_off_or_short(made, capsys, monkeypatch, options):
+    monkeypatch.setattr(replay_module, "_PROGRESS_DELAY_S", 1e6)  # "short": done before it
+    reference = replay(made.path, made.backend_config(), options=ReplayOptions(progress=True))
+    capsys.readouterr()
+    result = replay(made.path, made.backend_config(), options=ReplayOptions(**options))
+    assert "replay:" not in capsys.readouterr().err
+    assert result.summary["messages_read"] == reference.summary["messages_read"]
+    assert result.summary["final"] == reference.summary["final"]
