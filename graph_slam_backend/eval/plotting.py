@@ -1,5 +1,7 @@
 """PNG plots of a trajectory before and after optimization (matplotlib, Agg, no pyplot).
 
+:mod:`~graph_slam_backend.eval.plot_worker` draws them in a child process.
+
 The figure has two panels sharing their axes: the keyframes at their raw odometry poses
 (before) and at their optimized poses (after).  Accepted loop closures are drawn as lines
 between the keyframes they link, rejected ones (when known) in red, and the ground truth,
@@ -12,7 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_trajectory"]
+__all__ = ["import_matplotlib", "plot_trajectory"]
+
+
+def import_matplotlib() -> None:
+    """Import what :func:`plot_trajectory` draws with (most of its first call's time)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
+    from matplotlib.collections import LineCollection  # noqa: F401
+    from matplotlib.figure import Figure  # noqa: F401
 
 
 def _xy(points: np.ndarray | None) -> np.ndarray | None:
@@ -72,7 +81,10 @@ def plot_trajectory(
     from matplotlib.figure import Figure
 
     before, after, truth = _xy(odometry), _xy(optimized), _xy(ground_truth)
-    fig = Figure(figsize=(12, 6.4), dpi=100, layout="constrained")
+    # Fixed margins (room for tick labels, the axis labels and a two-line title): the
+    # constrained layout engine found the same ones in ~40 % of the drawing time.
+    fig = Figure(figsize=(12, 6.4), dpi=100)
+    fig.subplots_adjust(left=0.065, right=0.99, bottom=0.085, top=0.87, wspace=0.08)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 2, sharex=True, sharey=True)
     for ax, xy, label in zip(axes, (before, after), labels, strict=True):
