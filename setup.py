@@ -36,7 +36,8 @@ permissions policy ``security/*.policy.xml`` to ``share/graph_slam_backend/secur
 Compiled solver loops
 ---------------------
 ``graph_slam_backend/solver/loops.pyx`` (errors and Jacobians edge by edge, the fill of
-``H`` and ``b``, the Bayes tree's elimination with scipy's LAPACK; one ``.pxi`` each) is
+``H`` and ``b``, the Bayes tree's elimination with scipy's LAPACK and its back-substitution;
+one ``.pxi`` each) is
 compiled here, by Cython, whenever the package is built: ``pip install``, ``colcon build``
 and ``make venv`` all run this file, so nothing is compiled at run time. It is an optional
 extension: without Cython or without a C compiler the build says so in one line and goes on,
@@ -55,7 +56,8 @@ PACKAGE = "graph_slam_backend"
 ROS_EXECUTABLES = ("optimize", "node", "replay", "play", "make_bag")
 COMPILED = ("loops",)
 """The extension modules of ``graph_slam_backend/solver`` (one ``.pyx`` each; ``loops.pyx``
-includes ``edge_loops.pxi``, ``fill_loops.pxi`` and ``tree_loops.pxi``)."""
+includes ``edge_loops.pxi``, ``fill_loops.pxi``, ``tree_loops.pxi`` and
+``solve_loops.pxi``)."""
 
 
 def compiled_extensions() -> list[Extension]:

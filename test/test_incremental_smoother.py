@@ -1,8 +1,11 @@
 """The incremental smoother and its Bayes tree against batch Gauss-Newton and direct solves.
 
-* Partial re-elimination is exact: after every update, ``delta`` is the solution of the
-  whole linear system at the linearization points (a dense solve), and the newest pose's
-  root marginal is the inverse of that system's block.
+* Partial re-elimination is exact: after every update with the whole back-substitution
+  (``wildfire_threshold`` 0), ``delta`` is the solution of the whole linear system at the
+  linearization points (a dense solve), and the newest pose's root marginal is the inverse
+  of that system's block.  With the partial one (the default) it is within a few
+  thresholds of that solution and solves fewer cliques; its compiled loop and its
+  reference agree.
 * After :meth:`refine`, the estimate is batch Gauss-Newton's optimum (chi2 to 1e-6 relative,
   poses to 1e-6) on 2D and 3D streams, with fixed poses and with a robust kernel.
 * The plain-Python tree kernels (the numpy path) and the compiled ones give the same
@@ -112,7 +115,8 @@ def test_every_update_solves_the_whole_linear_system(dim: int) -> None:
         np.testing.assert_allclose(marginal, inverse, rtol=1e-6, atol=1e-12)
         seen.append(n)
 
-    _stream(graph, IncrementalSmoother(dim), every=20, check=check)
+    _stream(graph, IncrementalSmoother(dim, SmootherConfig(wildfire_threshold=0.0)), every=20,
+            check=check)
     assert seen[-1] == graph.num_poses and len(seen) >= 5
 
 
@@ -177,7 +181,7 @@ def test_numpy_path_gives_the_compiled_results(dim: int) -> None:
 
 def test_removing_an_edge_re_eliminates_its_poses_exactly() -> None:
     graph = _graph(2, 150)
-    sm = IncrementalSmoother(2)
+    sm = IncrementalSmoother(2, SmootherConfig(wildfire_threshold=0.0))
     _stream(graph, sm)
     closure = int(np.flatnonzero(np.abs(graph.edge_i - graph.edge_j) > 1)[3])
     sm.remove_edges([closure])
@@ -247,3 +251,76 @@ def test_disabled_closures_leave_the_objective_and_come_back(dim: int) -> None:
     back = optimize(full, SolverConfig(initialization="none"))
     assert abs(sm.cost() - back.chi2_final) <= 1e-6 * back.chi2_final
     assert back.chi2_final > reference.chi2_final
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_partial_solve_stays_near_the_whole_one_and_solves_less(dim: int) -> None:
+    """iSAM2's partial update (``wildfire_threshold``): after every update ``delta`` is within
+    a few thresholds of the whole system's solution, the children lists are the parent
+    pointers', and fewer cliques are solved than the whole tree holds (on these small
+    graphs 70-97 % at 1e-3; the savings are the scale drives')."""
+    graph = _graph(dim, 240)
+    threshold = 1e-3
+    worst, solved, held = [], [], []
+    sm = IncrementalSmoother(dim, SmootherConfig(wildfire_threshold=threshold))
+    original = sm.update
+
+    def recorded(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        report = original(*args, **kwargs)
+        solved.append(report.solved_cliques)
+        held.append(report.rounds * int(sm.tree.alive.sum()))
+        return report
+
+    def check(sm: IncrementalSmoother, n: int) -> None:
+        h, grad, free = _dense_system(sm)
+        exact = np.linalg.solve(h, -grad).reshape(-1, sm.d)
+        worst.append(float(np.abs(sm.delta[free] - exact).max()))
+        tree = sm.tree
+        live = np.flatnonzero(tree.alive[:tree.num_slots])
+        for slot in live.tolist():
+            kids, child = [], int(tree.first_child[slot])
+            while child >= 0:
+                kids.append(child)
+                child = int(tree.next_sibling[child])
+            assert sorted(kids) == sorted(live[tree.parent[live] == slot].tolist())
+
+    sm.update = recorded
+    _stream(graph, sm, every=10, check=check)
+    assert max(worst) <= 10 * threshold, worst
+    assert sum(solved) < sum(held), (sum(solved), sum(held))
+    sm.refine()
+    h, grad, free = _dense_system(sm)  # the refinement solves the whole tree
+    np.testing.assert_allclose(sm.delta[free], np.linalg.solve(h, -grad).reshape(-1, sm.d),
+                               rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.skipif(not BUILT, reason="the compiled loops were not built with the package: "
+                    "no compiled path to compare")
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_partial_solve_is_the_same_in_both_kernels(dim: int) -> None:
+    """Every partial solve of a stream, run by the compiled loop and by the reference on the
+    same tree and the same ``delta``: the same cliques solved, the same ``delta`` and
+    ``changed`` to rounding."""
+    from graph_slam_backend.solver import tree_solve
+
+    graph = _graph(dim, 160)
+    calls = []
+    with kernel_dispatch.using_kernels("compiled"):
+        sm = IncrementalSmoother(dim, SmootherConfig(wildfire_threshold=1e-3))
+        compiled = sm.tree.kernels["wildfire_substitute"]
+        assert compiled is not tree_solve.wildfire_substitute
+
+        def both(*args):  # noqa: ANN002, ANN202
+            delta, changed = args[-3], args[-2]
+            ref_delta, ref_changed = delta.copy(), changed.copy()
+            ref = tree_solve.wildfire_substitute(*args[:-3], ref_delta, ref_changed, args[-1])
+            out = compiled(*args)
+            calls.append(out)
+            assert out == ref
+            np.testing.assert_allclose(delta, ref_delta, rtol=1e-12, atol=1e-14)
+            np.testing.assert_array_equal(changed, ref_changed)
+            return out
+
+        sm.tree.kernels["wildfire_substitute"] = both
+        _stream(graph, sm, every=16)
+    assert len(calls) >= 5 and min(calls) >= 1

@@ -8,6 +8,11 @@
   two new poses.
 * Where the tree cannot give them exactly, :func:`screen_pair_covariances` says so
   (``None``) and the screen takes the reference; the screen decides the same either way.
+* The gate's innovation test after the solve takes the pairs of the smoother's own graph
+  (closures disabled, updated without them) from its tree
+  (:func:`smoother_pair_covariances`): the reference's at ``theta``; ``None`` while the tree
+  is behind or an edge's kernel weight is not 1; a distance near a bound is the
+  reference's.
 """
 
 from __future__ import annotations
@@ -16,13 +21,16 @@ import numpy as np
 import pytest
 from test_incremental_smoother import _graph, _prefix, _stream
 
+from graph_slam_backend.backend import incremental_link
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.consistency import screen_closures
 from graph_slam_backend.solver.incremental import IncrementalSmoother
+from graph_slam_backend.solver.innovation import innovation_distances
 from graph_slam_backend.solver.marginals import pair_covariances
 from graph_slam_backend.solver.tree_marginals import (
     screen_pair_covariances,
+    smoother_pair_covariances,
     tree_pair_covariances,
 )
 
@@ -137,3 +145,35 @@ def test_the_screen_decides_the_same_from_the_tree(dim: int) -> None:
     assert np.isin(reference[0], wrong).all() and reference[0].size > wrong.size // 2
     np.testing.assert_array_equal(tree[0], reference[0])
     np.testing.assert_allclose(tree[1], reference[1], rtol=1e-8)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_gate_verify_takes_the_smoothers_own_pairs(dim: int) -> None:
+    sm = _held(dim)
+    closures = np.flatnonzero(sm.graph.edge_kind == EdgeKind.LOOP_CLOSURE)[::4]
+    assert closures.size >= 2
+    sm.set_enabled(closures, False)
+    assert smoother_pair_covariances(sm, sm.graph.edge_i[closures],
+                                     sm.graph.edge_j[closures]) is None  # the tree is behind
+    sm.update()  # the baseline: the smoother without them
+    g = sm.graph
+    taken = g.edge_i[closures], g.edge_j[closures], g.measurements[closures], \
+        g.information[closures]
+    tree = smoother_pair_covariances(sm, *taken[:2])
+    without = _at_theta(sm)
+    without.remove_edges(closures)
+    reference = pair_covariances(without, *taken[:2])
+    np.testing.assert_allclose(tree, reference, rtol=0, atol=1e-10 * np.abs(reference).max())
+    # at the estimate (the reference's point) the distances differ by first order in delta
+    exact = innovation_distances(incremental_link._enabled_graph(sm), sm.estimate(), *taken)
+    from_tree = innovation_distances(sm.graph, sm.estimate(), *taken, tree)
+    np.testing.assert_allclose(from_tree, exact, rtol=1e-2)
+    for max_error in (float(np.median(exact)), 1e3 * float(exact.max())):
+        got = incremental_link._verify_distances(sm, taken, max_error)
+        bounds = max_error * np.array([incremental_link.UNSURE[0], 1.0,
+                                       incremental_link.UNSURE[1]])
+        near = (np.abs(from_tree[:, None] / bounds - 1.0)
+                < incremental_link.VERIFY_GUARD).any()
+        np.testing.assert_array_equal(got, exact if near else from_tree)
+    sm.weights[np.flatnonzero(sm.enabled)[:1]] = 0.5  # a down-weighted edge: not the reference's
+    assert smoother_pair_covariances(sm, *taken[:2]) is None

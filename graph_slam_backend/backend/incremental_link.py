@@ -46,6 +46,7 @@ from graph_slam_backend.solver.kernel_dispatch import compiled
 from graph_slam_backend.solver.kernels import RobustKernels
 from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
 from graph_slam_backend.solver.optimizer import gauge_fixed
+from graph_slam_backend.solver.tree_marginals import smoother_pair_covariances
 
 __all__ = ["GATE_ROUNDS", "IncrementalJob", "SmootherLink", "incremental_in_use",
            "run_incremental"]
@@ -63,6 +64,11 @@ closures of city10000 were rejected."""
 UNSURE = (0.5, 4.0)
 """An innovation distance between these multiples of ``max_error`` is re-taken nearer the
 optimum (:func:`_innovations`)."""
+
+
+VERIFY_GUARD = 0.05
+"""A tree distance within this fraction of a gate bound is re-taken from the reference
+(:func:`_verify_distances`)."""
 
 
 def incremental_in_use(optimizer: str, dim: int) -> bool:
@@ -284,10 +290,31 @@ def _innovations(job: IncrementalJob, taken: tuple[np.ndarray, ...],
     the confirming ones; clear cases, a true closure's 1-4 or a wrong one's 35-370, need
     none).
     """
-    sm = job.smoother
     return _while_unsure(
-        job, report, lambda: innovation_distances(_enabled_graph(sm), sm.estimate(), *taken),
+        job, report, lambda: _verify_distances(job.smoother, taken, job.max_error),
         lambda s: (s > job.max_error * UNSURE[0]) & (s < job.max_error * UNSURE[1]))
+
+
+def _verify_distances(sm: IncrementalSmoother, taken: tuple[np.ndarray, ...],
+                      max_error: float) -> np.ndarray:
+    """Return the innovation distances of ``taken`` at the smoother's estimate.
+
+    The pair covariances come from the smoother's tree when it factors the graph without
+    them (:func:`~graph_slam_backend.solver.tree_marginals.smoother_pair_covariances`: no
+    graph copy, no factorization), else from a factorization of that graph.  The tree's
+    are taken at ``theta``, the reference's at the estimate; when a distance from the tree
+    lies within :data:`VERIFY_GUARD` of a bound the gate decides at (``max_error`` and the
+    :data:`UNSURE` band) or is not finite, the reference decides.
+    """
+    estimate = sm.estimate()
+    joint = smoother_pair_covariances(sm, taken[0], taken[1])
+    if joint is not None:
+        score = innovation_distances(sm.graph, estimate, *taken, joint)
+        bounds = max_error * np.array([UNSURE[0], 1.0, UNSURE[1]])
+        near = np.abs(score[:, None] / bounds - 1.0) < VERIFY_GUARD
+        if np.isfinite(score).all() and not near.any():
+            return score
+    return innovation_distances(_enabled_graph(sm), estimate, *taken)
 
 
 def _enabled_graph(sm: IncrementalSmoother) -> PoseGraph:

@@ -13,7 +13,9 @@ the subtrees hanging below them (*orphans*) are kept, their updates still exact 
 factor in them changed.  The removed top is re-ordered (AMD, with the constrained poses
 last: the smoother names only the newest, whose root clique holds its marginal), and
 re-eliminated from the factors whose poses all lie in it plus the orphans' cached updates,
-as iSAM2 does (Kaess et al. 2012).  :meth:`BayesTree.solve` back-substitutes the whole tree.
+as iSAM2 does (Kaess et al. 2012).  :meth:`BayesTree.solve` back-substitutes the whole tree,
+or only the re-eliminated top and the kept subtrees whose separator's solution moved
+(iSAM2's partial update, :mod:`~graph_slam_backend.solver.tree_solve`).
 
 Only values of ``H`` and ``b`` enter; :mod:`~graph_slam_backend.solver.incremental` decides
 what changed and linearizes.
@@ -24,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from graph_slam_backend.graph.growable import GrowableArray
-from graph_slam_backend.solver import tree_elimination
+from graph_slam_backend.solver import tree_elimination, tree_solve
 from graph_slam_backend.solver.clique_chunks import CliqueChunks
 from graph_slam_backend.solver.kernel_dispatch import compiled
 from graph_slam_backend.solver.linear_solvers import NotPositiveDefiniteError
@@ -44,14 +46,18 @@ from graph_slam_backend.solver.tree_arrays import (
 __all__ = ["BayesTree", "tree_kernels"]
 
 _KERNELS = ("symbolic_structure", "elimination_tree", "postorder", "find_cliques",
-            "factor_cliques", "back_substitute", "copy_runs")
+            "factor_cliques", "copy_runs")
+_SOLVE_KERNELS = ("back_substitute", "wildfire_substitute")
 
 
 def tree_kernels() -> dict[str, object]:
     """Return the tree kernels: the compiled loops when they are in use, else plain Python."""
     module = compiled()
-    return {name: getattr(tree_elimination if module is None else module, name)
-            for name in _KERNELS}
+    out = {name: getattr(tree_elimination if module is None else module, name)
+           for name in _KERNELS}
+    out.update({name: getattr(tree_solve if module is None else module, name)
+                for name in _SOLVE_KERNELS})
+    return out
 
 
 class BayesTree(CliqueChunks):
@@ -67,7 +73,9 @@ class BayesTree(CliqueChunks):
         Extra zero rows a merge into a clique may add (see ``find_cliques``).
     """
 
-    _SLOT_FIELDS = ("parent", "nf", "ns", "var_off", "mat_off", "chunk", "upd_off")
+    _SLOT_FIELDS = ("parent", "nf", "ns", "var_off", "mat_off", "chunk", "upd_off",
+                    "first_child", "next_sibling")
+    _LINK_FIELDS = ("parent", "first_child", "next_sibling")  # slots, renumbered on compaction
 
     def __init__(self, d: int, max_frontal: int = 64, relax: int = 2) -> None:
         self.d = int(d)
@@ -86,6 +94,7 @@ class BayesTree(CliqueChunks):
         self.var_pool = GrowableArray((), np.int64)  # per clique: frontal, separator poses
         self.clear_chunks()
         self.live_entries = 0
+        self.fresh_from = 0  # slots from here on were made since the last solve
 
     # ------------------------------------------------------------------ queries
     def resize(self, num_poses: int) -> None:
@@ -325,6 +334,12 @@ class BayesTree(CliqueChunks):
         self.alive[slots] = True
         self.alive[dying] = False
         self.parent[orphans] = base + oclique
+        self.first_child[slots] = -1
+        inner = cparent >= 0
+        tree_solve.link_children(self.first_child, self.next_sibling,
+                                 np.concatenate([slots[inner], orphans]),
+                                 np.concatenate([base + cparent[inner], base + oclique]))
+        self.fresh_from = min(self.fresh_from, base)
         self.var_clique[frontal] = np.repeat(slots, nf)
         self._release_chunks()
         if self.num_slots > 4 * int(self.alive.sum()) + 1024:
@@ -356,8 +371,10 @@ class BayesTree(CliqueChunks):
         for name in self._SLOT_FIELDS:
             field = getattr(self, name)
             field[:n] = field[live]
-        self.parent[:n] = np.where(self.parent[:n] >= 0, renumber[np.maximum(self.parent[:n], 0)],
-                                   -1)
+        for name in self._LINK_FIELDS:
+            field = getattr(self, name)[:n]
+            field[:] = np.where(field >= 0, renumber[np.maximum(field, 0)], -1)
+        self.fresh_from = int(np.count_nonzero(self.alive[:self.fresh_from]))
         self.var_off[:n] = offsets(counts)[0]
         self.alive[:] = False
         self.alive[:n] = True
@@ -372,13 +389,29 @@ class BayesTree(CliqueChunks):
         depth = depths(self.parent[:self.num_slots])
         return live[np.argsort(depth[live], kind="stable")]
 
-    def solve(self, num_poses: int) -> np.ndarray:
-        """Back-substitute the whole tree; return ``delta`` ``(num_poses, d)`` (0: fixed)."""
-        delta = np.zeros((num_poses, self.d))
-        order = self.top_down()
-        return self.kernels["back_substitute"](
-            self.d, order, self.nf, self.ns, self.var_off, self.chunk, self.mat_off,
-            self.var_pool.view(), self.l_chunks, delta)
+    def solve(self, delta: np.ndarray, threshold: float = 0.0) -> int:
+        """Back-substitute into ``delta`` ``(N, d)`` in place; return the cliques solved.
+
+        ``threshold`` 0 (or a tree made whole since the last solve): every clique.  Else
+        the cliques made since the last solve and, below them, the kept ones while their
+        separator's ``delta`` moves by more than ``threshold``
+        (:func:`~graph_slam_backend.solver.tree_solve.wildfire_substitute`); the others keep
+        the ``delta`` they hold.  Fixed poses are not written (keep them 0).
+        """
+        args = (self.nf, self.ns, self.var_off, self.chunk, self.mat_off,
+                self.var_pool.view(), self.l_chunks, delta)
+        if threshold <= 0.0 or self.fresh_from == 0:
+            order = self.top_down()
+            self.kernels["back_substitute"](self.d, order, *args)
+            solved = order.size
+        else:
+            fresh = np.arange(self.fresh_from, self.num_slots)
+            roots = fresh[self.alive[fresh] & (self.parent[fresh] < 0)]
+            solved = self.kernels["wildfire_substitute"](
+                self.d, roots, self.fresh_from, self.first_child, self.next_sibling, *args,
+                np.zeros(delta.shape[0], np.uint8), float(threshold))
+        self.fresh_from = self.num_slots
+        return int(solved)
 
 
 def _firsts(positions: np.ndarray, ptr: np.ndarray) -> np.ndarray:

@@ -23,9 +23,7 @@ the package (``tree_loops.pxi`` in ``loops``) or plain Python (``tree_eliminatio
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -33,95 +31,20 @@ from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.bayes_tree import BayesTree
-from graph_slam_backend.solver.kernels import RobustKernels
 from graph_slam_backend.solver.linear_system import edge_blocks
 from graph_slam_backend.solver.ordering import pose_ordering
 from graph_slam_backend.solver.placement import place_new_poses
 from graph_slam_backend.solver.residuals import edge_terms, retract, weighted_squares
-from graph_slam_backend.solver.tree_arrays import FactorBlocks, TreeStats, csc
+from graph_slam_backend.solver.smoother_config import (
+    CLIMB_FRACTIONS,
+    CLIMB_TOLERANCE,
+    SmootherConfig,
+    UpdateReport,
+)
+from graph_slam_backend.solver.tree_arrays import FactorBlocks, csc
 
 __all__ = ["CLIMB_FRACTIONS", "CLIMB_TOLERANCE", "IncrementalSmoother", "SmootherConfig",
            "UpdateReport"]
-
-CLIMB_FRACTIONS = (0.1, 0.0)
-"""Fractions of ``relinearize_threshold`` of the rounds that stop an update's climb."""
-CLIMB_TOLERANCE = 1e-7
-"""A rise of chi2 by more than this fraction (plus 1e-12) is a climb; less is rounding
-(a chain without closures has chi2 near 1e-27), well inside the back-end's 1e-6 for
-refusing a result."""
-
-
-@dataclass
-class SmootherConfig:
-    """Settings of :class:`IncrementalSmoother`.
-
-    Attributes
-    ----------
-    relinearize_threshold : float
-        A pose whose ``delta`` has a component above this is relinearized (iSAM2's 0.1).
-    max_relinearized : int
-        Most poses relinearized per round, largest ``delta`` first (0: no limit).
-    weight_threshold : float
-        A robust-kernel weight that moved by more than this re-weights its edge.
-    max_rounds : int
-        Most eliminations per update (the first included), not counting those that stop
-        a climb (:data:`CLIMB_FRACTIONS`).
-    more_rounds_above : float
-        A further round runs only while more poses than this multiple of the update's new
-        poses have a ``delta`` above ``relinearize_threshold`` (a correction that spread
-        far: a loop closed).  Streaming city10000 (a round per 100 poses), one round left
-        9 ticks more than 10 % above the converged chi2 (+226 % at 1601 keyframes); with
-        ``2`` rounds above ``4`` every tick was within 3 %, for about 15 % more time.  A
-        third round changed no tick's chi2 by more than rounding there and cost 10 % more
-        (sphere2500: 15 %).  With the new poses placed first (``place_iterations``) one
-        round leaves city10000 at +4.3 % at worst, two at +0.03 %.
-    time_budget : float
-        Seconds per update: no further round starts when the next would end past it.
-    reorder_ratio : float
-        When the tree holds more than this multiple of the fill a fresh ordering gives
-        (checked every ``reorder_check`` updates), the next update re-eliminates all.
-    reorder_check : int
-        Updates between two fill checks.
-    place_iterations : int
-        Before an update linearizes them, the poses added since the last one are placed
-        by up to this many Gauss-Newton iterations over them alone, the poses their edges
-        reach held at the estimate (:mod:`~graph_slam_backend.solver.placement`); 0: as
-        given.  Streaming city10000 and sphere2500 (a tick per 100 poses), every tick then
-        ended within 0.05 % of the converged chi2 (before: +2.5 % and +330 % at worst), in
-        less time in all: sphere2500 needed no second round.  Two iterations placed as well
-        as three or ten, a little faster; one left +1.7 % at a sphere2500 tick.
-    kernels : RobustKernels
-        Robust kernels per edge kind.
-    """
-
-    relinearize_threshold: float = 0.1
-    max_relinearized: int = 0
-    weight_threshold: float = 0.05
-    max_rounds: int = 2
-    more_rounds_above: float = 4.0
-    time_budget: float = math.inf
-    reorder_ratio: float = 2.0
-    reorder_check: int = 20
-    place_iterations: int = 2
-    kernels: RobustKernels = field(default_factory=RobustKernels)
-
-
-@dataclass
-class UpdateReport:
-    """What one update or refinement did."""
-
-    rounds: int = 0
-    climbs: int = 0
-    placed: int = 0
-    relinearized: int = 0
-    reweighted: int = 0
-    eliminated_poses: int = 0
-    eliminated_cliques: int = 0
-    full: bool = False
-    chi2: float = math.nan
-    chi2_history: list[float] = field(default_factory=list)
-    time_s: float = 0.0
-    stats: list[TreeStats] = field(default_factory=list)
 
 
 class IncrementalSmoother:
@@ -182,6 +105,11 @@ class IncrementalSmoother:
     def pending(self) -> bool:
         """Whether poses or edges changed since the last elimination (the tree is behind)."""
         return bool(self._marked.view().any())
+
+    @property
+    def tree_current(self) -> bool:
+        """Whether the tree factors the held graph at ``theta`` (its pair covariances hold)."""
+        return not (self.failed or self._full_next or self.pending)
 
     @property
     def weights(self) -> np.ndarray:
@@ -331,8 +259,11 @@ class IncrementalSmoother:
         return int(moved.sum())
 
     # --------------------------------------------------------------- updating
-    def _eliminate(self, report: UpdateReport, full: bool = False) -> None:
-        """Re-eliminate the marked poses' part of the tree (or all of it) and solve."""
+    def _eliminate(self, report: UpdateReport, full: bool = False, exact: bool = False) -> None:
+        """Re-eliminate the marked poses' part of the tree (or all of it) and solve.
+
+        The solve is partial (``wildfire_threshold``) unless ``exact``.
+        """
         free = ~self.fixed
         if full:
             self.tree.clear()
@@ -348,7 +279,8 @@ class IncrementalSmoother:
             report.eliminated_poses += stats.poses
             report.eliminated_cliques += stats.cliques
         self._marked.view()[:] = False
-        self.delta = self.tree.solve(self.num_poses)
+        report.solved_cliques += self.tree.solve(
+            self.delta, 0.0 if exact else self.config.wildfire_threshold)
 
     def _constrained_order(self) -> np.ndarray:
         """Return the poses to order last in a re-eliminated top: the newest free one.
@@ -406,11 +338,18 @@ class IncrementalSmoother:
         Near the optimum, a step solved at linearization points of different ages can rise
         a little (city10000 streamed: once in 100 ticks, +1.8e-4 of chi2, after a tick
         without closures); a round at a tenth of the threshold, then one at every pose
-        (Gauss-Newton's own step), takes it down again.
+        (Gauss-Newton's own step), takes it down again.  When the solve was partial
+        (``wildfire_threshold``), the whole back-substitution of the same tree comes first,
+        since the kept subtrees' ``delta`` may be what rose.
         """
         start = report.chi2_history[0]
+        bound = start + CLIMB_TOLERANCE * abs(start) + 1e-12
+        if report.chi2 > bound and self.config.wildfire_threshold > 0.0:
+            report.solved_cliques += self.tree.solve(self.delta, 0.0)
+            report.chi2 = self.cost()
+            report.chi2_history.append(report.chi2)
         for fraction in CLIMB_FRACTIONS:
-            if report.chi2 <= start + CLIMB_TOLERANCE * abs(start) + 1e-12:
+            if report.chi2 <= bound:
                 return
             report.relinearized += self._relinearize(0, fraction * threshold)
             self._eliminate(report)
@@ -454,7 +393,7 @@ class IncrementalSmoother:
             self._relinearize(0, 0.0)
             squares = self.squared_errors(self.theta)
             report.reweighted += self._reweight(squares, 0.0)
-            self._eliminate(report)
+            self._eliminate(report, exact=True)
             report.rounds += 1
             new = self.cost()
             report.chi2_history.append(new)

@@ -11,7 +11,9 @@ Cython writes into every extension is then compiled once, not three times):
   scalar pattern itself (twins of :mod:`~graph_slam_backend.solver.linear_system`);
 * ``tree_loops.pxi``: the Bayes tree's symbolic and numeric elimination, fronts factored
   by LAPACK from ``scipy.linalg.cython_lapack`` (twins of
-  :mod:`~graph_slam_backend.solver.tree_elimination`).
+  :mod:`~graph_slam_backend.solver.tree_elimination`);
+* ``solve_loops.pxi``: the tree's back-substitution, whole or partial (iSAM2's "wildfire";
+  twins of :mod:`~graph_slam_backend.solver.tree_solve`).
 
 The numpy (and plain-Python) functions are the reference and the fallback; which set runs
 is decided by :mod:`~graph_slam_backend.solver.kernel_dispatch`.  Arguments are
@@ -22,3 +24,4 @@ C-contiguous float64 / int64 arrays (``kernel_floats``, ``kernel_indices``).  No
 include "edge_loops.pxi"
 include "fill_loops.pxi"
 include "tree_loops.pxi"
+include "solve_loops.pxi"

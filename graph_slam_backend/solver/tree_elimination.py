@@ -1,4 +1,4 @@
-"""The Bayes tree's elimination in plain Python: symbolic structure, cliques, fronts, solve.
+"""The Bayes tree's elimination in plain Python: symbolic structure, cliques, fronts.
 
 Everything here works on *poses* (one variable of ``d`` scalars each) in elimination
 positions ``0..n-1``; :mod:`~graph_slam_backend.solver.bayes_tree` keeps the tree and calls
@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import LinAlgError, cholesky, solve_triangular
 
-__all__ = ["back_substitute", "copy_runs", "elimination_tree", "factor_cliques", "find_cliques",
+__all__ = ["copy_runs", "elimination_tree", "factor_cliques", "find_cliques",
            "partial_cholesky", "postorder", "symbolic_structure"]
 
 
@@ -327,41 +327,3 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
                     acc -= front[f + i, k] * out_l[o1 + k]
                 out[o3 + i] = acc
     return out_l, out
-
-
-def back_substitute(d, order, nf, ns, var_off, chunk, mat_off, var_pool, chunks, delta):  # noqa: ANN001, ANN201, PLR0913
-    """Solve ``L^T x = y`` clique by clique, parents first; write ``delta[pose]`` in place.
-
-    ``order``: clique slots, every parent before its children.  Clique ``c`` holds its
-    frontal then separator poses at ``var_pool[var_off[c]:]`` and ``[L11; L21]`` then ``y``
-    at ``chunks[chunk[c]][mat_off[c]:]``.
-    """
-    for c in order:
-        pool = chunks[chunk[c]]
-        f = nf[c] * d
-        s = ns[c] * d
-        m = f + s
-        o = mat_off[c]
-        rhs = np.empty(f)
-        for i in range(f):
-            rhs[i] = pool[o + m * f + i]
-        v0 = var_off[c]
-        for k in range(ns[c]):
-            pose = var_pool[v0 + nf[c] + k]
-            for t in range(d):
-                xs = delta[pose, t]
-                if xs != 0.0:
-                    row = o + (f + k * d + t) * f
-                    for i in range(f):
-                        rhs[i] -= pool[row + i] * xs
-        x = np.empty(f)
-        for t in range(f - 1, -1, -1):  # L11^T x = rhs, by rows of L11 (contiguous)
-            x[t] = rhs[t] / pool[o + t * f + t]
-            row = o + t * f
-            for i in range(t):
-                rhs[i] -= pool[row + i] * x[t]
-        for k in range(nf[c]):
-            pose = var_pool[v0 + k]
-            for t in range(d):
-                delta[pose, t] = x[k * d + t]
-    return delta

@@ -1,9 +1,9 @@
-# The Bayes tree's elimination, loop by loop: symbolic structure, cliques, fronts, solve
-# (included by loops.pyx).  The twins of solver/tree_elimination.py (plain Python, the
-# reference and fallback; its module doc states the conventions): the same operations in the
-# same order, so the two agree to rounding.  Each clique's front is factored in place by
-# LAPACK and BLAS from scipy (the dpotrf, dtrsm, dsyrk that scipy.linalg.cython_lapack /
-# cython_blas export), see partial_cholesky.
+# The Bayes tree's elimination, loop by loop: symbolic structure, cliques, fronts (included
+# by loops.pyx; the solve is in solve_loops.pxi).  The twins of solver/tree_elimination.py
+# (plain Python, the reference and fallback; its module doc states the conventions): the
+# same operations in the same order, so the two agree to rounding.  Each clique's front is
+# factored in place by LAPACK and BLAS from scipy (the dpotrf, dtrsm, dsyrk that
+# scipy.linalg.cython_lapack / cython_blas export), see partial_cholesky.
 
 from cpython.pycapsule cimport PyCapsule_GetName, PyCapsule_GetPointer
 from libc.stdint cimport int64_t
@@ -428,72 +428,3 @@ cdef int _factor_clique(Py_ssize_t c, Py_ssize_t d, const int64_t[::1] first,
                 acc -= front[(f + i) * m + k] * out_l[o1 + k]
             out[o3 + i] = acc
     return 0
-
-
-def back_substitute(Py_ssize_t d, const int64_t[::1] order, const int64_t[::1] nf,
-                    const int64_t[::1] ns, const int64_t[::1] var_off,
-                    const int64_t[::1] chunk, const int64_t[::1] mat_off,
-                    const int64_t[::1] var_pool, list chunks, double[:, ::1] delta):
-    """Solve ``L^T x = y`` clique by clique, parents first; write ``delta[pose]`` in place.
-
-    ``order``: clique slots, every parent before its children.  Clique ``c`` holds its
-    frontal then separator poses at ``var_pool[var_off[c]:]`` and ``[L11; L21]`` then ``y``
-    at ``chunks[chunk[c]][mat_off[c]:]`` (a list of float64 arrays).
-    """
-    cdef Py_ssize_t count = len(chunks), k, widest = 1, q
-    cdef double** pools = <double**>malloc(max(count, 1) * sizeof(double*))
-    if pools == NULL:
-        raise MemoryError()
-    cdef double[::1] view
-    try:
-        for k in range(count):
-            view = chunks[k]
-            pools[k] = &view[0] if view.shape[0] else NULL
-        for q in range(order.shape[0]):
-            widest = max(widest, nf[order[q]] * d)
-        rhs_array = np.empty(widest)
-        x_array = np.empty(widest)
-        _back_substitute(d, order, nf, ns, var_off, chunk, mat_off, var_pool, pools, delta,
-                         rhs_array, x_array)
-    finally:
-        free(pools)
-    return np.asarray(delta)
-
-
-cdef void _back_substitute(Py_ssize_t d, const int64_t[::1] order, const int64_t[::1] nf,
-                           const int64_t[::1] ns, const int64_t[::1] var_off,
-                           const int64_t[::1] chunk, const int64_t[::1] mat_off,
-                           const int64_t[::1] var_pool, double** pools,
-                           double[:, ::1] delta, double[::1] rhs, double[::1] x):
-    cdef Py_ssize_t q, c, f, s, m, o, i, k, t, row, v0
-    cdef int64_t pose
-    cdef double xs
-    cdef const double* pool
-    with nogil:
-        for q in range(order.shape[0]):
-            c = order[q]
-            pool = pools[chunk[c]]
-            f = nf[c] * d
-            s = ns[c] * d
-            m = f + s
-            o = mat_off[c]
-            for i in range(f):
-                rhs[i] = pool[o + m * f + i]
-            v0 = var_off[c]
-            for k in range(ns[c]):
-                pose = var_pool[v0 + nf[c] + k]
-                for t in range(d):
-                    xs = delta[pose, t]
-                    if xs != 0.0:
-                        row = o + (f + k * d + t) * f
-                        for i in range(f):
-                            rhs[i] -= pool[row + i] * xs
-            for t in range(f - 1, -1, -1):  # L11^T x = rhs, by rows of L11 (contiguous)
-                x[t] = rhs[t] / pool[o + t * f + t]
-                row = o + t * f
-                for i in range(t):
-                    rhs[i] -= pool[row + i] * x[t]
-            for k in range(nf[c]):
-                pose = var_pool[v0 + k]
-                for t in range(d):
-                    delta[pose, t] = x[k * d + t]

@@ -63,7 +63,8 @@ if TYPE_CHECKING:
     from graph_slam_backend.solver.bayes_tree import BayesTree
     from graph_slam_backend.solver.incremental import IncrementalSmoother
 
-__all__ = ["MAX_NOISE_ENTRIES", "screen_pair_covariances", "tree_pair_covariances"]
+__all__ = ["MAX_NOISE_ENTRIES", "screen_pair_covariances", "smoother_pair_covariances",
+           "tree_pair_covariances"]
 
 MAX_NOISE_ENTRIES = 4_000_000
 """Most entries of the new poses' noise factors ``G`` (``(n d)^2``: 333 new 3D poses, 666
@@ -166,6 +167,25 @@ def tree_pair_covariances(tree: BayesTree, fixed: np.ndarray, pose_i: np.ndarray
     y, column = got
     a, b = column[:pose_i.size], column[pose_i.size:]
     return _assemble(_gram(y, a, a), _gram(y, a, b), _gram(y, b, b))
+
+
+def smoother_pair_covariances(smoother: IncrementalSmoother, pose_i: np.ndarray,
+                              pose_j: np.ndarray) -> np.ndarray | None:
+    """Return the joint covariances ``(K, 2d, 2d)`` of pose pairs in the smoother's own graph.
+
+    The graph of its enabled edges, from its tree (:func:`tree_pair_covariances`), when the
+    tree factors that graph at ``theta`` (the smoother's ``tree_current``) at full weight:
+    ``None`` when it does not, or when an enabled edge's robust-kernel weight is not 1 (the
+    reference, :func:`~graph_slam_backend.solver.marginals.pair_covariances`, weighs every
+    edge fully).  The reference linearizes at the estimate ``theta [+] delta``: a
+    difference of first order in ``delta``, which the gate's innovation test after the
+    solve (:mod:`~graph_slam_backend.backend.incremental_link`) keeps away from its
+    decisions.
+    """
+    sm = smoother
+    if not sm.tree_current or (sm.weights[sm.enabled] != 1.0).any():
+        return None
+    return tree_pair_covariances(sm.tree, sm.fixed, pose_i, pose_j)
 
 
 def _assemble(sii: np.ndarray, sij: np.ndarray, sjj: np.ndarray) -> np.ndarray:
