@@ -18,8 +18,9 @@ more than ``loop_closure_max_error`` (after confirming updates) are disabled in 
 (:meth:`~graph_slam_backend.solver.incremental.IncrementalSmoother.set_enabled`: the
 smoother keeps the graph's edge order), the smoother is updated without them (the
 baseline) and their innovation is tested there
-(:func:`~graph_slam_backend.solver.innovation.innovation_distances`, one factorization of
-the smoother's graph); those that pass are enabled again and followed at full weight
+(:func:`~graph_slam_backend.solver.innovation.innovation_distances`, the pair covariances
+from the smoother's tree, which factors that graph: :func:`_verify_distances`); those that
+pass are enabled again and followed at full weight
 first, the others are removed (their poses re-eliminated, no graph copy, no run from
 scratch); the update is repeated, at most :data:`GATE_ROUNDS` times.
 """

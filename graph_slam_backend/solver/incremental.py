@@ -10,15 +10,17 @@ factorization held by a :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`
    up to ``max_relinearized``), and re-weights the edges whose robust-kernel weight moved by
    more than ``weight_threshold`` (a weight change is a relinearization of that edge);
 3. re-eliminates only the cliques of the poses those changes touch and their ancestors,
-   and back-substitutes the tree;
+   and back-substitutes the re-eliminated top and the kept subtrees whose separator's
+   ``delta`` moved by more than ``wildfire_threshold`` (iSAM2's partial update);
 4. repeats 2-3 while many poses still exceed the threshold (``more_rounds_above``), up to
    ``max_rounds`` rounds and within ``time_budget``.
 
 :meth:`IncrementalSmoother.refine` relinearizes every pose each round until chi2 stops
 falling by more than ``relative_tolerance``: Gauss-Newton to batch precision on the kept
-tree (the batch optimizer's optimum).  Fixed poses are not variables; edges to them enter
-as unary factors.  Nothing here imports ROS; the tree kernels are compiled loops built with
-the package (``tree_loops.pxi`` in ``loops``) or plain Python (``tree_elimination``).
+tree (the batch optimizer's optimum), each round solving the whole tree.  Fixed poses are
+not variables; edges to them enter as unary factors.  Nothing here imports ROS; the tree
+kernels are compiled loops built with the package (``tree_loops.pxi`` and
+``solve_loops.pxi`` in ``loops``) or plain Python (``tree_elimination``, ``tree_solve``).
 """
 
 from __future__ import annotations
