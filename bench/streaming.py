@@ -54,16 +54,15 @@ def _parse_stamp(frame_id: str) -> int:
     return int(frame_id)
 
 
-def stream_graph(graph: PoseGraph, truth: np.ndarray, wrong: np.ndarray | None = None,
-                 node_period_s: float = 0.5, optimization_period: float = 2.0,
-                 **overrides: object) -> StreamOutcome:
-    """Stream ``graph`` through a back-end (see the module docstring) and score the result.
+def bag_session(graph: PoseGraph, truth: np.ndarray, node_period_s: float,
+                optimization_period: float, session_config: SessionConfig,
+                seed: int = 0, **overrides: object):  # noqa: ANN201 - (Session, BagMessages)
+    """Return a session as ``replay`` makes it for ``graph``'s bag, and the bag's messages.
 
-    ``wrong`` marks the edges known to be wrong (for the rejection counts); ``overrides`` are
-    :class:`BackendConfig` fields on top of the replay parameters and the robust defaults.
+    The replay parameters of the bag, the robust defaults, ``overrides`` on top; the
+    messages as ``make_bag`` writes them (:func:`events` orders them, :func:`take` feeds one).
     """
-    start = time.perf_counter()
-    cfg = MakeBagConfig(node_period_s=node_period_s, seed=0)
+    cfg = MakeBagConfig(node_period_s=node_period_s, seed=seed)
     bg = bag_form(graph)
     messages = bag_messages(bg, cfg, np.random.default_rng(cfg.seed))
     made = MakeBagResult(
@@ -77,7 +76,40 @@ def stream_graph(graph: PoseGraph, truth: np.ndarray, wrong: np.ndarray | None =
                 if f.name in ROBUST_FIELDS}
     config = made.backend_config(optimization_period=optimization_period,
                                  **{**defaults, **overrides})
-    session = Session(Backend(config), _parse_stamp, SessionConfig(outputs_on_input=False))
+    return Session(Backend(config), _parse_stamp, session_config), messages
+
+
+def events(messages) -> list[tuple[int, int, int]]:  # noqa: ANN001 - BagMessages
+    """``(log time, 0 odometry / 1 closure, index)`` of the bag's messages, in record order."""
+    out = [(int(t), 0, k) for k, t in enumerate(messages.odometry_stamps_ns.tolist())]
+    out += [(int(t), 1, k) for k, t in enumerate(messages.closure_log_ns.tolist())]
+    out.sort()
+    return out
+
+
+def take(session: Session, messages, kind: int, k: int) -> None:  # noqa: ANN001
+    """Give the session one message of :func:`events`."""
+    stamps = messages.odometry_stamps_ns
+    if kind == 0:
+        session.odometry(int(stamps[k]), messages.odometry_poses7[k],
+                         messages.odometry_covariances[k])
+    else:
+        session.loop_closure(int(stamps[messages.closure_newer[k]]),
+                             str(int(stamps[messages.closure_older[k]])),
+                             messages.closure_poses7[k], messages.closure_covariances[k])
+
+
+def stream_graph(graph: PoseGraph, truth: np.ndarray, wrong: np.ndarray | None = None,
+                 node_period_s: float = 0.5, optimization_period: float = 2.0,
+                 **overrides: object) -> StreamOutcome:
+    """Stream ``graph`` through a back-end (see the module docstring) and score the result.
+
+    ``wrong`` marks the edges known to be wrong (for the rejection counts); ``overrides`` are
+    :class:`BackendConfig` fields on top of the replay parameters and the robust defaults.
+    """
+    start = time.perf_counter()
+    session, messages = bag_session(graph, truth, node_period_s, optimization_period,
+                                    SessionConfig(outputs_on_input=False), **overrides)
     optimizations = _feed(session, messages)
     session.backend.end_of_input()  # as bags.replay does after the last message
     if session.optimize_now(force=True) is not None:
@@ -109,21 +141,11 @@ def _kept_pairs(graph: PoseGraph) -> set[tuple[int, int]]:
 
 def _feed(session: Session, messages) -> int:
     """Feed the odometry and closures in record order, ticking the timer; return the runs."""
-    stamps = messages.odometry_stamps_ns
-    events = [(int(t), 0, k) for k, t in enumerate(stamps.tolist())]
-    events += [(int(t), 1, k) for k, t in enumerate(messages.closure_log_ns.tolist())]
-    events.sort()
     runs = 0
-    for log_time, kind, k in events:
+    for log_time, kind, k in events(messages):
         for tick in session.timer_ticks(log_time):
             session.tick(tick)
             if session.optimize_now() is not None:
                 runs += 1
-        if kind == 0:
-            session.odometry(log_time, messages.odometry_poses7[k],
-                             messages.odometry_covariances[k])
-        else:
-            session.loop_closure(int(stamps[messages.closure_newer[k]]),
-                                 str(int(stamps[messages.closure_older[k]])),
-                                 messages.closure_poses7[k], messages.closure_covariances[k])
+        take(session, messages, kind, k)
     return runs
