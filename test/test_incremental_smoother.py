@@ -202,6 +202,36 @@ def test_memory_follows_the_live_tree() -> None:
     assert tree.num_slots <= 4 * int(tree.alive.sum()) + 1024
 
 
+def test_compaction_keeps_every_link_in_the_live_tree() -> None:
+    """Dropping dead slots renumbers parents, children and siblings: every link of a live
+    slot points to a live slot (or is -1), a root has no sibling, through compactions (a
+    new top's root kept a stale sibling link from its slot's former clique, and the first
+    compaction after it failed with an IndexError in the recall bench)."""
+    graph = _graph(2, 1500)
+    sm = IncrementalSmoother(2)
+    compactions, slots = [0], [0]
+
+    def check(sm: IncrementalSmoother, n: int) -> None:
+        tree = sm.tree
+        compactions[0] += tree.num_slots < slots[0]
+        slots[0] = tree.num_slots
+        live = np.flatnonzero(tree.alive[:tree.num_slots])
+        alive = np.zeros(tree.num_slots + 1, bool)
+        alive[live] = True
+        for name in ("parent", "first_child", "next_sibling"):
+            links = getattr(tree, name)[live]
+            assert ((links == -1) | ((links >= 0) & alive[np.minimum(links, tree.num_slots)])
+                    ).all(), name
+        roots = live[tree.parent[live] < 0]
+        assert (tree.next_sibling[roots] == -1).all()
+
+    _stream(graph, sm, every=3, check=check)
+    assert compactions[0] >= 1
+    sm.refine()
+    np.testing.assert_allclose(chi2(graph, sm.estimate()), optimize(graph).chi2_final,
+                               rtol=1e-6)
+
+
 def test_an_update_that_climbs_relinearizes_until_it_does_not() -> None:
     """Stale linearization points can raise chi2 near the optimum; the update takes it back.
 

@@ -334,7 +334,8 @@ class BayesTree(CliqueChunks):
         self.alive[slots] = True
         self.alive[dying] = False
         self.parent[orphans] = base + oclique
-        self.first_child[slots] = -1
+        self.first_child[slots] = -1  # a new top's roots have no siblings: no stale links
+        self.next_sibling[slots] = -1
         inner = cparent >= 0
         tree_solve.link_children(self.first_child, self.next_sibling,
                                  np.concatenate([slots[inner], orphans]),
