@@ -14,8 +14,11 @@ large error ``e^T Omega e`` by nature, and a large ``S`` along with it.  A wrong
 claims a place the map can refute: ``D`` is large.
 
 :func:`innovation_distances` returns ``sqrt(D)`` (a Mahalanobis distance, the unit of the
-consistency gate's ``max_error``).  Pure numpy and scipy; one factorization of the graph's
-information per call, ``2 d`` solves per closure (none when the caller gives ``S``).
+consistency gate's ``max_error``).  One factorization of the graph's information per call
+and ``J S J^T`` straight from it, never ``S``
+(:func:`~graph_slam_backend.solver.marginals.projected_pair_covariances`: with CHOLMOD a
+forward solve over each closure's elimination-tree reach), or ``J S J^T`` from the ``S``
+the caller gives.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from graph_slam_backend.graph.pose_graph import PoseGraph
-from graph_slam_backend.solver.marginals import pair_covariances
+from graph_slam_backend.solver.marginals import projected_pair_covariances
 from graph_slam_backend.solver.residuals import edge_terms
 
 __all__ = ["innovation_distances"]
@@ -60,17 +63,19 @@ def innovation_distances(graph: PoseGraph, poses: np.ndarray, edge_i: np.ndarray
     if not edge_i.size:
         return np.zeros(0)
     poses = np.asarray(poses, float)
+    e, a, b = edge_terms(graph.dim, poses, edge_i, edge_j, np.asarray(measurements, float),
+                         True)
     if joint is None:
         work = graph
         if not np.array_equal(graph.poses, poses):  # the marginals are taken at ``poses``
             work = graph.copy()
             work.set_poses(poses)
-        joint = pair_covariances(work, edge_i, edge_j)
-    e, a, b = edge_terms(graph.dim, poses, edge_i, edge_j, np.asarray(measurements, float),
-                         True)
-    jac = np.concatenate([a, b], axis=2)  # (K, d, 2d)
+        spread = projected_pair_covariances(work, edge_i, edge_j, a, b)
+    else:
+        jac = np.concatenate([a, b], axis=2)  # (K, d, 2d)
+        spread = jac @ joint @ np.swapaxes(jac, 1, 2)
     with np.errstate(invalid="ignore", over="ignore"):
-        s = np.linalg.inv(np.asarray(information, float)) + jac @ joint @ np.swapaxes(jac, 1, 2)
+        s = np.linalg.inv(np.asarray(information, float)) + spread
         s = 0.5 * (s + np.swapaxes(s, 1, 2))
         out = np.full(edge_i.size, np.inf)
         good = np.isfinite(s).all(axis=(1, 2)) & np.isfinite(e).all(axis=1)

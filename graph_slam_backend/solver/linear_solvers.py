@@ -24,6 +24,7 @@ import numpy as np
 from graph_slam_backend.solver.cvxopt_csc import spmatrix_from_csc
 from graph_slam_backend.solver.linear_system import SparsityPattern
 from graph_slam_backend.solver.ordering import minimum_degree
+from graph_slam_backend.solver.reach_solve import LowerFactor
 
 
 class NotPositiveDefiniteError(ArithmeticError):
@@ -182,6 +183,25 @@ class CholmodCholesky(SparseCholesky):
         self._cholmod.solve(self._factor, b)
         out = np.array(b, dtype=self._dtype)
         return out.reshape(rhs.shape)
+
+    def lower_factor(self) -> LowerFactor:
+        """Return ``L`` and the permutation of ``P A P^T = L L^T``; the factor is used up.
+
+        cvxopt's ``getfactor`` turns the numeric factor into a symbolic one: ``factorize``
+        again before the next ``solve``.
+        """
+        from scipy.sparse import csc_matrix
+
+        b = self._cvxopt.matrix(np.arange(self._n, dtype=float))
+        self._cholmod.solve(self._factor, b, sys=7)  # P b: row k holds variable b[k]
+        position = np.empty(self._n, np.int64)
+        position[np.array(b).reshape(-1).astype(np.int64)] = np.arange(self._n)
+        ptr, rows, vals = self._cholmod.getfactor(self._factor).CCS
+        low = csc_matrix((np.array(vals).reshape(-1), np.array(rows).reshape(-1),
+                          np.array(ptr).reshape(-1)), shape=(self._n, self._n))
+        low.sort_indices()
+        return LowerFactor(low.indptr.astype(np.int64), low.indices.astype(np.int64),
+                           low.data, position)
 
 
 def cholmod_available() -> bool:

@@ -17,6 +17,7 @@ from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.solver.linear_solvers import make_linear_solver
 from graph_slam_backend.solver.linear_system import build_pattern, hessian_values
 from graph_slam_backend.solver.optimizer import gauge_fixed
+from graph_slam_backend.solver.reach_solve import reach_grams
 from graph_slam_backend.solver.residuals import linearize
 
 _BATCH_POSES = 256
@@ -116,6 +117,54 @@ def pair_covariances(graph: PoseGraph, pose_i, pose_j, linear_solver: str = "aut
         picked = x[cols].reshape(k, 2 * d, k, 2 * d) * live.reshape(k, 2 * d)[:, :, None, None]
         block = picked[np.arange(k), :, np.arange(k), :] * live.reshape(k, 1, 2 * d)
         out[start:start + k] = 0.5 * (block + np.swapaxes(block, 1, 2))
+    return out
+
+
+def projected_pair_covariances(graph: PoseGraph, pose_i, pose_j, jac_i: np.ndarray,
+                               jac_j: np.ndarray, linear_solver: str = "auto") -> np.ndarray:
+    """Return ``J S J^T`` ``(K, d, d)`` of pose pairs, ``J = [jac_i  jac_j]``, at the estimate.
+
+    ``S`` is :func:`pair_covariances`'s joint block, never formed: ``J S J^T = W^T H^-1 W``
+    with ``W`` (``n x d`` per pair) holding ``jac_i^T`` at pose ``i``'s rows and ``jac_j^T``
+    at ``j``'s (fixed poses' rows dropped), so ``d`` right sides per pair, not ``2 d``.  With
+    CHOLMOD (``P H P^T = L L^T``) it is ``Y^T Y``, ``Y = L^-1 P W``, a forward solve over
+    each pair's elimination-tree reach only (:mod:`~graph_slam_backend.solver.reach_solve`);
+    with scipy's solver ``W^T (H^-1 W)``, ``d`` whole solves per pair.
+    """
+    pose_i = np.asarray(pose_i, np.int64).reshape(-1)
+    pose_j = np.asarray(pose_j, np.int64).reshape(-1)
+    _check_indices(graph, np.concatenate([pose_i, pose_j]))
+    d = graph.tangent_size
+    k_all = pose_i.size
+    out = np.zeros((k_all, d, d))
+    fixed = gauge_fixed(graph)
+    if not k_all or fixed.all():
+        return out
+    jac = np.stack([np.asarray(jac_i, float), np.asarray(jac_j, float)], 1)  # (K, 2, d, d)
+    pattern, solver = _factorized_information(graph, fixed, linear_solver)
+    slot = pattern.slot[np.stack([pose_i, pose_j], 1)]  # (K, 2), -1 for a fixed pose
+    if hasattr(solver, "lower_factor"):
+        variables = np.where(slot[..., None] >= 0, slot[..., None] * d + np.arange(d), -1)
+        values = np.swapaxes(jac, 2, 3).reshape(k_all, 2 * d, d)  # W's rows: jac^T
+        try:
+            block = reach_grams(solver.lower_factor(), variables.reshape(k_all, 2 * d), values)
+        except ValueError:  # not a factor's pattern: the whole solves (a new factorization)
+            pattern, solver = _factorized_information(graph, fixed, linear_solver)
+        else:
+            return 0.5 * (block + np.swapaxes(block, 1, 2))
+    per_chunk = max(1, _BATCH_ENTRIES // (d * max(pattern.num_vars, 1)))
+    for start in range(0, k_all, per_chunk):
+        stop = min(start + per_chunk, k_all)
+        k = stop - start
+        pair, end = np.nonzero(slot[start:stop] >= 0)
+        rows = slot[start + pair, end][:, None, None] * d + np.arange(d)[None, :, None]
+        cols = pair[:, None, None] * d + np.arange(d)[None, None, :]
+        w = np.zeros((pattern.num_vars, k * d))
+        # W[(pose, r), (pair, c)] = jac[pair, end][c, r]
+        np.add.at(w, (rows, cols), np.swapaxes(jac[start + pair, end], 1, 2))
+        x = solver.solve(w).reshape(-1, k, d)
+        block = np.einsum("rkc,rke->kce", w.reshape(-1, k, d), x, optimize=True)
+        out[start:stop] = 0.5 * (block + np.swapaxes(block, 1, 2))
     return out
 
 
