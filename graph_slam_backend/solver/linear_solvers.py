@@ -197,11 +197,11 @@ class CholmodCholesky(SparseCholesky):
         position = np.empty(self._n, np.int64)
         position[np.array(b).reshape(-1).astype(np.int64)] = np.arange(self._n)
         ptr, rows, vals = self._cholmod.getfactor(self._factor).CCS
-        low = csc_matrix((np.array(vals).reshape(-1), np.array(rows).reshape(-1),
-                          np.array(ptr).reshape(-1)), shape=(self._n, self._n))
+        low = csc_matrix((np.asarray(vals).reshape(-1), np.asarray(rows).reshape(-1),
+                          np.asarray(ptr).reshape(-1)), shape=(self._n, self._n), copy=False)
         low.sort_indices()
-        return LowerFactor(low.indptr.astype(np.int64), low.indices.astype(np.int64),
-                           low.data, position)
+        return LowerFactor(low.indptr.astype(np.int64, copy=False),
+                           low.indices.astype(np.int64, copy=False), low.data, position)
 
 
 def cholmod_available() -> bool:
