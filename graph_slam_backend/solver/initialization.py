@@ -209,6 +209,14 @@ def poses_from(graph: PoseGraph, fixed: np.ndarray, rotations: np.ndarray,
     return out
 
 
+def _structure(graph: PoseGraph, fixed: np.ndarray, blocks: BlockStructure | None,
+               order: np.ndarray | None) -> tuple[BlockStructure, np.ndarray]:
+    """Return the stages' block structure and pose order: the ones given, else made here."""
+    if blocks is None:
+        blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
+    return blocks, node_ordering(blocks) if order is None else order
+
+
 class PlanarStage:
     """The 2D chordal stages: complex form, and the real translation stage when needed.
 
@@ -220,10 +228,7 @@ class PlanarStage:
     def __init__(self, graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
                  blocks: BlockStructure | None = None, order: np.ndarray | None = None
                  ) -> None:
-        if blocks is None:
-            blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
-        if order is None:
-            order = node_ordering(blocks)
+        blocks, order = _structure(graph, fixed, blocks, order)
         self.fixed, self.blocks, self.order, self.solver_name = fixed, blocks, order, solver.name
         self.complex = ComplexStage(graph.edge_i, graph.edge_j, fixed, solver, blocks, order)
         self._real: LinearStage | None = None
@@ -248,10 +253,7 @@ class SpatialStage:
     def __init__(self, graph: PoseGraph, fixed: np.ndarray, solver: SparseCholesky,
                  blocks: BlockStructure | None = None, order: np.ndarray | None = None
                  ) -> None:
-        if blocks is None:
-            blocks = block_structure(graph.edge_i, graph.edge_j, fixed)
-        if order is None:
-            order = node_ordering(blocks)
+        blocks, order = _structure(graph, fixed, blocks, order)
         self.fixed, self.blocks, self.order, self.solver_name = fixed, blocks, order, solver.name
         self.rotations = LinearStage(graph, fixed, 3, solver, blocks, order)
         self._laplacian: LinearStage | None = None
