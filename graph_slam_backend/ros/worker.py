@@ -120,17 +120,28 @@ class Worker:
                 thread.join(timeout=timeout)
 
     # ----------------------------------------------------------------- optimizer
+    def _wait_until(self, due: Callable[[], float | None]) -> bool:
+        """Wait (``_wake`` held) until ``due()`` is 0; ``False`` when stopped.
+
+        ``due()`` gives the seconds to wait, or ``None`` to wait until woken.
+        """
+        while not self._stop:
+            wait = due()
+            if wait == 0:
+                return True
+            self._wake.wait(wait)
+        return False
+
+    def _solve_due(self) -> float | None:
+        if self._futures:
+            return 0.0
+        with self._lock:
+            return 0.0 if self._session.optimization_requested else None
+
     def _wait_optimization(self) -> list[Any] | None:
         """Block until a solve is due: the futures to complete, or ``None`` to stop."""
         with self._wake:
-            while not self._stop:
-                if self._futures:
-                    break
-                with self._lock:
-                    if self._session.optimization_requested:
-                        break
-                self._wake.wait()
-            else:
+            if not self._wait_until(self._solve_due):
                 return None
             futures, self._futures = self._futures, []
         return futures
@@ -180,18 +191,17 @@ class Worker:
                 return exc
 
     # ----------------------------------------------------------------- publisher
+    def _outputs_due(self) -> float | None:
+        if self._save:
+            return 0.0
+        with self._lock:
+            wait = self._session.wait_ns(self._clock_ns(), optimization=False)
+        return None if wait is None else wait / 1e9
+
     def _wait_outputs(self) -> bool | None:
         """Block until outputs are due or a save is asked: whether to save; ``None``: stop."""
         with self._wake:
-            while not self._stop:
-                if self._save:
-                    break
-                with self._lock:
-                    wait = self._session.wait_ns(self._clock_ns(), optimization=False)
-                if wait == 0:
-                    break
-                self._wake.wait(None if wait is None else wait / 1e9)
-            else:
+            if not self._wait_until(self._outputs_due):
                 return None
             save, self._save = self._save, False
         return save

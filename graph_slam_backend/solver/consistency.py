@@ -178,7 +178,8 @@ def screen_closures(graph: PoseGraph, candidates: np.ndarray, max_error: float,
     from it through their odometry (:mod:`~graph_slam_backend.solver.tree_marginals`: two
     walks up the tree per closure, no factorization, no graph copy); when the tree cannot
     give them exactly, and in the batch gate, from a factorization of the graph without
-    the candidates (:func:`~graph_slam_backend.solver.marginals.pair_covariances`).
+    the candidates (:func:`~graph_slam_backend.solver.marginals.projected_pair_covariances`,
+    checked against :func:`~graph_slam_backend.solver.marginals.pair_covariances`).
 
     Returns
     -------

@@ -259,13 +259,15 @@ def screen_pair_covariances(smoother: IncrementalSmoother, graph: PoseGraph,
     ``graph`` holds the smoother's graph as its prefix (poses and edges), plus the poses
     and edges since its last update; ``candidates`` are the new loop closures (edge
     indices).  The tree's factorization gives the held poses' part, the new poses hang from
-    it (module docstring).  ``None`` when that is not exact: use
-    :func:`~graph_slam_backend.solver.marginals.pair_covariances` then.
+    it (module docstring).  ``None`` when that is not exact (also when the tree does not
+    factor the held graph at ``theta``: the smoother's ``tree_current``): the caller then
+    takes a factorization of the graph
+    (:func:`~graph_slam_backend.solver.innovation.innovation_distances` without ``joint``).
     """
     sm = smoother
     held, m = sm.num_poses, sm.num_edges
     candidates = np.asarray(candidates, np.int64).reshape(-1)
-    if (sm.failed or sm.pending or not held or held > graph.num_poses or m > graph.num_edges
+    if (not sm.tree_current or not held or held > graph.num_poses or m > graph.num_edges
             or (candidates < m).any() or not sm.enabled.all()):
         return None
     fixed = gauge_fixed(graph)
