@@ -198,8 +198,33 @@ def test_memory_follows_the_live_tree() -> None:
     tree = sm.tree
     held = sum(a.size + b.size for a, b in zip(tree.l_chunks, tree.u_chunks, strict=True))
     live = int(np.asarray(tree.chunk_live).sum())
-    assert live > 0 and held <= 4 * live + 1000
+    assert live > 0 and held <= 2 * live + 1000
     assert tree.num_slots <= 4 * int(tree.alive.sum()) + 1024
+
+
+def test_a_re_eliminated_top_is_freed_before_its_successor_is_factored() -> None:
+    """The peak of an update holds the kept subtrees and one top, not the old top too."""
+    graph = _graph(2, 600)
+    sm = IncrementalSmoother(2)
+    _stream(graph, sm, every=10)
+    tree = sm.tree
+    factor = tree.kernels["factor_cliques"]
+    held_then = []
+
+    def spy(*args):  # noqa: ANN002, ANN202
+        held_then.append(sum(a.size + b.size for a, b in zip(tree.l_chunks, tree.u_chunks,
+                                                              strict=True)))
+        return factor(*args)
+
+    tree.kernels = {**tree.kernels, "factor_cliques": spy}
+    free = ~sm.fixed
+    before = int(np.asarray(tree.chunk_live).sum())
+    tree.eliminate(np.flatnonzero(free), free, sm._factors_in, sm._constrained_order())
+    assert before > 0 and held_then == [0]  # every clique re-eliminated: nothing old held
+    sm.tree.solve(sm.delta)
+    h, grad, keep = _dense_system(sm)
+    np.testing.assert_allclose(sm.delta[keep], np.linalg.solve(h, -grad).reshape(-1, 3),
+                               rtol=1e-7, atol=1e-9)
 
 
 def test_compaction_keeps_every_link_in_the_live_tree() -> None:

@@ -187,3 +187,49 @@ def test_closure_between_segments_aligns_them():
     k5 = int(np.flatnonzero(stamps == T0 + 5 * DT)[0])
     rel = g.between(b.keyframe_poses()[k5], b.keyframe_poses()[k35])
     np.testing.assert_allclose(rel[0], 30 * STEP, atol=1e-3)
+
+
+def _turning_drive(b: Backend, dim: int) -> None:
+    """3 s straight at 1 m/s, a 90 degree turn on the spot at 1.6 rad/s, 3 s straight,
+    10 Hz, with a gyro-grade covariance per message (rotation sigma 3e-4 rad): the turn's
+    first step is about 500 sigmas, over 4 times the straight steps'."""
+    cov = np.diag([1e-4, 1e-4, 1e-4, 1e-7, 1e-7, 1e-7])
+    yaw, x, y, k = 0.0, 0.0, 0.0, 0
+    plan = [(0.1, 0.0)] * 30 + [(0.0, 0.16)] * 10 + [(0.1, 0.0)] * 30
+    for forward, turn in plan:
+        yaw += turn
+        x, y = x + forward * np.cos(yaw), y + forward * np.sin(yaw)
+        q = [0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)]
+        b.add_odometry(T0 + k * DT, np.array([x, y, 0.0, *q]), cov)
+        k += 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_turn_on_the_spot_under_a_tight_covariance_is_motion_not_a_teleport(dim):
+    """The turn's first step is held by the covariance test; the steps after it are as
+    many sigmas, so it is taken as it came: the same graph as without the test."""
+    b = backend(dim)
+    _turning_drive(b, dim)
+    assert b.counters["odometry_held"] >= 1
+    assert b.counters["odometry_motion_onsets"] >= 1
+    assert b.counters.get("odometry_segments", 0) == 0
+    assert b.counters.get("odometry_rejected_teleport", 0) == 0
+    free = Backend(BackendConfig(mode=f"{dim}d", max_step_mahalanobis=float("inf")))
+    _turning_drive(free, dim)
+    assert set(kinds(b)) == {EdgeKind.ODOMETRY}
+    np.testing.assert_array_equal(b.keyframe_poses(), free.keyframe_poses())
+    np.testing.assert_array_equal(b.graph.information, free.graph.information)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_jump_at_a_low_rate_caught_by_the_covariance_alone_still_starts_a_segment(dim):
+    """1 Hz odometry at 0.3 m/s, then a persistent 5 m jump (5 m/s: within the speed
+    limits): the jump stands out from the steps after it too, so it is a segment."""
+    b = backend(dim)
+    second = 10 * DT
+    outs = [b.add_odometry(T0 + k * second, pose7(k * STEP), cov6()) for k in range(20)]
+    outs += [b.add_odometry(T0 + k * second, pose7(k * STEP + 5.0), cov6())
+             for k in range(20, 30)]
+    assert [o.reason for o in outs[20:23]] == ["held"] * 3
+    assert b.counters["odometry_segments_teleport"] == 1
+    assert b.counters.get("odometry_motion_onsets", 0) == 0

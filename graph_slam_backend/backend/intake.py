@@ -68,6 +68,7 @@ from graph_slam_backend.backend.segments import (
     classify_stamp,
     is_plausible_step,
     is_step_outlier,
+    motion_onset_sigmas,
     segment_link_information,
     step_sigmas,
     step_size,
@@ -137,9 +138,8 @@ class OdometryIntake(BackendPart):
         LOG.warning("odometry rejected (%s): %s", reason, message)
         return OdometryOutcome(False, reason, detail=detail)
 
-    def count_rejected(
-        self, reason: str, message: str = "", detail: str | None = None
-    ) -> OdometryOutcome:
+    def count_rejected(self, reason: str, message: str = "",
+                       detail: str | None = None) -> OdometryOutcome:
         """Count a message rejected before :meth:`add` as received and rejected."""
         self._counts["odometry_received"] += 1
         return self.reject(reason, message or reason, detail)
@@ -218,14 +218,17 @@ class OdometryIntake(BackendPart):
             "(conflict); the first message is kept", Reason.DUPLICATE_STAMP_CONFLICT,
         )
 
-    def _is_plausible(
-        self, m: HeldMessage, reference: Reference, stamp: int, previous: float | None
-    ) -> bool:
+    def _step(self, m: HeldMessage, reference: Reference) -> tuple[float, float]:
+        """Distance (m) and angle (rad) of the step from ``reference`` to ``m``."""
+        return motion_magnitude(self._relative(m.pose.tolist(), reference), self.dim)
+
+    def _is_plausible(self, m: HeldMessage, reference: Reference, stamp: int,
+                      previous: float | None) -> bool:
         """Whether the step from the message at ``stamp`` (``reference``) to ``m`` is plausible.
 
         ``previous``: how many sigmas the step before it was (see :func:`is_step_outlier`).
         """
-        distance, angle = motion_magnitude(self._relative(m.pose.tolist(), reference), self.dim)
+        distance, angle = self._step(m, reference)
         self._step_sigmas = None if m.block is None else step_sigmas(
             distance, angle, m.block, self.dim
         )
@@ -250,9 +253,7 @@ class OdometryIntake(BackendPart):
         if last is not None and not self._restart_pending and not self._is_plausible(
             m, self._last_ref, last, self._last_sigmas
         ):
-            distance, angle = motion_magnitude(
-                self._relative(m.pose.tolist(), self._last_ref), self.dim
-            )
+            distance, angle = self._step(m, self._last_ref)
             LOG.warning(
                 "odometry step of %s in %.3f s at stamp %s is implausible (max_linear_speed "
                 "%g m/s, max_angular_speed %g rad/s, max_step_mahalanobis %g): held",
@@ -324,11 +325,19 @@ class OdometryIntake(BackendPart):
         )
 
     def _confirm(self, run: HeldRun) -> OdometryOutcome:
-        """Take a confirmed fault's messages: a gap, or a new segment at the first one."""
+        """Take a confirmed fault's messages: a gap, a new segment, or (motion) as they came."""
         self._held = None
         self._note_held_reset(None)
         first, rest = run.messages[0], run.messages[1:]
-        if run.reason == Reason.TELEPORT:
+        onset = None if run.reason != Reason.TELEPORT else motion_onset_sigmas(
+            run, self._last_ref, self.last_stamp, self._faults, self.dim)
+        if onset is not None:  # a turn on the spot or a start, under a tight covariance
+            self._counters.count("odometry_motion_onsets")
+            LOG.info("odometry step at stamp %s starts a motion (as many sigmas as the next "
+                     "steps): taken", format_stamp(first.stamp))
+            self._step_sigmas = onset
+            outcome = self._take(first)
+        elif run.reason == Reason.TELEPORT:
             outcome = self._take(first, SegmentCause.TELEPORT)
         elif first.stamp > self.last_stamp:
             LOG.warning("odometry stamp jump to %s confirmed: taken as a gap",
@@ -377,11 +386,8 @@ class OdometryIntake(BackendPart):
                 Reason.ALL_ZERO,
                 "covariance is all zero (unknown) and unknown_covariance_odometry is 'reject'",
             )
-        self._warn_once(
-            "odometry_all_zero",
-            "odometry covariance is all zero (unknown): using odometry_stddev for the edges "
-            "concerned (warned once)",
-        )
+        self._warn_once("odometry_all_zero", "odometry covariance is all zero (unknown): using "
+                        "odometry_stddev for the edges concerned (warned once)")
         return None, None
 
     # ----------------------------------------------------------------- keyframes
@@ -400,9 +406,8 @@ class OdometryIntake(BackendPart):
         self.rel = group(self.dim).identity()
         self._kf_ref = self._reference(pose.tolist())
 
-    def _advance(
-        self, elapsed: int, stamp: int, pose: np.ndarray, block: np.ndarray | None
-    ) -> int | None:
+    def _advance(self, elapsed: int, stamp: int, pose: np.ndarray,
+                 block: np.ndarray | None) -> int | None:
         """Account for a message after the first; make a keyframe if the policy says so."""
         rel = self._relative(pose.tolist(), self._kf_ref)
         mode = self.config.odometry_covariance
@@ -418,9 +423,8 @@ class OdometryIntake(BackendPart):
             return None
         return self._add_keyframe(stamp, pose, block, rel)
 
-    def _add_keyframe(
-        self, stamp: int, pose: np.ndarray, block: np.ndarray | None, rel: np.ndarray
-    ) -> int:
+    def _add_keyframe(self, stamp: int, pose: np.ndarray, block: np.ndarray | None,
+                      rel: np.ndarray) -> int:
         cov, defaulted = self.interval.covariance(rel)
         if defaulted:
             self._counters.count("odometry_default_covariance")

@@ -34,7 +34,11 @@ It is held the same way: a next message plausible from the previous taken one ma
 spike, dropped (``odometry_rejected_teleport``); a run of ``stamp_jump_confirmations`` messages each
 plausible from the previous held one makes it a persistent jump of the odometry (a scan
 matcher that jumped, an odometry restart): a new segment starts at the first held message,
-and nothing is chained through the jump.
+and nothing is chained through the jump.  A step held by the covariance test alone (within
+the speed limits) whose confirming steps are as many sigmas is the start of a motion the
+covariance is tight for (a turn on the spot, a start from standstill;
+:func:`is_change_of_motion`): the held messages are then chained in as they came
+(``odometry_motion_onsets``).
 
 Segments
 --------
@@ -60,7 +64,9 @@ from enum import StrEnum
 import numpy as np
 
 from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.keyframes import motion_magnitude
 from graph_slam_backend.backend.measurements import edge_information
+from graph_slam_backend.backend.relative_floats import REFERENCE, RELATIVE, Reference
 from graph_slam_backend.noise.information import CovarianceLimits
 from graph_slam_backend.noise.propagation import stddev_covariance
 from graph_slam_backend.validation.reasons import Reason
@@ -74,8 +80,10 @@ __all__ = [
     "SegmentCause",
     "StampOrder",
     "classify_stamp",
+    "is_change_of_motion",
     "is_plausible_step",
     "is_step_outlier",
+    "motion_onset_sigmas",
     "segment_link_information",
     "step_sigmas",
 ]
@@ -152,6 +160,20 @@ def is_step_outlier(sigmas: float | None, previous: float | None, limits: FaultL
     return sigmas > limits.max_step_mahalanobis and sigmas > STEP_SIGMA_RATIO * previous
 
 
+def is_change_of_motion(held: float | None, following: list[float | None]) -> bool:
+    """Whether a step held by :func:`is_step_outlier` alone was the start of a motion.
+
+    ``held``: the held step's sigmas; ``following``: the sigmas of each confirming step
+    (from the message before it).  A jump of the odometry stands out from the steps after
+    it as well as from the step before it; a turn on the spot or a start from standstill,
+    under a covariance that is tight for that motion, is followed by steps as many sigmas
+    (within :data:`STEP_SIGMA_RATIO`).  Unknown sigmas (no covariance): never.
+    """
+    if held is None or not following or any(f is None for f in following):
+        return False
+    return held <= STEP_SIGMA_RATIO * max(following)
+
+
 def step_sigmas(distance: float, angle: float, block: np.ndarray, dim: int) -> float:
     """How many standard deviations of its own covariance ``block`` a step is.
 
@@ -203,6 +225,26 @@ class HeldRun:
     def is_confirmed(self, confirmations: int) -> bool:
         """Whether enough messages followed on from the fault."""
         return len(self.messages) > confirmations
+
+
+def motion_onset_sigmas(run: HeldRun, last_ref: Reference, last_stamp: int,
+                        limits: FaultLimits, dim: int) -> float | None:
+    """Return the held step's sigmas if a confirmed teleport ``run`` is a change of motion.
+
+    Within the speed limits from the last taken message (``last_ref``, at ``last_stamp``)
+    and :func:`is_change_of_motion` over the confirming steps; else ``None`` (a jump).
+    """
+    relative, reference = RELATIVE[dim], REFERENCE[dim]
+    first = run.messages[0]
+    distance, angle = motion_magnitude(relative(first.pose.tolist(), last_ref), dim)
+    if first.block is None or not is_plausible_step(distance, angle, first.stamp - last_stamp,
+                                                    limits):
+        return None
+    following = [None if m.block is None else step_sigmas(
+        *motion_magnitude(relative(m.pose.tolist(), reference(before.pose.tolist())), dim),
+        m.block, dim) for before, m in zip(run.messages, run.messages[1:], strict=False)]
+    held = step_sigmas(distance, angle, first.block, dim)
+    return held if is_change_of_motion(held, following) else None
 
 
 def segment_link_information(

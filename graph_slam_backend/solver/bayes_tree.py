@@ -268,6 +268,7 @@ class BayesTree(CliqueChunks):
         l_off, l_size = offsets((f + s) * f + f)
         u_off, u_size = offsets(s * s + s)
         orph_off, orph_pool = self._gather_updates(orphans[osort])
+        self.retire(dead)  # before the new top's arrays exist: the peak holds one top, not two
         try:
             out_l, out_u = k["factor_cliques"](
                 d, first, last, csep_ptr, csep_idx, cparent,
@@ -329,10 +330,7 @@ class BayesTree(CliqueChunks):
         self.mat_off[slots] = l_off
         self.upd_off[slots] = u_off
         self.chunk[slots] = self.add_chunk(out_l, out_u)
-        dying = np.flatnonzero(dead)
-        np.subtract.at(self.chunk_live, self.chunk[dying], self._values(dying))
         self.alive[slots] = True
-        self.alive[dying] = False
         self.parent[orphans] = base + oclique
         self.first_child[slots] = -1  # a new top's roots have no siblings: no stale links
         self.next_sibling[slots] = -1

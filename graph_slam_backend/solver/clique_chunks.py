@@ -55,17 +55,30 @@ class CliqueChunks:
         f, s = self.nf[slots] * self.d, self.ns[slots] * self.d
         return (f + s) * f + f + s * s + s
 
+    def retire(self, dead: np.ndarray) -> None:
+        """Mark the cliques of mask ``dead`` dead; free the chunks left without live ones.
+
+        Their numbers are gone then: a failed elimination after this leaves a tree that
+        must be rebuilt (the smoother does).
+        """
+        dying = np.flatnonzero(dead)
+        np.subtract.at(self.chunk_live, self.chunk[dying], self._values(dying))
+        self.alive[dying] = False
+        for c in np.unique(self.chunk[dying]).tolist():
+            if self.chunk_live[c] == 0:
+                self.l_chunks[c] = self.u_chunks[c] = EMPTY
+
     def _release_chunks(self) -> None:
         """Free chunks without live cliques; move the few live ones out of sparse chunks.
 
-        A chunk whose live cliques hold under a quarter of it (the top it was made for has
-        been re-eliminated since) has them copied into one new chunk, so memory stays in
-        proportion to the live tree over hours of updates.
+        A chunk whose live cliques hold under half of it (the top it was made for has been
+        re-eliminated since) has them copied into one new chunk, so the chunks hold at most
+        twice the live tree over hours of updates (each copy moves less than it frees).
         """
         live = self.chunk_live
         for c in np.flatnonzero(live == 0).tolist():
             self.l_chunks[c] = self.u_chunks[c] = EMPTY
-        sparse = np.flatnonzero((live > 0) & (4 * live < self.chunk_size))
+        sparse = np.flatnonzero((live > 0) & (2 * live < self.chunk_size))
         sparse = sparse[sparse < len(self.l_chunks) - 1]
         if sparse.size:
             self._rehome(sparse)
