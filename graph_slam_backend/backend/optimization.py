@@ -37,6 +37,7 @@ from graph_slam_backend.backend.aliasing_guard import (
 from graph_slam_backend.backend.closure_direction import DirectionCheck
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.counters import LOG
+from graph_slam_backend.backend.covariance_scale import CovarianceScale
 from graph_slam_backend.backend.incremental_link import (
     SmootherLink,
     incremental_in_use,
@@ -221,6 +222,7 @@ class OptimizationCycle(BackendPart):
         self._held = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)
         self._smoother = SmootherLink(self.dim)
         self._direction = DirectionCheck(self._counters)
+        self.covariance_scale = CovarianceScale(self._counters)
 
     @property
     def needs_optimization(self) -> bool:
@@ -258,11 +260,16 @@ class OptimizationCycle(BackendPart):
             relative_tolerance=max(tolerance, cfg.tick_relative_tolerance) if tick else tolerance,
             callback=TimeBudget(budget) if limited and math.isfinite(budget) else None,
             initialization="none",
-            kernels=RobustKernels(
+            kernels=self.covariance_scale.kernels(RobustKernels(
                 odometry=RobustKernel(cfg.odometry_kernel, cfg.odometry_kernel_width),
                 loop_closure=RobustKernel(cfg.loop_closure_kernel, cfg.loop_closure_kernel_width),
-            ),
+            )),
         )
+
+    @property
+    def max_error(self) -> float:
+        """The gate's threshold: ``loop_closure_max_error`` at the covariance scale."""
+        return self.config.loop_closure_max_error * self.covariance_scale.sigma
 
     def prepare(self, full: bool = True) -> OptimizationSnapshot:
         """Copy what the solver needs (flushes pending keyframes; O(graph size) copy).
@@ -285,8 +292,7 @@ class OptimizationCycle(BackendPart):
         job = None
         if incremental_in_use(self.config.optimizer, self.dim):
             job = self._smoother.job(graph, self._smoother_config(), not tick, new_closures,
-                                     self.config.loop_closure_max_error,
-                                     self.config.loop_closure_verify)
+                                     self.max_error, self.config.loop_closure_verify)
         else:
             self._smoother.drop()
         return OptimizationSnapshot(
@@ -297,7 +303,7 @@ class OptimizationCycle(BackendPart):
             version=self._store.version,
             generation=self.generation,
             new_closures=new_closures,
-            max_error=self.config.loop_closure_max_error,
+            max_error=self.max_error,
             verify=self.config.loop_closure_verify,
             incremental=job,
         )
@@ -321,7 +327,7 @@ class OptimizationCycle(BackendPart):
         ``exempt``: closures given back to the gate just now (:meth:`_readmit_supported`).
         """
         cfg = self.config
-        window, max_error = cfg.loop_closure_group_window, cfg.loop_closure_max_error
+        window, max_error = cfg.loop_closure_group_window, self.max_error
         if not (window > 0 and 0.0 < max_error < math.inf and self._closures.unverified):
             return
         candidates = np.setdiff1d(np.array(sorted(self._closures.unverified), dtype=np.int64),
@@ -345,7 +351,7 @@ class OptimizationCycle(BackendPart):
         cfg = self.config
         unjudged = np.array(sorted(self._closures.unverified), dtype=np.int64)
         supported = supported_closures(graph, self._held, cfg.loop_closure_group_window,
-                                       cfg.loop_closure_max_error, unjudged)
+                                       self.max_error, unjudged)
         if not supported.any():
             return np.zeros(0, np.int64)
         edge_i, edge_j, z, info, stamps = self._held.take(supported)
@@ -425,6 +431,8 @@ class OptimizationCycle(BackendPart):
             return summary
         summary.edges = snapshot.graph.num_edges - int(rejected.size)
         summary.rebased = self._store.set_estimate(poses)
+        if snapshot.new_closures.size:  # the closures just judged are in: measure again
+            self.covariance_scale.update(self._store.flush())
         marginal = getattr(result, "last_marginal", None)
         store = self._store
         store.marginal_hint = None if marginal is None else (
@@ -462,6 +470,9 @@ class OptimizationCycle(BackendPart):
         why = ("repeats a rejected closure's claim to {:.3g} standard deviations"
                if reason == Reason.ALIASED else
                "is {:.3g} standard deviations off after optimization")
+        scale = self.covariance_scale
+        scaled = "" if scale.variance == 1.0 else f" x {scale.sigma:.3g}: covariance scale " \
+            f"{scale.variance:.3g}"
         for edge, d in zip(edges.tolist(), distances.tolist(), strict=True):
             ti, tj = self._closures.edge_stamps.get(edge, (-1, -1))
             k, l_ = int(graph.edge_i[edge]), int(graph.edge_j[edge])
@@ -470,9 +481,8 @@ class OptimizationCycle(BackendPart):
             self._counters.values["closures_accepted"] -= 1
             LOG.warning(
                 "loop closure rejected (%s): %s -> %s (keyframes %d -> %d) %s "
-                "(loop_closure_max_error %.3g)",
-                reason, format_stamp(ti), format_stamp(tj), k, l_, why.format(d), max_error,
-            )
+                "(loop_closure_max_error %.3g%s)", reason, format_stamp(ti), format_stamp(tj),
+                k, l_, why.format(d), self.config.loop_closure_max_error, scaled)
         group_starts = reason == Reason.ALIASED or anchored_rejections(
             graph, edges, distances, self.config.loop_closure_group_window, max_error)
         self._rejected_claims.add(graph, edges[np.broadcast_to(group_starts, edges.shape)])

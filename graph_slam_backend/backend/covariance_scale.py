@@ -1,0 +1,94 @@
+"""How overconfident the stream's covariances are, measured at the optimum it keeps.
+
+Front-ends often state covariances smaller than their errors (a constant covariance, a scan
+matcher's Hessian).  Every edge's chi2 is then larger by one factor ``v``, and whatever is
+judged in standard deviations of those covariances turns against true closures: the
+consistency gate (``loop_closure_max_error``) and, first, the robust kernels (DCS gives a
+closure whose chi2 is far above ``phi`` a weight near zero, and a closure the kernel leaves
+off is rejected after all).  With sigmas stated at half the errors, the streams of
+``bench/bench_recall.py`` lost up to 7 of 561 true closures and ended at 1.2x the optimum's
+ATE (``bench/README.md``, "Overconfident covariances").
+
+The back-end measures ``v`` on the graph it keeps: the plain chi2 of every edge at the
+applied estimate over the residual degrees of freedom ``nu = (E - N + 1) d``.  Only what
+chance does not explain counts: the level is ``chi2 / (nu + 3 sqrt(2 nu))`` (a correct
+stream exceeds 1 there about once in 700), rounded down to a power of ``sqrt(2)`` with a
+20 % margin before it falls back (so the kernels' weights do not move at every tick), at
+most :data:`MAX_VARIANCE_SCALE`, never below 1: nothing is judged more strictly than the
+stated covariances say, and a stream whose covariances fit is judged exactly as without
+this.  With fewer than :data:`MIN_DOF` degrees of freedom (the first few closures) it stays
+1.  The gate then judges distances against ``loop_closure_max_error * sqrt(v)`` and the
+kernels take the squared errors over ``v`` (:meth:`CovarianceScale.kernels`); the
+rejections' log lines name the scale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+from graph_slam_backend.backend.counters import LOG, Counters
+from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
+from graph_slam_backend.solver.residuals import chi2
+
+__all__ = ["MAX_VARIANCE_SCALE", "MIN_DOF", "CovarianceScale"]
+
+#: Fewest residual degrees of freedom the scale is measured on.
+MIN_DOF = 30
+#: The largest variance scale taken (covariances 10x overconfident in sigma).
+MAX_VARIANCE_SCALE = 100.0
+#: The measured level must fall this far below the level taken before it is lowered.
+_FALL_MARGIN = 1.2
+_STEP = math.sqrt(2.0)
+
+
+class CovarianceScale:
+    """The variance scale ``v`` the gate and the kernels judge with (see the module doc)."""
+
+    def __init__(self, counters: Counters) -> None:
+        self._counters = counters
+        self.variance = 1.0  # v: 1 or a power of sqrt(2)
+        self.measured = math.nan  # chi2 / nu at the last measure
+
+    @property
+    def sigma(self) -> float:
+        """``sqrt(v)``: the factor on distances in standard deviations."""
+        return math.sqrt(self.variance)
+
+    def update(self, graph: PoseGraph) -> None:
+        """Measure the scale at ``graph``'s estimate; take a new level if it moved."""
+        d = graph.tangent_size
+        nu = (graph.num_edges - graph.num_poses + 1) * d
+        if nu < MIN_DOF:
+            return
+        total = chi2(graph)
+        self.measured = total / nu
+        level = total / (nu + 3.0 * math.sqrt(2.0 * nu))
+        taken = self.variance
+        if level >= taken * _STEP:
+            taken = min(_STEP ** math.floor(math.log(level, _STEP) + 1e-9), MAX_VARIANCE_SCALE)
+        elif taken > 1.0 and level < taken / _FALL_MARGIN:
+            taken = max(_STEP ** math.floor(math.log(max(level, 1.0), _STEP) + 1e-9), 1.0)
+        if taken == self.variance:
+            return
+        LOG.log(logging.WARNING if taken > self.variance else logging.INFO,
+                "covariance scale %.3g (chi2 %.6g over %d degrees of freedom at the optimum): "
+                "the consistency gate and the robust kernels judge with the stated "
+                "covariances x %.3g (loop_closure_max_error x %.3g)",
+                taken, total, nu, taken, math.sqrt(taken))
+        self._counters.count("covariance_scale_changes")
+        self.variance = taken
+
+    def kernels(self, kernels: RobustKernels) -> RobustKernels:
+        """Return ``kernels`` judging squared errors over ``v`` (widths scaled to match)."""
+        if self.variance == 1.0:
+            return kernels
+        return RobustKernels(odometry=self._scaled(kernels.odometry),
+                             loop_closure=self._scaled(kernels.loop_closure))
+
+    def _scaled(self, kernel: RobustKernel) -> RobustKernel:
+        # DCS's phi is in units of the squared error, Huber's and Cauchy's widths in its root
+        factor = self.variance if kernel.name == "dcs" else self.sigma
+        return dataclasses.replace(kernel, width=kernel.width * factor)
