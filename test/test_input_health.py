@@ -42,6 +42,25 @@ def test_stamp_gaps_ignore_jitter_and_out_of_order_stamps():
     assert counter.gaps == 0 and counter.missing == 0
 
 
+def test_stamp_gaps_add_run_is_add_on_each_stamp():
+    rng = np.random.default_rng(3)
+    steps = (10_000_000 * rng.uniform(0.8, 1.2, 3000)).astype(np.int64)
+    steps[rng.random(3000) < 0.05] *= 4  # gaps
+    steps[rng.random(3000) < 0.02] *= -1  # out of order: ignored
+    stamps = 10**12 + np.cumsum(steps)
+    one, runs = StampGapCounter(), StampGapCounter()
+    start, refused = 0, 0
+    for stop in np.cumsum(rng.integers(1, 40, 300)).tolist() + [stamps.size]:
+        run = stamps[start:min(stop, stamps.size)]
+        for k, t in enumerate(run.tolist()):
+            one.add(t, arrived_between=refused if k == 0 else 0)
+        runs.add_run(run if start % 2 else run.tolist(), arrived_between=refused)
+        refused = int(rng.integers(0, 3))
+        start = min(stop, stamps.size)
+    assert (runs.gaps, runs.missing) == (one.gaps, one.missing) and runs.gaps > 0
+    assert (runs._last, runs._usual, runs._steps) == (one._last, one._usual, one._steps)
+
+
 def session() -> Session:
     return Session(Backend(BackendConfig(mode="2d")), parse_frame_id_stamp)
 

@@ -147,14 +147,20 @@ def magnitudes(rel: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _sigmas(distance: np.ndarray, angle: np.ndarray, blocks: np.ndarray, dim: int) -> np.ndarray:
     """:func:`~.segments.step_sigmas` of many steps (approximately: for decisions)."""
-    diagonal = np.diagonal(blocks, axis1=-2, axis2=-1)
+    diagonal = blocks.diagonal(0, -2, -1)
     split = 2 if dim == 2 else 3
     out = np.zeros(distance.shape)
-    for size, trace in ((distance, diagonal[:, :split].sum(axis=1)),
-                        (angle, diagonal[:, split:].sum(axis=1))):
-        with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for size, trace in ((distance, diagonal[:, :split].sum(axis=1)),
+                            (angle, diagonal[:, split:].sum(axis=1))):
             out = np.maximum(out, np.where(trace > 0.0, size / np.sqrt(trace), 0.0))
     return out
+
+
+def _first_false(flags: np.ndarray) -> int:
+    """Index of the first false entry of a non-empty boolean array (its length: none)."""
+    first = int(flags.argmin())
+    return first if not flags[first] else flags.shape[0]
 
 
 class BatchedOdometryIntake(OdometryIntake):
@@ -219,9 +225,11 @@ class BatchedOdometryIntake(OdometryIntake):
     def _run_length(self, batch: OdometryBatch, i: int) -> int:
         """How many messages from ``i`` are cleared and in order, with plausible steps."""
         t, jump = batch.stamps[i:], self._faults.max_jump_ns
-        gaps = np.diff(t, prepend=self.last_stamp)
+        gaps = np.empty_like(t)  # np.diff(t, prepend=self.last_stamp)
+        gaps[0] = t[0] - self.last_stamp
+        np.subtract(t[1:], t[:-1], out=gaps[1:])
         ok = batch.cleared[i:] & (gaps > 0) & (gaps <= jump)
-        stop = int(np.argmin(ok)) if not ok.all() else ok.shape[0]
+        stop = _first_false(ok)
         if stop == 0:
             return 0
         poses = batch.poses[i:i + stop]
@@ -239,7 +247,7 @@ class BatchedOdometryIntake(OdometryIntake):
             inlier = (sigmas <= f.max_step_mahalanobis * _BELOW) | np.isnan(before) | (
                 sigmas <= STEP_SIGMA_RATIO * before * _BELOW)
             plausible &= inlier
-        return int(np.argmin(plausible)) if not plausible.all() else stop
+        return _first_false(plausible)
 
     def _take_run(self, batch: OdometryBatch, i: int) -> list[OdometryOutcome]:
         """Take the run of common-path messages from ``i``; return their outcomes."""

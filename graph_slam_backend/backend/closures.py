@@ -398,8 +398,8 @@ class ClosureBook(BackendPart):
             return self._unresolved(c, exc)
         g = group(self.dim)
         # both re-anchorings in one call (the same arithmetic row by row)
-        a, b_inv = g.between(store.odometry.view()[[k, l_]], np.stack([o_i, o_j]))
-        m = np.stack([c.measurement, g.inverse(c.measurement)])  # as sent, and inverted
+        a, b_inv = g.between(store.odometry.view()[[k, l_]], np.array([o_i, o_j]))
+        m = np.array([c.measurement, g.inverse(c.measurement)])  # as sent, and inverted
         z_kl, z_inverted = g.compose(g.compose(a[None], m), g.inverse(b_inv)[None])
         cov_kl = propagate_covariance(c.cov_body, g.adjoint(b_inv))
         if _CLEARLY_DEFINITE[self.dim](cov_kl.tolist()):

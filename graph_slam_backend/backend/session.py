@@ -50,6 +50,7 @@ from graph_slam_backend.backend.facade import (
     OptimizationSnapshot,
     OptimizationSummary,
 )
+from graph_slam_backend.backend.message_errors import rejection_of
 from graph_slam_backend.backend.output_pacing import (
     PUBLISH_MIN_INTERVAL_S,
     Outputs,
@@ -91,27 +92,6 @@ class PreparedOptimization:
 
 class StaleOptimization(RuntimeError):
     """The back-end was replaced (reset, parameter change) while the solver ran."""
-
-
-def rejection_of(exc: BaseException, undecodable: bool = False) -> tuple[Reason, str | None]:
-    """Rejection reason and detail of a message whose reading raised ``exc``.
-
-    Parameters
-    ----------
-    exc
-        What the message reader raised.  A :class:`ValueError` with a ``reason`` (the
-        readers' ``InvalidPoseError``) is ``invalid_pose`` with that detail; another
-        ``ValueError`` / ``TypeError`` is ``invalid_message``.
-    undecodable
-        ``exc`` came from decoding serialized data: any exception is ``invalid_message``
-        (else one that is neither of the above is ``internal_error``: a bug).
-    """
-    detail = getattr(exc, "reason", None)
-    if isinstance(exc, ValueError) and isinstance(detail, str) and detail:
-        return Reason.INVALID_POSE, detail
-    if undecodable or isinstance(exc, (ValueError, TypeError)):
-        return Reason.INVALID_MESSAGE, None
-    return Reason.INTERNAL_ERROR, None
 
 
 class Session:
@@ -241,9 +221,13 @@ class Session:
         gaps, refused, marks = self._stamp_gaps, self._odometry_refused, cfg.outputs_on_input
         graph, pose, now, due_at = self._graph, self._pose, self._now, self._next_publish
         publications = []
+        whole = all(accepted)  # the common case: the stamp gaps of the whole run at once
+        if whole and accepted:
+            gaps.add_run(stamps_ns, arrived_between=refused)
         for i, outcome in enumerate(outcomes):
             if accepted[i]:
-                gaps.add(int(stamps_ns[i]), arrived_between=refused)
+                if not whole:
+                    gaps.add(int(stamps_ns[i]), arrived_between=refused)
                 refused = 0
                 changed = outcome.keyframe is not None or outcome.closures_added > 0
                 if marks and (not pose or (changed and not graph)):
@@ -329,6 +313,8 @@ class Session:
         The first call starts the timer (first tick one ``optimization_period`` later).
         The caller calls :meth:`tick` (and optimizes) for each returned time, in order.
         """
+        if self._next_tick is not None and now_ns < self._next_tick:
+            return []  # none due (most calls: one per message)
         period = max(1, int(round(self.backend.config.optimization_period * _NS)))
         if self._next_tick is None:
             self._next_tick = now_ns + period

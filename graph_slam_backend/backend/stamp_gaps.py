@@ -12,6 +12,9 @@ messages estimated missing.  O(1) per message, no arrays.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
 
 __all__ = ["GAP_FACTOR", "StampGapCounter"]
 
@@ -71,6 +74,29 @@ class StampGapCounter:
             return missing
         self._usual += _SMOOTHING * (step - self._usual)
         return 0
+
+    def add_run(self, stamps_ns: Any, arrived_between: int = 0) -> None:
+        """:meth:`add` on each of many stamps in turn (``arrived_between`` before the first).
+
+        The same arithmetic on plain floats, without a call per stamp once warmed up.
+        """
+        stamps = stamps_ns.tolist() if isinstance(stamps_ns, np.ndarray) else list(stamps_ns)
+        k = 0
+        while k < len(stamps) and (self._last is None or self._steps < _WARM_UP or k == 0):
+            self.add(int(stamps[k]), arrived_between if k == 0 else 0)
+            k += 1
+        last, usual, steps = self._last, self._usual, self._steps
+        for stamp in stamps[k:]:
+            if stamp <= last:
+                continue
+            step = float(stamp - last)
+            last = stamp
+            steps += 1
+            if step > GAP_FACTOR * usual:
+                self._count(max(1, int(round(step / usual)) - 1))
+            else:
+                usual += _SMOOTHING * (step - usual)
+        self._last, self._usual, self._steps = last, usual, steps
 
     def _count(self, missing: int) -> None:
         if missing > 0:

@@ -23,10 +23,20 @@ def wrap_angle(theta: np.ndarray) -> np.ndarray:
     return (np.asarray(theta) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def _stacked(*columns: np.ndarray) -> np.ndarray:
+    """``np.stack(columns, -1)`` of float arrays of one shape (without its per-call overhead)."""
+    out = np.empty(np.shape(columns[0]) + (len(columns),))
+    for k, column in enumerate(columns):
+        out[..., k] = column
+    return out
+
+
 def rotation_matrix(theta: np.ndarray) -> np.ndarray:
     """Return the 2x2 rotation matrices of angles, shape ``(..., 2, 2)``."""
     c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    out = np.empty(np.shape(c) + (2, 2))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    return out
 
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -47,7 +57,7 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
     y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
-    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], -1)
+    return _stacked(x, y, wrap_angle(a[..., 2] + b[..., 2]))
 
 
 def inverse(a: np.ndarray) -> np.ndarray:
@@ -56,7 +66,7 @@ def inverse(a: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = -c * a[..., 0] - s * a[..., 1]
     y = s * a[..., 0] - c * a[..., 1]
-    return np.stack([x, y, wrap_angle(-a[..., 2])], -1)
+    return _stacked(x, y, wrap_angle(-a[..., 2]))
 
 
 def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -64,9 +74,7 @@ def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a, b = np.asarray(a, float), np.asarray(b, float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return np.stack(
-        [c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], -1
-    )
+    return _stacked(c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2]))
 
 
 def to_matrix(a: np.ndarray) -> np.ndarray:
@@ -149,10 +157,12 @@ def interpolate(a: np.ndarray, b: np.ndarray, s: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     s = np.asarray(s, dtype=float)
+    if s.ndim == 0 and s == 0.0 and a.shape == b.shape:  # ``a``, as the general case gives
+        return a.copy()
     out = np.array(a, dtype=float, copy=True)
     out[..., :2] = a[..., :2] + s[..., None] * (b[..., :2] - a[..., :2])
     out[..., 2] = wrap_angle(a[..., 2] + s * wrap_angle(b[..., 2] - a[..., 2]))
-    return np.where((s == 0.0)[..., None], a, out)
+    return out if s.ndim == 0 else np.where((s == 0.0)[..., None], a, out)
 
 
 def from_pose7(pose7: np.ndarray) -> np.ndarray:

@@ -27,7 +27,6 @@ Conventions
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import LinAlgError, cholesky, solve_triangular
 
 __all__ = ["copy_runs", "elimination_tree", "factor_cliques", "find_cliques",
            "partial_cholesky", "postorder", "symbolic_structure"]
@@ -38,13 +37,15 @@ def partial_cholesky(buf: np.ndarray, f: int, s: int) -> int:
 
     ``0``: done; ``1``: ``F11`` is not positive definite.
     """
+    from scipy.linalg import cholesky, solve_triangular  # here: slow to import
+
     m = f + s
     front = buf[:m * m].reshape(m, m)
     if not f:
         return 0
     try:
         l11 = cholesky(front[:f, :f], lower=True, check_finite=False)
-    except LinAlgError:
+    except np.linalg.LinAlgError:
         return 1
     front[:f, :f] = np.tril(l11) + np.triu(front[:f, :f], 1)
     if s:

@@ -52,7 +52,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.optimizer import gauge_fixed
@@ -77,6 +76,8 @@ def tree_columns(tree: BayesTree, poses: np.ndarray) -> np.ndarray:
     ``Y[:, u].T @ Y[:, v]`` is the covariance block of ``poses[u]`` and ``poses[v]``; the
     ``R`` rows are the scalars of the cliques on the union of their paths to the root.
     """
+    from scipy.linalg import solve_triangular  # here: slow to import
+
     d = tree.d
     u = poses.size
     if not u:
