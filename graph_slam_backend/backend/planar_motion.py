@@ -112,21 +112,27 @@ class PlanarMotionWatch:
         A pose the vectorised test does not clearly keep in the plane goes through
         :meth:`add` (the count and the warning are :meth:`add`'s).
         """
-        rows = np.flatnonzero(np.asarray(accepted, dtype=bool))
+        poses = np.asarray(poses7, dtype=float)
+        if all(accepted):  # the common case: no copy
+            rows = np.arange(len(accepted))
+        else:
+            rows = np.flatnonzero(np.asarray(accepted, dtype=bool))
+            poses = poses[rows]
         if not rows.size:
             return
-        poses = np.asarray(poses7, dtype=float)[rows]
         if self._first is None:
             self.add(int(stamps_ns[rows[0]]), poses[0])
             rows, poses = rows[1:], poses[1:]
         if not rows.size:
             return
         first = self._first
-        xy = np.vstack([np.asarray(self._last_xy)[None], poses[:, :2]])
-        steps = np.hypot(np.diff(xy[:, 0]), np.diff(xy[:, 1]))
-        travelled = self.travelled + np.cumsum(steps)
+        dx, dy = np.empty(rows.size), np.empty(rows.size)  # the steps, as np.diff gives them
+        dx[0], dy[0] = poses[0, 0] - self._last_xy[0], poses[0, 1] - self._last_xy[1]
+        np.subtract(poses[1:, 0], poses[:-1, 0], out=dx[1:])
+        np.subtract(poses[1:, 1], poses[:-1, 1], out=dy[1:])
+        travelled = self.travelled + np.cumsum(np.hypot(dx, dy))
         x, y = poses[:, 3], poses[:, 4]
-        tilt = np.abs(np.arccos(np.clip(1.0 - 2.0 * (x * x + y * y), -1.0, 1.0))
+        tilt = np.abs(np.arccos(np.minimum(np.maximum(1.0 - 2.0 * (x * x + y * y), -1.0), 1.0))
                       - _tilt(first[3:]))
         allowed = self.z_tolerance + self.z_drift * travelled
         maybe = ~(np.abs(poses[:, 2] - first[2]) <= allowed * (1.0 - _MARGIN) - _MARGIN) | ~(

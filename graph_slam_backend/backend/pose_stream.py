@@ -70,6 +70,8 @@ class CorrectedPoseStream:
 
     def take(self) -> tuple[CorrectedPose, ...]:
         """Take every queued pose, oldest first."""
+        if not self._queue:
+            return ()
         poses = tuple(self._queue)
         self._queue.clear()
         return poses
