@@ -162,6 +162,13 @@
     # own covariance, never in this test (see graph_slam_backend.solver.innovation). false:
     # the kernel's verdict alone.
     loop_closure_verify: true
+    # Consistency gate and robust kernels: 'auto' measures how overconfident the stream's
+    # covariances are at the optimum (chi2 over its degrees of freedom, beyond what chance
+    # explains; never below 1) and judges errors in the covariances scaled by it, so a front-
+    # end stating half its errors loses no true closure
+    # (graph_slam_backend.backend.covariance_scale); 'stated': as the messages say. One of:
+    # auto, stated.
+    loop_closure_covariance_scale: "auto"
 
     # --- Input limits ---------------------------------------------------------------------
     # Largest accepted absolute value (m) of any translation component of an input pose

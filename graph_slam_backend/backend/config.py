@@ -26,6 +26,7 @@ from typing import Any
 
 from graph_slam_backend.backend.config_values import (
     ConfigError,
+    check_combinations,
     check_field,
     copy_value,
 )
@@ -41,8 +42,6 @@ OPTIMIZERS = ("auto", "incremental", "batch")
 SOLVER_ALGORITHMS = ("auto", "gn", "lm")
 RESUME_ODOMETRY_MODES = ("continue", "restart")
 ODOMETRY_MESSAGE_TYPES = ("auto", "pose_with_covariance", "odometry")
-#: The shortest autosave period (seconds; 0 is off): a save rewrites the whole graph.
-MIN_AUTOSAVE_PERIOD = 1.0
 #: Robust kernels of :mod:`graph_slam_backend.solver.kernels` (kept here: this module stays light).
 KERNELS = ("none", "huber", "cauchy", "dcs")
 
@@ -296,6 +295,15 @@ class _StreamParameters:
         "closures are far off in their own covariance, never in this test (see "
         "graph_slam_backend.solver.innovation). false: the kernel's verdict alone.",
     )
+    loop_closure_covariance_scale: str = _param(
+        "auto",
+        "Consistency gate and robust kernels: 'auto' measures how overconfident the "
+        "stream's covariances are at the optimum (chi2 over its degrees of freedom, beyond "
+        "what chance explains; never below 1) and judges errors in the covariances scaled "
+        "by it, so a front-end stating half its errors loses no true closure "
+        "(graph_slam_backend.backend.covariance_scale); 'stated': as the messages say.",
+        choices=("auto", "stated"),
+    )
 
 
 @dataclass
@@ -463,7 +471,7 @@ class BackendConfig(_StreamParameters):
         """
         for f in dataclasses.fields(self):
             setattr(self, f.name, check_field(f, getattr(self, f.name)))
-        _check_combinations(self)
+        check_combinations(self)
 
     @property
     def dim(self) -> int:
@@ -478,21 +486,3 @@ class BackendConfig(_StreamParameters):
         """Plain ``{name: value}`` (lists copied), e.g. for ``ros__parameters``."""
         return {f.name: copy_value(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
-
-def _check_combinations(cfg: BackendConfig) -> None:
-    """Check the rules that tie fields together (each field is valid on its own)."""
-    frames = (cfg.map_frame, cfg.odom_frame, cfg.base_frame)
-    if len(set(frames)) != 3:
-        raise ConfigError(f"map_frame, odom_frame, base_frame: must be distinct (got {frames})")
-    if 0.0 < cfg.autosave_period < MIN_AUTOSAVE_PERIOD:
-        raise ConfigError(
-            f"autosave_period: must be 0 (off) or at least {MIN_AUTOSAVE_PERIOD} s "
-            f"(got {cfg.autosave_period})"
-        )
-    if cfg.odometry_history_size == 1:
-        raise ConfigError("odometry_history_size: must be 0 (unbounded) or >= 2 (got 1)")
-    if cfg.min_variance >= cfg.max_variance:
-        raise ConfigError(
-            f"min_variance: must be below max_variance "
-            f"(got {cfg.min_variance} >= {cfg.max_variance})"
-        )

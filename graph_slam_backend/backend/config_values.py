@@ -14,7 +14,11 @@ from collections.abc import Mapping
 from dataclasses import field
 from typing import Any
 
-__all__ = ["ConfigError", "check_field", "copy_value", "declare"]
+__all__ = ["MIN_AUTOSAVE_PERIOD", "ConfigError", "check_combinations", "check_field", "copy_value",
+           "declare"]
+
+#: The shortest autosave period (seconds; 0 is off): a save rewrites the whole graph.
+MIN_AUTOSAVE_PERIOD = 1.0
 
 
 class ConfigError(ValueError):
@@ -136,3 +140,22 @@ def check_field(f: dataclasses.Field, value: Any) -> Any:
     if kind == "list[float]":
         return _check_float_list(name, value, meta)
     raise ConfigError(f"{name}: unsupported parameter type {kind}")  # pragma: no cover
+
+
+def check_combinations(cfg: Any) -> None:
+    """Check the rules that tie a ``BackendConfig``'s fields together (each valid alone)."""
+    frames = (cfg.map_frame, cfg.odom_frame, cfg.base_frame)
+    if len(set(frames)) != 3:
+        raise ConfigError(f"map_frame, odom_frame, base_frame: must be distinct (got {frames})")
+    if 0.0 < cfg.autosave_period < MIN_AUTOSAVE_PERIOD:
+        raise ConfigError(
+            f"autosave_period: must be 0 (off) or at least {MIN_AUTOSAVE_PERIOD} s "
+            f"(got {cfg.autosave_period})"
+        )
+    if cfg.odometry_history_size == 1:
+        raise ConfigError("odometry_history_size: must be 0 (unbounded) or >= 2 (got 1)")
+    if cfg.min_variance >= cfg.max_variance:
+        raise ConfigError(
+            f"min_variance: must be below max_variance "
+            f"(got {cfg.min_variance} >= {cfg.max_variance})"
+        )

@@ -19,7 +19,9 @@ stated covariances say, and a stream whose covariances fit is judged exactly as 
 this.  With fewer than :data:`MIN_DOF` degrees of freedom (the first few closures) it stays
 1.  The gate then judges distances against ``loop_closure_max_error * sqrt(v)`` and the
 kernels take the squared errors over ``v`` (:meth:`CovarianceScale.kernels`); the
-rejections' log lines name the scale.
+rejections' log lines name the scale, each change is logged (a warning when it rises) and
+counted (``covariance_scale_changes``).  ``loop_closure_covariance_scale: stated`` turns it
+off (``v`` = 1).
 """
 
 from __future__ import annotations
@@ -49,8 +51,14 @@ class CovarianceScale:
 
     def __init__(self, counters: Counters) -> None:
         self._counters = counters
-        self.variance = 1.0  # v: 1 or a power of sqrt(2)
+        self.enabled = True  # loop_closure_covariance_scale 'auto' (else 'stated': v is 1)
+        self._variance = 1.0  # v: 1 or a power of sqrt(2)
         self.measured = math.nan  # chi2 / nu at the last measure
+
+    @property
+    def variance(self) -> float:
+        """``v``, the factor on the stated covariances (1 when not enabled)."""
+        return self._variance if self.enabled else 1.0
 
     @property
     def sigma(self) -> float:
@@ -61,25 +69,25 @@ class CovarianceScale:
         """Measure the scale at ``graph``'s estimate; take a new level if it moved."""
         d = graph.tangent_size
         nu = (graph.num_edges - graph.num_poses + 1) * d
-        if nu < MIN_DOF:
+        if not self.enabled or nu < MIN_DOF:
             return
         total = chi2(graph)
         self.measured = total / nu
         level = total / (nu + 3.0 * math.sqrt(2.0 * nu))
-        taken = self.variance
+        taken = self._variance
         if level >= taken * _STEP:
             taken = min(_STEP ** math.floor(math.log(level, _STEP) + 1e-9), MAX_VARIANCE_SCALE)
         elif taken > 1.0 and level < taken / _FALL_MARGIN:
             taken = max(_STEP ** math.floor(math.log(max(level, 1.0), _STEP) + 1e-9), 1.0)
-        if taken == self.variance:
+        if taken == self._variance:
             return
-        LOG.log(logging.WARNING if taken > self.variance else logging.INFO,
+        LOG.log(logging.WARNING if taken > self._variance else logging.INFO,
                 "covariance scale %.3g (chi2 %.6g over %d degrees of freedom at the optimum): "
                 "the consistency gate and the robust kernels judge with the stated "
                 "covariances x %.3g (loop_closure_max_error x %.3g)",
                 taken, total, nu, taken, math.sqrt(taken))
         self._counters.count("covariance_scale_changes")
-        self.variance = taken
+        self._variance = taken
 
     def kernels(self, kernels: RobustKernels) -> RobustKernels:
         """Return ``kernels`` judging squared errors over ``v`` (widths scaled to match)."""

@@ -279,6 +279,7 @@ class OptimizationCycle(BackendPart):
         has no new closure to judge (it judges at a converged estimate only); else a full
         run, which also refines the last tick's estimate (:meth:`solver_config`).
         """
+        self.covariance_scale.enabled = self.config.loop_closure_covariance_scale == "auto"
         graph = self._store.flush()
         readmitted = self._readmit_supported(graph)
         if readmitted.size:
