@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 
 from graph_slam_backend.backend.aliasing_guard import (
-    HeldClosures,
     RejectedClaims,
     aliased_closures,
     anchored_rejections,
     supported_closures,
 )
+from graph_slam_backend.backend.closure_retrial import HeldClosures
 from graph_slam_backend.eval.aliasing import AliasingConfig, add_aliasing_group
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.geometry import group
@@ -145,7 +145,7 @@ def test_held_true_closures_are_supported_and_a_wrong_group_is_not(sim):
     wrong_held = np.flatnonzero(wrong)[:6]
     held = HeldClosures(3, 3, capacity=8)
     edges = np.concatenate([true_held, wrong_held])
-    held.add(out, edges, np.stack([edges, edges + 1], 1))
+    held.add(out, edges, np.stack([edges, edges + 1], 1), np.zeros(edges.size))
     assert held.size == 8  # bounded: the oldest two are gone
     rest = _split(out, np.concatenate([true_held, np.flatnonzero(wrong)]))
     none = np.zeros(0, np.int64)
@@ -187,7 +187,7 @@ def test_held_closures_rejoin_the_graph_and_the_counts(sim):
     store_graph = b.graph
     closures = np.flatnonzero(store_graph.edge_kind == EdgeKind.LOOP_CLOSURE)[10:13]
     stamps = [cycle._closures.edge_stamps[int(e)] for e in closures]
-    cycle._held.add(store_graph, closures, np.asarray(stamps))  # as the guard holds them
+    cycle._held.add(store_graph, closures, np.asarray(stamps), np.zeros(3))  # as the guard does
     cycle._gate_out(closures, np.zeros(3), 10.0, accounted=False, reason=Reason.ALIASED)
     assert len(b.loop_closure_stamps()) == kept - 3
     assert b.counters["closures_rejected_aliased"] == 3

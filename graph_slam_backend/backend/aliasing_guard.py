@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from graph_slam_backend.backend.closure_retrial import HeldClosures
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.residuals import errors_se2, errors_se3, weighted_squares
@@ -43,7 +44,7 @@ from graph_slam_backend.solver.residuals import errors_se2, errors_se3, weighted
 #: (:func:`anchored_rejections`).
 GROUP_START_FACTOR = 2.0
 
-__all__ = ["GROUP_START_FACTOR", "HeldClosures", "RejectedClaims", "aliased_closures",
+__all__ = ["GROUP_START_FACTOR", "RejectedClaims", "aliased_closures",
            "anchored_rejections", "claim_distances", "supported_closures"]
 
 
@@ -80,53 +81,6 @@ class RejectedClaims:
                        np.asarray(older, np.int64) * (1 << 32) + np.asarray(newer, np.int64))
         self.older, self.newer = self.older[~gone], self.newer[~gone]
         self.measurements = self.measurements[~gone]
-
-
-@dataclass
-class HeldClosures:
-    """The closures the guard rejected as aliased, held to be re-decided (the last ``capacity``).
-
-    Per closure, as the graph held it: keyframes ``edge_i -> edge_j``, measurement,
-    information, and the message's stamps ``(t_i, t_j)``.
-    """
-
-    pose_size: int
-    tangent_size: int
-    capacity: int = 1000
-    edge_i: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    edge_j: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    measurements: np.ndarray | None = None
-    information: np.ndarray | None = None
-    stamps: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
-
-    _FIELDS = ("edge_i", "edge_j", "measurements", "information", "stamps")
-
-    def __post_init__(self) -> None:
-        """Allocate the empty arrays."""
-        if self.measurements is None:
-            self.measurements = np.zeros((0, self.pose_size))
-        if self.information is None:
-            self.information = np.zeros((0, self.tangent_size, self.tangent_size))
-
-    @property
-    def size(self) -> int:
-        """Closures held."""
-        return int(self.edge_i.size)
-
-    def add(self, graph: PoseGraph, edges: np.ndarray, stamps: np.ndarray) -> None:
-        """Hold the closures ``edges`` of ``graph`` (before they are removed)."""
-        edges = np.asarray(edges, dtype=np.int64).reshape(-1)
-        new = (graph.edge_i[edges], graph.edge_j[edges], graph.measurements[edges],
-               graph.information[edges], np.asarray(stamps, np.int64).reshape(-1, 2))
-        for name, values in zip(self._FIELDS, new, strict=True):
-            setattr(self, name, np.concatenate([getattr(self, name), values])[-self.capacity:])
-
-    def take(self, mask: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Remove the held closures of ``mask``; return their arrays (in field order)."""
-        out = tuple(getattr(self, name)[mask] for name in self._FIELDS)
-        for name in self._FIELDS:
-            setattr(self, name, getattr(self, name)[~mask])
-        return out
 
 
 def _oriented(dim: int, i: np.ndarray, j: np.ndarray, z: np.ndarray) -> tuple:

@@ -28,13 +28,13 @@ import math
 import numpy as np
 
 from graph_slam_backend.backend.aliasing_guard import (
-    HeldClosures,
     RejectedClaims,
     aliased_closures,
     anchored_rejections,
     supported_closures,
 )
 from graph_slam_backend.backend.closure_direction import DirectionCheck
+from graph_slam_backend.backend.closure_retrial import HeldClosures, give_back
 from graph_slam_backend.backend.closures import ClosureBook
 from graph_slam_backend.backend.counters import LOG
 from graph_slam_backend.backend.covariance_scale import CovarianceScale
@@ -219,7 +219,9 @@ class OptimizationCycle(BackendPart):
         self._settled = True  # the last applied result converged, or was a full run
         lie = group(self.dim)
         self._rejected_claims = RejectedClaims(lie.POSE_SIZE)
-        self._held = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)
+        self._held = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)  # aliased
+        self._retry = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)  # inconsistent
+        self._retried_at = 1.0  # the covariance scale's sigma they were last re-decided at
         self._smoother = SmootherLink(self.dim)
         self._direction = DirectionCheck(self._counters)
         self.covariance_scale = CovarianceScale(self._counters)
@@ -281,7 +283,7 @@ class OptimizationCycle(BackendPart):
         """
         self.covariance_scale.enabled = self.config.loop_closure_covariance_scale == "auto"
         graph = self._store.flush()
-        readmitted = self._readmit_supported(graph)
+        readmitted = np.concatenate([self._readmit_supported(graph), self._rejudge(graph)])
         if readmitted.size:
             graph = self._store.flush()
         self._screen_aliased(graph, readmitted)  # removes edges from ``graph`` itself
@@ -337,47 +339,35 @@ class OptimizationCycle(BackendPart):
                                             max_error, unjudged=exempt)
         if edges.size:
             stamps = [self._closures.edge_stamps.get(int(e), (-1, -1)) for e in edges]
-            self._held.add(graph, edges, np.asarray(stamps, np.int64))
+            self._held.add(graph, edges, np.asarray(stamps, np.int64), distances)
             self._gate_out(edges, distances, max_error, accounted=False, reason=Reason.ALIASED)
 
     def _readmit_supported(self, graph: PoseGraph) -> np.ndarray:
         """Give the held aliased closures that accepted ones now support back to the gate.
 
-        They rejoin the graph as new closures, judged by the gate like any other at this
-        optimization (not by the guard again; the gate's verdict is final); their claims
-        leave the guard's memory; the counters move them from ``closures_rejected_aliased``
-        back to ``closures_accepted`` (and count ``closures_readmitted``).  Return their
-        edges.
+        :func:`~.closure_retrial.give_back`; return their edges.
         """
-        cfg = self.config
         unjudged = np.array(sorted(self._closures.unverified), dtype=np.int64)
-        supported = supported_closures(graph, self._held, cfg.loop_closure_group_window,
+        supported = supported_closures(graph, self._held, self.config.loop_closure_group_window,
                                        self.max_error, unjudged)
         if not supported.any():
             return np.zeros(0, np.int64)
-        edge_i, edge_j, z, info, stamps = self._held.take(supported)
-        older, newer = np.minimum(edge_i, edge_j), np.maximum(edge_i, edge_j)
-        self._rejected_claims.forget(older, newer)
-        pairs = set(zip(older.tolist(), newer.tolist(), strict=True))
-        kept = [r for r in self._closures.rejected
-                if not (r[2] == Reason.ALIASED and (min(r[:2]), max(r[:2])) in pairs)]
-        self._closures.rejected.clear()
-        self._closures.rejected.extend(kept)
-        counters = self._counters
-        edges = []
-        for k, l_, zk, ik, (ti, tj) in zip(edge_i.tolist(), edge_j.tolist(), z, info,
-                                           stamps.tolist(), strict=True):
-            edge = self._store.add_loop_closure(k, l_, zk, ik)
-            edges.append(edge)
-            self._closures.edge_stamps[edge] = (ti, tj)
-            self._closures.unverified.add(edge)
-            counters.count("closures_readmitted")
-            counters.values["closures_accepted"] += 1
-            counters.values[f"closures_rejected_{Reason.ALIASED}"] -= 1
-            LOG.info("loop closure re-admitted: %s -> %s (keyframes %d -> %d): accepted "
-                     "closures now support the place it claims", format_stamp(ti),
-                     format_stamp(tj), k, l_)
-        return np.asarray(edges, np.int64)
+        return give_back(self._held.take(supported), Reason.ALIASED, "accepted closures now "
+                         "support the place it claims", self._store, self._closures,
+                         self._rejected_claims, self._counters)
+
+    def _rejudge(self, graph: PoseGraph) -> np.ndarray:
+        """Give the gate back the rejections a risen covariance scale would pass; edges."""
+        sigma = self.covariance_scale.sigma
+        if sigma <= self._retried_at or not self._retry.size:
+            self._retried_at = min(self._retried_at, sigma)
+            return np.zeros(0, np.int64)
+        self._retried_at = sigma
+        inside = np.maximum(self._retry.edge_i, self._retry.edge_j) < graph.num_poses
+        return give_back(self._retry.take(inside & (self._retry.scores <= self.max_error)),
+                         Reason.INCONSISTENT, f"the covariance scale rose to "
+                         f"{self.covariance_scale.variance:.3g}", self._store, self._closures,
+                         self._rejected_claims, self._counters)
 
     def _is_stale(self, snapshot: OptimizationSnapshot) -> bool:
         """From before a reset, older than a result already applied, or than a removal."""
@@ -484,6 +474,9 @@ class OptimizationCycle(BackendPart):
                 "loop closure rejected (%s): %s -> %s (keyframes %d -> %d) %s "
                 "(loop_closure_max_error %.3g%s)", reason, format_stamp(ti), format_stamp(tj),
                 k, l_, why.format(d), self.config.loop_closure_max_error, scaled)
+        if reason == Reason.INCONSISTENT:  # re-decided if the covariance scale rises
+            self._retry.add(graph, edges, [self._closures.edge_stamps.get(int(e), (-1, -1))
+                                           for e in edges], distances)
         group_starts = reason == Reason.ALIASED or anchored_rejections(
             graph, edges, distances, self.config.loop_closure_group_window, max_error)
         self._rejected_claims.add(graph, edges[np.broadcast_to(group_starts, edges.shape)])
