@@ -84,6 +84,18 @@ def make_stream(kind: str, duration: float, seed: int) -> tuple[PoseGraph, np.nd
     return graph, truth, period
 
 
+def stated_information(graph: PoseGraph, factor: float) -> PoseGraph:
+    """``graph`` with every edge's information times ``factor`` (a front-end stating its
+    sigmas at ``1 / sqrt(factor)`` of the errors; the noise stays as drawn)."""
+    if factor == 1.0:
+        return graph
+    out = PoseGraph(graph.dim)
+    out.add_poses(graph.poses)
+    out.add_edges(graph.edge_i, graph.edge_j, graph.measurements, graph.information * factor,
+                  graph.edge_kind)
+    return out
+
+
 def pairs_of(graph: PoseGraph, edges: np.ndarray) -> np.ndarray:
     """``(K, 2)`` pose pairs ``(older, newer)`` of ``edges``."""
     i, j = graph.edge_i[edges], graph.edge_j[edges]
@@ -210,6 +222,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="a back-end parameter for the in-process streams (YAML value), "
                              "e.g. --set loop_closure_kernel_width=1")
+    parser.add_argument("--information-scale", type=float, default=1.0, metavar="F",
+                        help="every edge's information times F after the noise is drawn "
+                             "(F > 1: covariances stated smaller than the errors)")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args(argv)
     import yaml
@@ -226,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         for duration in args.durations:
             for seed in args.seeds:
                 graph, truth, period = make_stream(kind, duration, seed)
+                graph = stated_information(graph, args.information_scale)
                 reference = optimum_ate(graph, truth)
                 for fraction in args.fractions:
                     for optimizer in args.optimizers:
@@ -235,6 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.node:
         kind = "garage" if "garage" in args.kinds else args.kinds[0]
         graph, truth, period = make_stream(kind, args.durations[0], args.seeds[0])
+        graph = stated_information(graph, args.information_scale)
         reference = optimum_ate(graph, truth)
         for fraction in args.fractions:
             rows.append(run_node(kind, args.durations[0], args.seeds[0], fraction, reference,
