@@ -41,6 +41,7 @@ from graph_slam_backend.solver.tree_arrays import (
     offsets,
     pointers,
     ranges,
+    update_size,
 )
 
 __all__ = ["BayesTree", "tree_kernels"]
@@ -266,7 +267,7 @@ class BayesTree(CliqueChunks):
         nf = last - first + 1
         f, s = nf * d, cl_sep_len * d
         l_off, l_size = offsets((f + s) * f + f)
-        u_off, u_size = offsets(s * s + s)
+        u_off, u_size = offsets(update_size(s))
         orph_off, orph_pool = self._gather_updates(orphans[osort])
         self.retire(dead)  # before the new top's arrays exist: the peak holds one top, not two
         try:
@@ -304,7 +305,7 @@ class BayesTree(CliqueChunks):
     def _gather_updates(self, slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Copy the cached updates ``U, u`` of ``slots`` into one array; return offsets too."""
         s = self.ns[slots] * self.d
-        return self.gather(self.u_chunks, slots, self.upd_off[slots], s * s + s)
+        return self.gather(self.u_chunks, slots, self.upd_off[slots], update_size(s))
 
     def _splice(self, order, first, nf, ns, csep_idx, cparent, out_l, l_off, out_u, u_off,  # noqa: ANN001, PLR0913
                 orphans, oclique, dead) -> None:

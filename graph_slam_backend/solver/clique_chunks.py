@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.solver.tree_arrays import EMPTY, offsets
+from graph_slam_backend.solver.tree_arrays import EMPTY, offsets, update_size
 
 __all__ = ["CliqueChunks"]
 
@@ -53,7 +53,7 @@ class CliqueChunks:
     def _values(self, slots: np.ndarray) -> np.ndarray:
         """Return the floats each clique holds in its chunk (``L``, ``y``, ``U``, ``u``)."""
         f, s = self.nf[slots] * self.d, self.ns[slots] * self.d
-        return (f + s) * f + f + s * s + s
+        return (f + s) * f + f + update_size(s)
 
     def retire(self, dead: np.ndarray) -> None:
         """Mark the cliques of mask ``dead`` dead; free the chunks left without live ones.
@@ -89,7 +89,7 @@ class CliqueChunks:
         movers = alive[np.isin(self.chunk[alive], chunks)]
         f, s = self.nf[movers] * self.d, self.ns[movers] * self.d
         l_off, out_l = self.gather(self.l_chunks, movers, self.mat_off[movers], (f + s) * f + f)
-        u_off, out_u = self.gather(self.u_chunks, movers, self.upd_off[movers], s * s + s)
+        u_off, out_u = self.gather(self.u_chunks, movers, self.upd_off[movers], update_size(s))
         for c in chunks.tolist():
             self.l_chunks[c] = self.u_chunks[c] = EMPTY
         self.chunk_live[chunks] = 0

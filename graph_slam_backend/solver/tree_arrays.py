@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["EMPTY", "FactorBlocks", "TreeStats", "csc", "depths", "group_pointers", "lower_blocks",
-           "offsets", "pointers", "ranges"]
+           "offsets", "pointers", "ranges", "update_size"]
 
 
 def ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -63,6 +63,11 @@ def depths(parent: np.ndarray) -> np.ndarray:
 
 EMPTY = np.zeros(0)
 """A freed chunk."""
+
+
+def update_size(s: np.ndarray) -> np.ndarray:
+    """Floats of a clique's update over ``s`` scalars: ``U`` packed lower, then ``u``."""
+    return s * (s + 1) // 2 + s
 
 
 def offsets(sizes: np.ndarray) -> tuple[np.ndarray, int]:

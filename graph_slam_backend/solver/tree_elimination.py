@@ -205,11 +205,11 @@ def find_cliques(parent, count, max_frontal, relax):  # noqa: ANN001, ANN201
 
 
 def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, PLR0913
-    """Add an update ``U`` (``s x s`` at ``pool[base:]``, lower triangle) then ``u`` into a front.
+    """Add an update ``U`` (``s x s`` at ``pool[base:]``, packed lower triangle) then ``u``.
 
-    Only lower triangles are read and written, row by row of ``U``: a block whose rows land
-    left of its columns in the front (orphans' separators keep their old order) goes in
-    transposed.
+    Row ``r`` of ``U`` starts at ``r (r + 1) / 2``.  Only lower triangles are read and
+    written, row by row of ``U``: a block whose rows land left of its columns in the front
+    (orphans' separators keep their old order) goes in transposed.
     """
     count = sep.shape[0]
     cs = count * d
@@ -219,7 +219,8 @@ def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, P
     for ka in range(count):
         la = at[ka]
         for a in range(d):
-            row = base + (ka * d + a) * cs
+            r = ka * d + a
+            row = base + r * (r + 1) // 2
             target = la + a
             for kb in range(ka):
                 lb = at[kb]
@@ -233,7 +234,7 @@ def _extend_add(front, rhs, loc, sep, d, pool, base):  # noqa: ANN001, ANN202, P
             src = row + ka * d  # the diagonal block: its lower triangle
             for e in range(a + 1):
                 front[target, la + e] += pool[src + e]
-    ubase = base + cs * cs
+    ubase = base + cs * (cs + 1) // 2
     for ka in range(count):
         for a in range(d):
             rhs[at[ka] + a] += pool[ubase + ka * d + a]
@@ -252,10 +253,11 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
     ``U, u`` start at ``orph_off`` in ``orph_pool``, over separator positions
     ``orph_sep_pos``).  Returns two arrays: per clique ``[L11; L21]`` (``m x f``, zeros above
     ``L11``'s diagonal) then ``y`` (``f``) at ``l_off[c]`` of the first, ``U`` (``s x s``,
-    its lower triangle only: nothing reads above it) then ``u`` (``s``) at ``u_off[c]`` of
-    the second, with ``f = d * nf``, ``s = d * ns``, ``m = f + s``.  Fronts are assembled
-    in their lower triangles and factored in place by :func:`partial_cholesky`; one that is not
-    positive definite raises ``np.linalg.LinAlgError``.
+    its lower triangle packed row by row: nothing reads above it) then ``u`` (``s``) at
+    ``u_off[c]`` of the second (:func:`~.tree_arrays.update_size` floats), with ``f = d *
+    nf``, ``s = d * ns``, ``m = f + s``.  Fronts are assembled in their lower triangles and
+    factored in place by :func:`partial_cholesky`; one that is not positive definite raises
+    ``np.linalg.LinAlgError``.
     """
     ncl = first.shape[0]
     n = last[ncl - 1] + 1 if ncl else 0
@@ -319,9 +321,10 @@ def factor_cliques(d, first, last, sep_ptr, sep_idx, cparent,  # noqa: ANN001, A
             out_l[o1 + k] = acc / front[k, k]
         if s:
             o2 = u_off[c]
-            for i in range(s):  # U's lower triangle (above it: never read)
-                out[o2 + i * s:o2 + i * s + i + 1] = front[f + i, f:f + i + 1]
-            o3 = o2 + s * s
+            for i in range(s):  # U's lower triangle, packed (above it: never read)
+                row = o2 + i * (i + 1) // 2
+                out[row:row + i + 1] = front[f + i, f:f + i + 1]
+            o3 = o2 + s * (s + 1) // 2
             for i in range(s):  # u = r2 - L21 y
                 acc = rhs[f + i]
                 for k in range(f):

@@ -261,19 +261,20 @@ def find_cliques(const int64_t[::1] parent, const int64_t[::1] count, int64_t ma
 cdef void _extend_add(double* front, double* rhs, Py_ssize_t m, const int64_t* loc,
                       const int64_t* sep, Py_ssize_t count, Py_ssize_t d, const double* pool,
                       Py_ssize_t base, int64_t* at) noexcept nogil:
-    """Add an update ``U`` (``s x s`` at ``pool[base:]``, lower triangle) then ``u`` into a front.
+    """Add an update ``U`` (``s x s`` at ``pool[base:]``, packed lower triangle) then ``u``.
 
     Only lower triangles are read and written, row by row of ``U``: a block whose rows land
     left of its columns in the front goes in transposed.  ``at`` is scratch of ``count``.
     """
-    cdef Py_ssize_t cs = count * d, ka, kb, a, e, row, src, ubase
+    cdef Py_ssize_t cs = count * d, ka, kb, a, e, r, row, src, ubase
     cdef int64_t la, lb, target
     for ka in range(count):
         at[ka] = loc[sep[ka]]
     for ka in range(count):
         la = at[ka]
         for a in range(d):
-            row = base + (ka * d + a) * cs
+            r = ka * d + a
+            row = base + r * (r + 1) // 2
             target = la + a
             for kb in range(ka):
                 lb = at[kb]
@@ -287,7 +288,7 @@ cdef void _extend_add(double* front, double* rhs, Py_ssize_t m, const int64_t* l
             src = row + ka * d  # the diagonal block: its lower triangle
             for e in range(a + 1):
                 front[target * m + la + e] += pool[src + e]
-    ubase = base + cs * cs
+    ubase = base + cs * (cs + 1) // 2
     for ka in range(count):
         for a in range(d):
             rhs[at[ka] + a] += pool[ubase + ka * d + a]
@@ -418,10 +419,10 @@ cdef int _factor_clique(Py_ssize_t c, Py_ssize_t d, const int64_t[::1] first,
         out_l[o1 + k] = acc / front[k * m + k]
     if s:
         o2 = u_off[c]
-        for i in range(s):  # U's lower triangle (above it: never read)
+        for i in range(s):  # U's lower triangle, packed (above it: never read)
             for k in range(i + 1):
-                out[o2 + i * s + k] = front[(f + i) * m + f + k]
-        o3 = o2 + s * s
+                out[o2 + i * (i + 1) // 2 + k] = front[(f + i) * m + f + k]
+        o3 = o2 + s * (s + 1) // 2
         for i in range(s):  # u = r2 - L21 y
             acc = rhs[f + i]
             for k in range(f):
