@@ -167,8 +167,9 @@ def _result(job: IncrementalJob, chi2_initial: float, history: list[float], roun
 
 
 def _distances(sm: IncrementalSmoother, local: np.ndarray) -> np.ndarray:
+    """Return ``sqrt(e^T Omega e)`` of smoother edges ``local`` at the estimate."""
     with np.errstate(invalid="ignore", over="ignore"):
-        d = np.sqrt(np.maximum(sm.squared_errors(sm.estimate(), local), 0.0))
+        d = np.sqrt(np.maximum(sm.squared_errors_at_estimate(local), 0.0))
     return np.where(np.isfinite(d), d, np.inf)
 
 
@@ -393,7 +394,9 @@ def run_incremental(job: IncrementalJob, screened: np.ndarray | None = None,
     # an update's first chi2 is taken before it changes anything; a refinement's is not
     chi2_initial = sm.cost() if job.refine else math.nan
     step = sm.refine if job.refine else sm.update
-    state = _GateState(np.concatenate([np.setdiff1d(np.arange(held), old), new[take]]),
+    kept = np.ones(held, bool)
+    kept[old] = False  # the held edges but ``old``: as setdiff1d, without its sort
+    state = _GateState(np.concatenate([np.flatnonzero(kept), new[take]]),
                        screened.tolist(), scores.tolist(), set(screened.tolist()), [])
     start = time.perf_counter()
     try:

@@ -44,6 +44,11 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
     """
     a, b = np.asarray(a, float), np.asarray(b, float)
+    if a.shape == b.shape == (3,):  # one pose: plain floats, numpy's cos / sin / wrap
+        ax, ay, at = a.tolist()
+        bx, by, bt = b.tolist()
+        c, s = np.cos(at), np.sin(at)
+        return np.array([ax + c * bx - s * by, ay + s * bx + c * by, wrap_angle(at + bt)])
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
     y = a[..., 1] + s * b[..., 0] + c * b[..., 1]

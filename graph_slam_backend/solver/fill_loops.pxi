@@ -9,7 +9,8 @@
 #   the d x d products) and for any d;
 # * hessian_blocks, gradient_blocks (the same loops with the identity map: every entry in
 #   its own slot) and scatter_add, for the public block functions;
-# * expand_pattern: a block structure's scalar CSC pattern and index maps.
+# * expand_pattern: a block structure's scalar CSC pattern and index maps;
+# * lower_pattern: the CSC pattern of index pairs, sorted and unique (ordering.py's twin).
 
 from libc.stdint cimport int32_t, int64_t
 
@@ -270,3 +271,52 @@ def expand_pattern(const int64_t[::1] block_row, const int64_t[::1] block_col,
                 for r in range(d):
                     gradient[(mm * 2 + side) * d + r] = slot * d + r if slot >= 0 else num_vars
     return indptr_array, indices_array, entry_array, diagonal_array, gradient_array
+
+
+def lower_pattern(Py_ssize_t n, const int64_t[::1] rows, const int64_t[::1] cols):
+    """Return ``indptr, indices``: the ``n x n`` CSC pattern of the pairs ``(rows, cols)``.
+
+    Each column's rows sorted and unique (repeated pairs once), as cvxopt's triplet
+    constructor stores them: two counting sorts (by row, then stably by column) and one
+    pass that drops repeats. The twin of ``ordering.lower_pattern``.
+    """
+    cdef Py_ssize_t m = rows.shape[0], k, t, c, q = 0
+    cdef int64_t r, last
+    if cols.shape[0] != m:
+        raise ValueError("rows and cols differ in length")
+    for k in range(m):
+        if not (0 <= rows[k] < n and 0 <= cols[k] < n):
+            raise ValueError("a pair lies outside the n x n pattern")
+    row_start_array = np.zeros(n + 1, np.int64)
+    col_start_array = np.zeros(n + 1, np.int64)
+    indptr_array = np.zeros(n + 1, np.int64)
+    by_row_array = np.empty(m, np.int64)
+    indices_array = np.empty(m, np.int64)
+    cdef int64_t[::1] row_start = row_start_array, col_start = col_start_array
+    cdef int64_t[::1] indptr = indptr_array, by_row = by_row_array, indices = indices_array
+    with nogil:
+        for k in range(m):
+            row_start[rows[k] + 1] += 1
+            col_start[cols[k] + 1] += 1
+        for c in range(n):
+            row_start[c + 1] += row_start[c]
+            col_start[c + 1] += col_start[c]
+        for k in range(m):  # the pairs in row order (stable)
+            by_row[row_start[rows[k]]] = k
+            row_start[rows[k]] += 1
+        for t in range(m):  # then by column: each column's rows come out sorted
+            k = by_row[t]
+            indices[col_start[cols[k]]] = rows[k]
+            col_start[cols[k]] += 1
+        t = 0
+        for c in range(n):  # col_start[c] is now where column c + 1 begins
+            last = -1
+            while t < col_start[c]:
+                r = indices[t]
+                if r != last:
+                    indices[q] = r
+                    q += 1
+                    last = r
+                t += 1
+            indptr[c + 1] = q
+    return indptr_array, indices_array[:q]

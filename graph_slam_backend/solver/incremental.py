@@ -182,6 +182,16 @@ class IncrementalSmoother:
                             self.graph.measurements[sel], False)[0]
         return weighted_squares(errors, self.graph.information[sel])
 
+    def squared_errors_at_estimate(self, edges: np.ndarray) -> np.ndarray:
+        """Return ``squared_errors(estimate(), edges)``, retracting only the edges' poses."""
+        i, j = self.graph.edge_i[edges], self.graph.edge_j[edges]
+        ends = np.concatenate([i, j])
+        at = retract(self.dim, self.theta[ends], self.delta[ends])  # row by row
+        k = np.arange(i.size)
+        errors = edge_terms(self.dim, at, k, k + i.size, self.graph.measurements[edges],
+                            False)[0]
+        return weighted_squares(errors, self.graph.information[edges])
+
     def cost(self) -> float:
         """Return the cost at the estimate (:meth:`objective` of every edge)."""
         return self.objective(self.squared_errors(self.estimate()))[0]

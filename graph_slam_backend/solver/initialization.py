@@ -93,7 +93,8 @@ class LinearStage:
         """Solve a problem (optionally with per-edge weights); return the completed ``u``.
 
         ``H`` is the same for every right side: it is filled and factored once, and the
-        right sides are solved together.
+        right sides are solved together. ``u`` is zero off the fixed poses, so the known
+        part of the errors is computed on the edges that touch one (the others' is zero).
         """
         graph, fixed, pattern = self.graph, self.fixed, self.pattern
         a, b = problem.a, problem.b
@@ -101,9 +102,12 @@ class LinearStage:
         known = [np.where(fixed[:, None], u0, 0.0) for u0 in problem.known]
         offsets = (problem.offset if isinstance(problem.offset, list)
                    else [problem.offset] * len(known))
+        touch = np.flatnonzero(fixed[graph.edge_i] | fixed[graph.edge_j])
+        ti, tj, ta, tb = graph.edge_i[touch], graph.edge_j[touch], a[touch], b[touch]
         grads = []
         for u0, offset in zip(known, offsets, strict=True):
-            e0 = (a @ u0[graph.edge_i][:, :, None] + b @ u0[graph.edge_j][:, :, None])[..., 0]
+            e0 = np.zeros((graph.num_edges, a.shape[1]))
+            e0[touch] = (ta @ u0[ti][:, :, None] + tb @ u0[tj][:, :, None])[..., 0]
             if offset is not None:
                 e0 = e0 + offset
             grads.append(gradient_values(pattern, a, b, problem.information, e0, weights))

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from graph_slam_backend.solver.cvxopt_csc import spmatrix_from_csc
+from graph_slam_backend.solver.kernel_dispatch import compiled, kernel_indices
 from graph_slam_backend.solver.linear_system import BlockStructure
 
 if TYPE_CHECKING:
@@ -28,14 +30,42 @@ def _lower_blocks(blocks: BlockStructure) -> tuple[np.ndarray, np.ndarray]:
     return blocks.block_row[lower].astype(np.int64), blocks.block_col[lower].astype(np.int64)
 
 
+def lower_pattern(n: int, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(indptr, indices)``: the ``n x n`` CSC pattern of the pairs ``(rows, cols)``.
+
+    Each column's rows sorted and unique, as cvxopt's triplet constructor stores them (pairs
+    may repeat). The compiled twin (``fill_loops.pxi``) does it in ``O(pairs + n)``.
+    """
+    rows, cols = kernel_indices(rows), kernel_indices(cols)
+    kernels = compiled()
+    if kernels is not None:
+        return kernels.lower_pattern(n, rows, cols)
+    if rows.size and not (0 <= min(rows.min(), cols.min()) and max(rows.max(), cols.max()) < n):
+        raise ValueError("a pair lies outside the n x n pattern")
+    key = np.unique(cols * n + rows)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(key // n, minlength=n), out=indptr[1:])
+    return indptr, key % n
+
+
 def _amd(n: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
-    """AMD through cvxopt on a lower pattern, or ``None`` when cvxopt is not importable."""
+    """AMD through cvxopt on a lower pattern, or ``None`` when cvxopt is not importable.
+
+    The matrix is made from its CSC arrays (:func:`lower_pattern`,
+    :mod:`~graph_slam_backend.solver.cvxopt_csc`) when cvxopt's C API allows, else from
+    the triplets: the same pattern, so the same order.
+    """
     try:
         import cvxopt
         import cvxopt.amd
     except ImportError:
         return None
-    graph = cvxopt.spmatrix(1.0, cvxopt.matrix(rows), cvxopt.matrix(cols), (n, n))
+    made = spmatrix_from_csc(n, n, *lower_pattern(n, rows, cols))
+    if made is None:
+        graph = cvxopt.spmatrix(1.0, cvxopt.matrix(rows), cvxopt.matrix(cols), (n, n))
+    else:
+        graph, values = made
+        values[:] = 1.0
     return np.asarray(cvxopt.amd.order(graph, uplo="L"), dtype=np.int64).reshape(-1)
 
 
