@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
+from graph_slam_backend.solver import kernel_dispatch, ordering
 from graph_slam_backend.solver.initialization import chordal_initialization, chordal_stage
 from graph_slam_backend.solver.linear_solvers import (
     CholmodCholesky,
@@ -111,3 +112,28 @@ def test_scipy_and_cholmod_reach_the_same_chi2(scenario):
     ours = [optimize(graph, SolverConfig(linear_solver=name)) for name in ("scipy", "cholmod")]
     assert ours[0].initialization == ours[1].initialization
     assert ours[0].chi2_final == pytest.approx(ours[1].chi2_final, rel=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["numpy", "compiled"])
+def test_lower_pattern_is_the_triplet_constructors_and_gives_the_same_amd(mode):
+    """Both twins give cvxopt's own CSC of repeated pairs, and AMD the triplets' order."""
+    if mode == "compiled" and kernel_dispatch.load_compiled()[0] is None:
+        pytest.skip("the compiled loops were not built with the package")
+    cvxopt = pytest.importorskip("cvxopt")
+    amd = pytest.importorskip("cvxopt.amd")
+
+    rng = np.random.default_rng(3)
+    with kernel_dispatch.using_kernels(mode):
+        for _ in range(60):
+            n = int(rng.integers(1, 40))
+            a, b = rng.integers(0, n, (2, int(rng.integers(1, 200))))
+            rows, cols = np.maximum(a, b), np.minimum(a, b)  # repeats and the diagonal too
+            indptr, indices = ordering.lower_pattern(n, rows, cols)
+            ref = cvxopt.spmatrix(1.0, cvxopt.matrix(rows), cvxopt.matrix(cols), (n, n))
+            assert list(indptr) == list(ref.CCS[0]) and list(indices) == list(ref.CCS[1])
+            expected = np.asarray(amd.order(ref, uplo="L")).reshape(-1)
+            np.testing.assert_array_equal(ordering._amd(n, rows, cols), expected)
+        assert ordering.lower_pattern(5, np.zeros(0, np.int64), np.zeros(0, np.int64))[0].tolist() \
+            == [0] * 6
+        with pytest.raises(ValueError):
+            ordering.lower_pattern(3, np.array([3]), np.array([0]))
