@@ -354,3 +354,16 @@ def test_the_partial_solve_is_the_same_in_both_kernels(dim: int) -> None:
         sm.tree.kernels["wildfire_substitute"] = both
         _stream(graph, sm, every=16)
     assert len(calls) >= 5 and min(calls) >= 1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_squared_errors_at_estimate_are_those_of_the_whole_estimate(dim: int) -> None:
+    """Retracting only the edges' poses gives the numbers of ``estimate()``, bit for bit."""
+    graph = _graph(dim, num_poses=80)
+    sm = IncrementalSmoother(dim)
+    _stream(graph, sm)
+    sm.delta[:] = np.random.default_rng(5).normal(0.0, 0.02, sm.delta.shape)
+    sm.delta[sm.fixed] = 0.0
+    for edges in (np.zeros(0, np.int64), np.arange(sm.num_edges)[::3], np.array([4, 4, 0])):
+        np.testing.assert_array_equal(sm.squared_errors_at_estimate(edges),
+                                      sm.squared_errors(sm.estimate(), edges))
