@@ -82,3 +82,23 @@ def test_huge_vertex_id_and_edges_without_vertices_exit_2_with_one_line(tmp_path
         assert run.returncode == 2, run.stderr
         assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr
         assert "line 1" in run.stderr and words in run.stderr
+
+
+def test_a_batch_optimize_with_cholmod_imports_no_scipy(tmp_path):
+    """scipy (0.1-0.3 s of imports) is loaded only where SuperLU, the tree or --robust run."""
+    import pytest
+
+    from graph_slam_backend.solver.linear_solvers import cholmod_available
+
+    if not cholmod_available():
+        pytest.skip("without cvxopt the batch solver is scipy's SuperLU")
+    for scenario in ("manhattan", "helix"):
+        src = tmp_path / f"{scenario}.g2o"
+        write_g2o(simulate(SimulationConfig(scenario=scenario, num_poses=60)).graph, src)
+        code = ("import sys\n"
+                "from graph_slam_backend.tools.optimize import main\n"
+                f"assert main([{str(src)!r}, '--json', '-o', {str(tmp_path / 'out.g2o')!r}]) == 0\n"
+                "print(sorted(m for m in sys.modules if m.split('.')[0] == 'scipy'))\n")
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              check=True)
+        assert done.stdout.strip().splitlines()[-1] == "[]", done.stdout

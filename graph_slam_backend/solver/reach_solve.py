@@ -17,7 +17,6 @@ many steps as it has runs on its path to the root, all pairs at once.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_triangular
 
 __all__ = ["LowerFactor", "reach_grams"]
 
@@ -70,6 +69,8 @@ def reach_grams(factor: LowerFactor, variables: np.ndarray, values: np.ndarray) 
     ``variables`` ``(K, r)``: the variables (before the permutation) where ``W_k`` is
     non-zero, ``-1`` for none; ``values`` ``(K, r, d)``: ``W_k``'s rows there.
     """
+    from scipy.linalg import solve_triangular  # here: a batch optimize never imports it
+
     k_all, _, d = values.shape
     out = np.zeros((k_all, d, d))
     live = variables >= 0
