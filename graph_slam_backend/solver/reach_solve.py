@@ -69,7 +69,7 @@ def reach_grams(factor: LowerFactor, variables: np.ndarray, values: np.ndarray) 
     ``variables`` ``(K, r)``: the variables (before the permutation) where ``W_k`` is
     non-zero, ``-1`` for none; ``values`` ``(K, r, d)``: ``W_k``'s rows there.
     """
-    from scipy.linalg import solve_triangular  # here: slow to import
+    from scipy.linalg import solve_triangular  # here: a batch optimize never imports it
 
     k_all, _, d = values.shape
     out = np.zeros((k_all, d, d))
