@@ -17,7 +17,7 @@ import pytest
 
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.covariance_scale import MIN_DOF, CovarianceScale
+from graph_slam_backend.backend.covariance_scale import MIN_DOF, PERSIST, CovarianceScale
 from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
 from graph_slam_backend.bags.replay import replay
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
@@ -46,6 +46,11 @@ def optimum() -> PoseGraph:
     return _scaled(sim.graph, 1.0, optimize(sim.graph, SolverConfig()).poses)
 
 
+def _measure(scale: CovarianceScale, graph: PoseGraph, times: int = PERSIST) -> None:
+    for _ in range(times):
+        scale.update(graph)
+
+
 def _nu(graph: PoseGraph) -> int:
     return (graph.num_edges - graph.num_poses + 1) * graph.tangent_size
 
@@ -53,11 +58,11 @@ def _nu(graph: PoseGraph) -> int:
 def test_stated_covariances_that_fit_are_taken_as_they_are(optimum):
     scale = CovarianceScale(Counters())
     assert 0.8 < chi2(optimum) / _nu(optimum) < 1.2  # the premise
-    scale.update(optimum)
+    _measure(scale, optimum)
     assert scale.variance == 1.0 and scale.sigma == 1.0
     kernels = RobustKernels(loop_closure=RobustKernel("dcs", 10.0))
     assert scale.kernels(kernels) is kernels
-    scale.update(_scaled(optimum, 0.25))  # underconfident: never stricter than stated
+    _measure(scale, _scaled(optimum, 0.25))  # underconfident: never stricter than stated
     assert scale.variance == 1.0
 
 
@@ -65,6 +70,9 @@ def test_overconfident_covariances_raise_the_scale_and_it_falls_back(optimum):
     counters = Counters()
     scale = CovarianceScale(counters)
     scale.update(_scaled(optimum, 4.0))  # sigmas stated at half the errors
+    scale.update(_scaled(optimum, 4.0))
+    assert scale.variance == 1.0  # not yet: a change must persist
+    scale.update(_scaled(optimum, 4.0))
     level = 4.0 * chi2(optimum) / (_nu(optimum) + 3.0 * np.sqrt(2.0 * _nu(optimum)))
     assert scale.variance <= level < scale.variance * np.sqrt(2.0)  # a power of sqrt(2)
     steps = math.log(scale.variance, math.sqrt(2.0))
@@ -74,11 +82,23 @@ def test_overconfident_covariances_raise_the_scale_and_it_falls_back(optimum):
     assert kernels.loop_closure.width == pytest.approx(10.0 * scale.variance)  # phi: chi2
     assert kernels.odometry.width == pytest.approx(scale.sigma)  # Huber: its root
     taken = scale.variance
-    scale.update(_scaled(optimum, 4.0 / 1.1))  # within the margin: kept
+    _measure(scale, _scaled(optimum, 4.0 / 1.1))  # within the margin: kept
     assert scale.variance == taken
-    scale.update(optimum)
+    _measure(scale, optimum, PERSIST - 1)
+    scale.update(_scaled(optimum, 4.0))  # one high measure among them: kept
+    assert scale.variance == taken
+    _measure(scale, optimum)
     assert scale.variance == 1.0
     assert counters.values["covariance_scale_changes"] == 2
+
+
+def test_one_estimate_far_above_its_optimum_does_not_raise_it(optimum):
+    """A tick's estimate after a long loop can stand far above the optimum for a tick."""
+    scale = CovarianceScale(Counters())
+    _measure(scale, optimum, PERSIST - 1)
+    scale.update(_scaled(optimum, 4.0))
+    _measure(scale, optimum, PERSIST - 1)
+    assert scale.variance == 1.0
 
 
 def test_too_few_degrees_of_freedom_or_stated_leave_it_at_one(optimum):
@@ -90,10 +110,10 @@ def test_too_few_degrees_of_freedom_or_stated_leave_it_at_one(optimum):
                     optimum.measurements[inside], 10.0 * optimum.information[inside],
                     optimum.edge_kind[inside])
     assert _nu(small) < MIN_DOF
-    scale.update(small)
+    _measure(scale, small)
     assert scale.variance == 1.0
     scale.enabled = False  # loop_closure_covariance_scale: stated
-    scale.update(_scaled(optimum, 10.0))
+    _measure(scale, _scaled(optimum, 10.0))
     assert scale.variance == 1.0
 
 

@@ -12,9 +12,12 @@ ATE (``bench/README.md``, "Overconfident covariances").
 The back-end measures ``v`` on the graph it keeps: the plain chi2 of every edge at the
 applied estimate over the residual degrees of freedom ``nu = (E - N + 1) d``.  Only what
 chance does not explain counts: the level is ``chi2 / (nu + 3 sqrt(2 nu))`` (a correct
-stream exceeds 1 there about once in 700), rounded down to a power of ``sqrt(2)`` with a
-20 % margin before it falls back (so the kernels' weights do not move at every tick), at
-most :data:`MAX_VARIANCE_SCALE`, never below 1: nothing is judged more strictly than the
+stream exceeds 1 there about once in 700), and only what persists: the least of the last
+:data:`PERSIST` measures raises it, the largest lowers it (a timer tick's estimate after a
+long loop can stand far above the optimum for a tick: 1.75 times its chi2 on the 100k city
+walk).  It is rounded down to a power of ``sqrt(2)`` with a 20 % margin before it falls
+back (so the kernels' weights do not move at every tick), at most
+:data:`MAX_VARIANCE_SCALE`, never below 1: nothing is judged more strictly than the
 stated covariances say, and a stream whose covariances fit is judged exactly as without
 this.  With fewer than :data:`MIN_DOF` degrees of freedom (the first few closures) it stays
 1.  The gate then judges distances against ``loop_closure_max_error * sqrt(v)`` and the
@@ -29,16 +32,19 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections import deque
 
 from graph_slam_backend.backend.counters import LOG, Counters
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.residuals import chi2
 
-__all__ = ["MAX_VARIANCE_SCALE", "MIN_DOF", "CovarianceScale"]
+__all__ = ["MAX_VARIANCE_SCALE", "MIN_DOF", "PERSIST", "CovarianceScale"]
 
 #: Fewest residual degrees of freedom the scale is measured on.
 MIN_DOF = 30
+#: Measures in a row a change of level must hold for.
+PERSIST = 3
 #: The largest variance scale taken (covariances 10x overconfident in sigma).
 MAX_VARIANCE_SCALE = 100.0
 #: The measured level must fall this far below the level taken before it is lowered.
@@ -54,6 +60,7 @@ class CovarianceScale:
         self.enabled = True  # loop_closure_covariance_scale 'auto' (else 'stated': v is 1)
         self._variance = 1.0  # v: 1 or a power of sqrt(2)
         self.measured = math.nan  # chi2 / nu at the last measure
+        self._levels: deque[float] = deque(maxlen=PERSIST)
 
     @property
     def variance(self) -> float:
@@ -73,12 +80,15 @@ class CovarianceScale:
             return
         total = chi2(graph)
         self.measured = total / nu
-        level = total / (nu + 3.0 * math.sqrt(2.0 * nu))
+        self._levels.append(total / (nu + 3.0 * math.sqrt(2.0 * nu)))
+        if len(self._levels) < PERSIST:
+            return
+        low, high = min(self._levels), max(self._levels)
         taken = self._variance
-        if level >= taken * _STEP:
-            taken = min(_STEP ** math.floor(math.log(level, _STEP) + 1e-9), MAX_VARIANCE_SCALE)
-        elif taken > 1.0 and level < taken / _FALL_MARGIN:
-            taken = max(_STEP ** math.floor(math.log(max(level, 1.0), _STEP) + 1e-9), 1.0)
+        if low >= taken * _STEP:
+            taken = min(_STEP ** math.floor(math.log(low, _STEP) + 1e-9), MAX_VARIANCE_SCALE)
+        elif taken > 1.0 and high < taken / _FALL_MARGIN:
+            taken = max(_STEP ** math.floor(math.log(max(high, 1.0), _STEP) + 1e-9), 1.0)
         if taken == self._variance:
             return
         LOG.log(logging.WARNING if taken > self._variance else logging.INFO,
