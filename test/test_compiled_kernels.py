@@ -218,3 +218,15 @@ def test_unknown_mode_is_refused_by_select_and_ignored_in_the_environment(monkey
         kernel_dispatch.select_kernels("fortran")
     monkeypatch.setenv(kernel_dispatch.ENV_VARIABLE, "fortran")
     assert kernel_dispatch.requested_mode() == "auto"
+
+
+@needs_compiled
+def test_loops_built_from_other_sources_are_not_used(monkeypatch):
+    """A checkout updated without a rebuild keeps an extension with older array layouts
+    (the tree's updates were stored whole before they were packed): numpy runs instead, and
+    the reason says to rebuild."""
+    kernels, _ = kernel_dispatch.load_compiled()
+    assert kernels is not None
+    monkeypatch.setattr(kernel_dispatch, "LOOPS_INTERFACE", kernel_dispatch.LOOPS_INTERFACE + 1)
+    kernels, reason = kernel_dispatch.load_compiled()
+    assert kernels is None and "rebuild" in reason and "built from other sources" in reason

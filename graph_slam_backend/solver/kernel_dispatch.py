@@ -39,6 +39,9 @@ ALIASES = {"numba": "compiled"}
 """Former mode names, accepted with a deprecation warning."""
 COMPILED_MODULES = ("loops",)
 """The extension modules of ``graph_slam_backend.solver`` that make up the compiled loops."""
+LOOPS_INTERFACE = 2
+"""The layouts the Python side expects of the loops (``loops.pyx``'s ``LOOPS_INTERFACE``): a
+module built from other sources (a checkout updated without a rebuild) is not used."""
 
 
 @dataclass
@@ -130,6 +133,11 @@ def load_compiled() -> tuple[SimpleNamespace | None, str]:
             module = importlib.import_module(f"graph_slam_backend.solver.{module_name}")
         except ImportError as exc:
             return None, f"the compiled loops were not built with the package ({exc})"
+        built = getattr(module, "LOOPS_INTERFACE", None)
+        if built != LOOPS_INTERFACE:
+            return None, (f"the compiled loops were built from other sources (interface "
+                          f"{built}, this package needs {LOOPS_INTERFACE}): rebuild them "
+                          "(pip install ., colcon build, make venv)")
         names.update({name: getattr(module, name) for name in dir(module)
                       if not name.startswith("_") and callable(getattr(module, name))})
     return SimpleNamespace(**names), "built with the package"

@@ -21,6 +21,11 @@ C-contiguous float64 / int64 arrays (``kernel_floats``, ``kernel_indices``).  No
 ``fastmath``-like flags: the results agree with the references to rounding.
 """
 
+#: The loops' calling conventions and array layouts; ``kernel_dispatch.LOOPS_INTERFACE``
+#: must match (a module built from older sources is not used).  2: the Bayes tree's
+#: cached updates as packed lower triangles.
+LOOPS_INTERFACE = 2
+
 include "edge_loops.pxi"
 include "fill_loops.pxi"
 include "tree_loops.pxi"
