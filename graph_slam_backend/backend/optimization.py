@@ -221,7 +221,7 @@ class OptimizationCycle(BackendPart):
         self._rejected_claims = RejectedClaims(lie.POSE_SIZE)
         self._held = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)  # aliased
         self._retry = HeldClosures(lie.POSE_SIZE, lie.TANGENT_SIZE)  # inconsistent
-        self._retried_at = 1.0  # the covariance scale's sigma they were last re-decided at
+        self._retried_at = 1.0  # the covariance scale's sigma at the last prepare
         self._smoother = SmootherLink(self.dim)
         self._direction = DirectionCheck(self._counters)
         self.covariance_scale = CovarianceScale(self._counters)
@@ -359,10 +359,9 @@ class OptimizationCycle(BackendPart):
     def _rejudge(self, graph: PoseGraph) -> np.ndarray:
         """Give the gate back the rejections a risen covariance scale would pass; edges."""
         sigma = self.covariance_scale.sigma
-        if sigma <= self._retried_at or not self._retry.size:
-            self._retried_at = min(self._retried_at, sigma)
+        rose, self._retried_at = sigma > self._retried_at, sigma
+        if not (rose and self._retry.size):
             return np.zeros(0, np.int64)
-        self._retried_at = sigma
         inside = np.maximum(self._retry.edge_i, self._retry.edge_j) < graph.num_poses
         return give_back(self._retry.take(inside & (self._retry.scores <= self.max_error)),
                          Reason.INCONSISTENT, f"the covariance scale rose to "

@@ -282,7 +282,7 @@ class BayesTree(CliqueChunks):
             raise NotPositiveDefiniteError(f"a clique's front is not positive definite: {exc}") \
                 from exc
         self._splice(order, first, nf, cl_sep_len, csep_idx, cparent, out_l, l_off, out_u, u_off,
-                     orphans[osort], oclique[osort], dead)
+                     orphans[osort], oclique[osort])
         stats.cliques = int(ncl)
         stats.factor_entries = int(((f + s) * f).sum())
 
@@ -308,8 +308,8 @@ class BayesTree(CliqueChunks):
         return self.gather(self.u_chunks, slots, self.upd_off[slots], update_size(s))
 
     def _splice(self, order, first, nf, ns, csep_idx, cparent, out_l, l_off, out_u, u_off,  # noqa: ANN001, PLR0913
-                orphans, oclique, dead) -> None:
-        """Replace the dead cliques by the new ones; hang the orphans below them."""
+                orphans, oclique) -> None:
+        """Put the new cliques in (the dead ones are retired); hang the orphans below them."""
         ncl = first.size
         base = self.num_slots
         self._grow_slots(ncl)

@@ -69,15 +69,13 @@ class CliqueChunks:
                 self.l_chunks[c] = self.u_chunks[c] = EMPTY
 
     def _release_chunks(self) -> None:
-        """Free chunks without live cliques; move the few live ones out of sparse chunks.
+        """Move the few live cliques out of sparse chunks (empty ones are freed in :meth:`retire`).
 
         A chunk whose live cliques hold under half of it (the top it was made for has been
         re-eliminated since) has them copied into one new chunk, so the chunks hold at most
         twice the live tree over hours of updates (each copy moves less than it frees).
         """
         live = self.chunk_live
-        for c in np.flatnonzero(live == 0).tolist():
-            self.l_chunks[c] = self.u_chunks[c] = EMPTY
         sparse = np.flatnonzero((live > 0) & (2 * live < self.chunk_size))
         sparse = sparse[sparse < len(self.l_chunks) - 1]
         if sparse.size:
