@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import textwrap
 
 import numpy as np
 import pytest
@@ -128,11 +129,41 @@ def test_tune_allocator_sets_glibc_thresholds_once_and_leaves_user_settings():
     env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": ":".join(sys.path)}
     said = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
                           text=True, check=True).stdout.splitlines()
-    if allocator._mallopt() is not None:
-        assert said[0] == "malloc: mmap threshold 32 MiB, trim threshold 64 MiB"
+    if allocator._libc() is not None:
+        reserve = {"madvise": ", heap reserve 128 MiB on huge pages"}.get(
+            allocator.transparent_huge_pages(), "")
+        assert said[0] == f"malloc: mmap threshold 32 MiB, trim threshold 64 MiB{reserve}"
     else:
         assert "left as they are" in said[0]
     assert said[1] == "True"
     user = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           env=dict(env, MALLOC_TRIM_THRESHOLD_="1000000"), check=True)
     assert user.stdout.splitlines()[0] == "malloc left as set by MALLOC_TRIM_THRESHOLD_"
+
+
+@pytest.mark.skipif(allocator._libc() is None or allocator.transparent_huge_pages() != "madvise",
+                    reason="needs glibc and transparent huge pages in madvise mode")
+def test_the_heap_reserve_is_advised_for_huge_pages_and_kept_at_the_top():
+    script = textwrap.dedent("""
+        import numpy as np
+        from graph_slam_backend.solver import allocator as a
+        a.tune_allocator()
+        # Arrays of 75 MB in all, made and freed: a trim of the heap keeps the reserve.
+        blocks = [np.ones(3_100_000) for _ in range(3)]
+        del blocks
+        flags = {}
+        name = None
+        for line in open("/proc/self/smaps"):
+            head = line.split()
+            if "-" in head[0] and len(head) >= 5:
+                name = (head[0], head[-1])
+            elif head[0] == "VmFlags:" and name[1] == "[heap]":
+                lo, hi = (int(x, 16) for x in name[0].split("-"))
+                flags[(lo, hi)] = "hg" in head[1:]
+        advised = sum(hi - lo for (lo, hi), hg in flags.items() if hg)
+        print(advised >= a.HEAP_RESERVE - 2 * a.HUGE_PAGE)
+    """)
+    env = {"PATH": "/usr/bin:/bin", "PYTHONPATH": ":".join(sys.path)}
+    said = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True, check=True).stdout.split()
+    assert said == ["True"]
