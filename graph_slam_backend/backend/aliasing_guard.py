@@ -32,10 +32,10 @@ The matching is vectorised over new closures x remembered closures (both bounded
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from graph_slam_backend.backend.closure_retrial import HeldClosures
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.residuals import errors_se2, errors_se3, weighted_squares
@@ -227,7 +227,21 @@ def aliased_closures(graph: PoseGraph, candidates: np.ndarray, rejected: Rejecte
     return candidates[hit], d_rejected[hit]
 
 
-def supported_closures(graph: PoseGraph, held: HeldClosures, window: int,
+class HeldRecord(Protocol):
+    """The held closures :func:`supported_closures` reads: ``size`` of them.
+
+    The optimization cycle's record of rejected closures: per closure its keyframes
+    ``edge_i -> edge_j``, measurement and information.
+    """
+
+    size: int
+    edge_i: np.ndarray
+    edge_j: np.ndarray
+    measurements: np.ndarray
+    information: np.ndarray
+
+
+def supported_closures(graph: PoseGraph, held: HeldRecord, window: int,
                        max_error: float, unjudged: np.ndarray) -> np.ndarray:
     """Which held closures an accepted closure now supports: re-decide them.
 

@@ -24,7 +24,7 @@ from graph_slam_backend.bags.typestore import definition_types, jazzy_typestore,
 
 __all__ = ["BagReader", "RawMessage", "TopicInfo"]
 
-LOG = logging.getLogger(__name__)
+LOG = logging.getLogger("graph_slam_backend.bags.bag_reader")
 
 
 class RawMessage(NamedTuple):

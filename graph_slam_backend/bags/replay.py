@@ -107,7 +107,7 @@ __all__ = [
     "write_tum",
 ]
 
-LOG = logging.getLogger(__name__)
+LOG = logging.getLogger("graph_slam_backend.bags.replay")
 NS = 1_000_000_000
 _PROGRESS_DELAY_S = 3.0  # the progress bar appears once the messages have taken this long
 _PROGRESS_STEP = 1024  # messages between two updates of the bar

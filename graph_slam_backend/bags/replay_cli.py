@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="replay: %(levelname)s: %(message)s")
-    logging.getLogger(__name__).info(prepare_solver_process())
+    logging.getLogger("graph_slam_backend.bags.replay_cli").info(prepare_solver_process())
     bag = Path(args.bag)
     out_dir = Path(args.out) if args.out else Path("replay_output") / (bag.stem or "bag")
     from rosbags.rosbag2 import ReaderError, WriterError
