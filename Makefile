@@ -45,7 +45,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 config: $(STAMP)
-	$(VPY) -c 'from graph_slam_backend.backend.parameters_file import parameters_yaml; \
+	$(VPY) -c 'from graph_slam_backend.params.parameters_file import parameters_yaml; \
 		open("config/backend.yaml", "w").write(parameters_yaml())'
 
 test: lint

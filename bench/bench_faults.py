@@ -6,7 +6,7 @@ Not a test; CI never runs it.  From the repository root::
     .venv/bin/python bench/bench_faults.py --nodes 200
 
 A stream with ground truth is made with make_bag's machinery without writing a bag
-(:func:`graph_slam_backend.bags.bag_messages.bag_messages` on the bag form of a
+(:func:`graph_slam_backend.bags.simulated.bag_messages.bag_messages` on the bag form of a
 :mod:`graph_slam_backend.eval.simulation` graph: 10 Hz odometry, ``delta`` covariances, loop
 closures between odometry stamps, each recorded 0.5 s after its newer stamp).  It is fed to
 a :class:`~graph_slam_backend.backend.facade.Backend` (defaults) in record order, optimizing
@@ -39,17 +39,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.backend.facade import Backend  # noqa: E402
-from graph_slam_backend.bags.bag_form import bag_form  # noqa: E402
-from graph_slam_backend.bags.bag_messages import bag_messages  # noqa: E402
-from graph_slam_backend.bags.make_bag_config import MakeBagConfig  # noqa: E402
+from graph_slam_backend.bags.simulated.bag_form import bag_form  # noqa: E402
+from graph_slam_backend.bags.simulated.bag_messages import bag_messages  # noqa: E402
+from graph_slam_backend.bags.simulated.make_bag_config import MakeBagConfig  # noqa: E402
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate  # noqa: E402
 from graph_slam_backend.eval.trajectory_metrics import (  # noqa: E402
     absolute_trajectory_error,
     interpolate_reference,
 )
 from graph_slam_backend.geometry import group  # noqa: E402
+from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 
 HOURS_3_NS = 3 * 3600 * 10**9
 FAULTS = ("clean", "+3h stamp", "clock reset", "front-end restart", "teleport 5 m",

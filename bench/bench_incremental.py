@@ -73,9 +73,9 @@ from incremental_feeds import (  # noqa: E402
     tick_boundaries,
 )
 
-from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.geometry import group, se2, se3  # noqa: E402
 from graph_slam_backend.graph.pose_graph import PoseGraph  # noqa: E402
+from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
 from graph_slam_backend.solver.residuals import chi2  # noqa: E402
 

@@ -455,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write samples and results here")
     args = parser.parse_args(argv)
 
-    from graph_slam_backend.backend.config import BackendConfig
+    from graph_slam_backend.params.config import BackendConfig
 
     env = isolate_ros("bench_load_log_")
     traj = Trajectory(rate=args.rate, speed=args.speed, lap=args.lap, move_s=args.move,

@@ -7,7 +7,8 @@
    :class:`~graph_slam_backend.backend.odometry_history.OdometryHistory`, the bytes it holds
    and the per-append / per-lookup time, beside the version in ``git HEAD`` (the 120 s,
    20 000-message window) when it can be loaded.
-2. For every duration: a simulated ``manhattan`` bag (:mod:`graph_slam_backend.bags.make_bag`,
+2. For every duration: a simulated ``manhattan`` bag
+(:mod:`graph_slam_backend.bags.simulated.make_bag`,
    10 Hz odometry, one graph node per second, closures recorded 0.5 s late, no wrong
    ones), replayed with the shipped ``config/backend.yaml`` (and, unless ``--skip-old``,
    with the former defaults ``odometry_history_seconds: 120``, ``odometry_history_size:
@@ -38,13 +39,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.backend.facade import Backend  # noqa: E402
 from graph_slam_backend.backend.odometry_history import OdometryHistory  # noqa: E402
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402
-from graph_slam_backend.bags.replay import ReplayOptions, load_parameters, replay  # noqa: E402
+from graph_slam_backend.bags.replay.replay import ReplayOptions, load_parameters, replay  # noqa: E402
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error  # noqa: E402
 from graph_slam_backend.geometry import group, pose_to_pose7, se2  # noqa: E402
+from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 from graph_slam_backend.solver.optimizer import optimize  # noqa: E402
 
 HISTORY_MODULE = "graph_slam_backend/backend/odometry_history.py"

@@ -34,13 +34,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from streaming import bag_session, take  # noqa: E402
 from streaming import events as stream_events  # noqa: E402
 
-from graph_slam_backend.backend.run_times import RunTimes  # noqa: E402
-from graph_slam_backend.backend.session import Outputs, SessionConfig  # noqa: E402
 from graph_slam_backend.eval.scale_drives import (  # noqa: E402
     ScaleDriveConfig,
     simulate_scale_drive,
 )
 from graph_slam_backend.ros.worker import Worker  # noqa: E402
+from graph_slam_backend.session.driver import Outputs, SessionConfig  # noqa: E402
+from graph_slam_backend.session.run_times import RunTimes  # noqa: E402
 
 
 class _Publications:

@@ -53,8 +53,7 @@ limit_blas_threads(1)  # before numpy loads: the solver's BLAS calls are small
 import numpy as np  # noqa: E402
 from streaming import stream_graph  # noqa: E402
 
-from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
-from graph_slam_backend.bags.make_bag import simulate_source  # noqa: E402
+from graph_slam_backend.bags.simulated.make_bag import simulate_source  # noqa: E402
 from graph_slam_backend.eval.long_loops import (  # noqa: E402
     LONG_LOOP_KINDS,
     LongLoopConfig,
@@ -63,6 +62,7 @@ from graph_slam_backend.eval.long_loops import (  # noqa: E402
 from graph_slam_backend.eval.simulation import add_wrong_closures  # noqa: E402
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error  # noqa: E402
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph  # noqa: E402
+from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
 
 KINDS = ("manhattan", "helix", "corridor", "outdoor", "garage")
@@ -140,7 +140,7 @@ def run_node(kind: str, duration: float, seed: int, fraction: float, reference: 
     from node_harness import BenchClient, isolate_ros, stop_node
 
     from graph_slam_backend.backend.persistence import read_saved
-    from graph_slam_backend.bags.make_bag import MakeBagConfig, write_bag
+    from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, write_bag
 
     wrong = np.zeros(graph.num_edges, bool)
     if fraction > 0:

@@ -4,7 +4,7 @@
 [--period 1.0] [--full-duration 600] [--outputs node|optimizations] [--skip-full]
 [--keep DIR] [--json FILE]``
 
-Makes a long bag with :mod:`graph_slam_backend.bags.make_bag` (default: 1 hour of 20 Hz
+Makes a long bag with :mod:`graph_slam_backend.bags.simulated.make_bag` (default: 1 hour of 20 Hz
 odometry = 72 001 messages, one graph node per second, loop closures), then measures, each
 as one ``time.perf_counter()`` interval:
 
@@ -43,8 +43,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from graph_slam_backend.bags.bag_io import BagReader, decode_pose_with_covariance  # noqa: E402
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402
-from graph_slam_backend.bags.replay import ReplayOptions, load_parameters, replay  # noqa: E402
+from graph_slam_backend.bags.replay.replay import ReplayOptions, load_parameters, replay  # noqa: E402
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402
 
 PWC = "geometry_msgs/msg/PoseWithCovarianceStamped"
 
@@ -102,7 +102,7 @@ def best_ingest(bag: Path, config, topics, repeat: int, per_message: bool):
     One at a time is the replay loop with its odometry runs switched off (as when it writes
     an output bag with ``--outputs node``).
     """
-    from graph_slam_backend.bags import replay as replay_module
+    from graph_slam_backend.bags.replay import replay as replay_module
 
     runs = replay_module.OdometryRun
     best = None

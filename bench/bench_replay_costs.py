@@ -70,13 +70,13 @@ VARIANTS = (
 FIXED = (
     ("interpreter (`python -c pass`)", "pass"),
     ("import numpy", "import numpy"),
-    ("import the replay module", "import graph_slam_backend.bags.replay"),
+    ("import the replay module", "import graph_slam_backend.bags.replay.replay"),
     ("replay module + compiled loops chosen",
-     "import graph_slam_backend.bags.replay\n"
+     "import graph_slam_backend.bags.replay.replay\n"
      "from graph_slam_backend.solver.kernel_dispatch import compiled\n"
      "compiled()"),
     ("rosbags Jazzy typestore",
-     "from graph_slam_backend.bags.typestore import jazzy_typestore; jazzy_typestore()"),
+     "from graph_slam_backend.bags.bag_io.typestore import jazzy_typestore; jazzy_typestore()"),
     ("matplotlib import + one PNG",
      "import numpy as np\n"
      "from graph_slam_backend.eval.plotting import plot_trajectory\n"

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, OptimizationSnapshot, run_optimization
-from graph_slam_backend.bags.bag_form import edge_covariances
+from graph_slam_backend.bags.simulated.bag_form import edge_covariances
 from graph_slam_backend.geometry import group, pose_to_pose7, se2, se3
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.io.g2o import read_g2o
 from graph_slam_backend.noise.information import embed_2d
 from graph_slam_backend.noise.propagation import body_to_parent_covariance
+from graph_slam_backend.params.config import BackendConfig
 
 STAMP_STEP_NS = 100_000_000  # 0.1 s between vertices
 STAMP_BASE_NS = 1_000_000_000  # vertex 0 at 1 s: the back-end rejects stamp 0 (unset)
@@ -163,7 +163,8 @@ def build_messages(stream: Stream) -> Messages:
 
     * Odometry pose ``O_k = O_{k-1} * z_{k-1,k}``, ``O_0`` = identity; its covariance
       (mode ``delta``: the motion since the previous message, body frame) is the edge's
-      ROS-ordered body covariance (:func:`graph_slam_backend.bags.bag_form.edge_covariances`:
+      ROS-ordered body covariance
+      (:func:`graph_slam_backend.bags.simulated.bag_form.edge_covariances`:
       2D ``inv(Omega)``, 3D g2o's (t, quaternion vector) information turned into a
       (t, rotation vector) covariance); message 0, which has no previous motion, carries
       the covariance of edge ``0 -> 1``.

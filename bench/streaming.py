@@ -1,9 +1,10 @@
 """A simulated graph streamed through the back-end as a bag would be: shared by the benches.
 
 The graph is brought into bag form and its messages are computed as ``make_bag`` writes them
-(:func:`graph_slam_backend.bags.bag_messages.bag_messages`: odometry at ``rate_hz``, closures
+(:func:`graph_slam_backend.bags.simulated.bag_messages.bag_messages`: odometry at ``rate_hz``,
+closures
 at stamps between the nodes, each recorded ``closure_delay`` after its newer stamp), then fed
-in record-time order into a :class:`~graph_slam_backend.backend.session.Session`, which
+in record-time order into a :class:`~graph_slam_backend.session.driver.Session`, which
 optimizes on its timer (``optimization_period`` of bag time) exactly as ``bags.replay`` does,
 plus one final optimization.  Every node becomes a keyframe, so the keyframe poses compare
 with the ground truth one to one.  The back-end runs with the shipped robust defaults
@@ -19,15 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
-from graph_slam_backend.backend.session import Session, SessionConfig
-from graph_slam_backend.bags.bag_form import bag_form
-from graph_slam_backend.bags.bag_from_graph import MakeBagResult
-from graph_slam_backend.bags.bag_messages import bag_messages
-from graph_slam_backend.bags.make_bag_config import MakeBagConfig
+from graph_slam_backend.bags.simulated.bag_form import bag_form
+from graph_slam_backend.bags.simulated.bag_from_graph import MakeBagResult
+from graph_slam_backend.bags.simulated.bag_messages import bag_messages
+from graph_slam_backend.bags.simulated.make_bag_config import MakeBagConfig
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.session.driver import Session, SessionConfig
 
 #: The robust settings of the shipped configuration (``make_bag`` turns them off).
 ROBUST_FIELDS = ("loop_closure_kernel", "loop_closure_kernel_width", "odometry_kernel",

@@ -1,7 +1,7 @@
-# Parameters of the graph SLAM back-end (graph_slam_backend.backend.config).
+# Parameters of the graph SLAM back-end (graph_slam_backend.params.config).
 # Every parameter is listed with its default. '/**' applies to any node; put the
 # node's full name instead (e.g. '/graph_slam_backend:') to target one node.
-# Offline: graph_slam_backend.backend.parameters_file.load_config(path, node_name=None).
+# Offline: graph_slam_backend.params.parameters_file.load_config(path, node_name=None).
 /**:
   ros__parameters:
 
@@ -166,8 +166,8 @@
     # covariances are at the optimum (chi2 over its degrees of freedom, beyond what chance
     # explains; never below 1) and judges errors in the covariances scaled by it, so a front-
     # end stating half its errors loses no true closure
-    # (graph_slam_backend.backend.covariance_scale); 'stated': as the messages say. One of:
-    # auto, stated.
+    # (graph_slam_backend.backend.optimization.covariance_scale); 'stated': as the messages
+    # say. One of: auto, stated.
     loop_closure_covariance_scale: "auto"
 
     # --- Input limits ---------------------------------------------------------------------

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from graph_slam_backend.bags.make_bag import (
+from graph_slam_backend.bags.simulated.make_bag import (
     MakeBagConfig,
     MakeBagResult,
     simulate_source,

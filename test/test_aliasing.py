@@ -8,18 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.aliasing_guard import (
-    RejectedClaims,
-    aliased_closures,
-    anchored_rejections,
-    supported_closures,
-)
-from graph_slam_backend.backend.closure_retrial import HeldClosures
+from graph_slam_backend.backend.closures.retrial import HeldClosures
 from graph_slam_backend.eval.aliasing import AliasingConfig, add_aliasing_group
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.io.g2o import read_g2o
+from graph_slam_backend.solver.aliasing_guard import (
+    RejectedClaims,
+    aliased_closures,
+    anchored_rejections,
+    supported_closures,
+)
 from graph_slam_backend.solver.optimizer import optimize
 from graph_slam_backend.solver.robust_pipeline import optimize_robust
 from graph_slam_backend.validation.reasons import Reason
@@ -163,9 +163,9 @@ def test_held_true_closures_are_supported_and_a_wrong_group_is_not(sim):
 
 def test_held_closures_rejoin_the_graph_and_the_counts(sim):
     """A closure held as aliased is judged again once accepted ones support its place."""
-    from graph_slam_backend.backend.config import BackendConfig
     from graph_slam_backend.backend.facade import Backend
     from graph_slam_backend.geometry import pose_to_pose7
+    from graph_slam_backend.params.config import BackendConfig
 
     graph = sim.graph
     b = Backend(BackendConfig(mode="2d", keyframe_distance=0.0, keyframe_angle=0.0,

@@ -33,14 +33,17 @@ RANKS = {
     "solver": 4,
     "io": 5,
     "eval": 6,
-    "backend": 7,
-    "msg_adapters": 8,
-    "ros": 9,
-    "bags": 9,
-    "tools": 10,
-    "entry": 11,  # the thin modules at the package root
+    "params": 7,  # the parameter table, below everything that is configured by it
+    "backend": 8,
+    "session": 9,  # the driver the node and replay share, above the back-end
+    "msg_adapters": 9,
+    "ros": 10,
+    "bags": 10,
+    "tools": 11,
+    "entry": 12,  # the thin modules at the package root
 }
-ROS_FREE = ("geometry", "validation", "noise", "graph", "solver", "io", "eval", "backend")
+ROS_FREE = ("geometry", "validation", "noise", "graph", "solver", "io", "eval", "params",
+            "backend", "session")
 ROS_MODULE_PREFIXES = ("rclpy", "rosbags", "rcl_interfaces", "std_srvs", "tf2_ros", "mcap_ros2")
 
 
@@ -311,7 +314,8 @@ def test_the_node_module_is_thin_and_the_root_small():
 THIRD_PARTY = {
     "geometry": {"numpy"}, "validation": {"numpy"}, "noise": {"numpy"}, "graph": {"numpy"},
     "solver": {"numpy", "scipy", "cvxopt", "threadpoolctl"},
-    "io": {"numpy"}, "eval": {"numpy", "scipy", "matplotlib"}, "backend": {"numpy", "yaml"},
+    "io": {"numpy"}, "eval": {"numpy", "scipy", "matplotlib"}, "params": {"numpy", "yaml"},
+    "backend": {"numpy"}, "session": {"numpy"},
 }
 
 

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 from trajectories import linear_trajectory
 
-from graph_slam_backend.backend.closure_anchoring import ANCHOR_HORIZON_NS
-from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.closures.anchoring import ANCHOR_HORIZON_NS
 from graph_slam_backend.backend.facade import (
     Backend,
     ClosureStatus,
@@ -20,7 +19,7 @@ from graph_slam_backend.backend.facade import (
     OptimizationStatus,
     run_optimization,
 )
-from graph_slam_backend.backend.keyframes import IntervalCovariance
+from graph_slam_backend.backend.odometry.keyframing import IntervalCovariance
 from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
 from graph_slam_backend.geometry import group, pose7_to_pose, pose_to_pose7, se2, se3
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
@@ -30,6 +29,7 @@ from graph_slam_backend.noise.information import (
     g2o_to_ros_covariance,
 )
 from graph_slam_backend.noise.propagation import propagate_covariance
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 
 T0 = 1_700_000_000_000_000_000  # a realistic epoch stamp in ns
@@ -1294,7 +1294,7 @@ def test_solver_faults_never_replace_the_estimate(dim, monkeypatch):
     def boom(*args, **kwargs):
         raise FloatingPointError("overflow in the step")
 
-    monkeypatch.setattr("graph_slam_backend.backend.optimization.gated_optimize", boom)
+    monkeypatch.setattr("graph_slam_backend.backend.optimization.cycle.gated_optimize", boom)
     snapshot = b.prepare_optimization()
     result = run_optimization(snapshot)
     assert result.status == "failed"

@@ -1,4 +1,5 @@
-"""Bag I/O (graph_slam_backend.bags.bag_io) and bag making (graph_slam_backend.bags.make_bag).
+"""Bag I/O (graph_slam_backend.bags.bag_io) and bag making
+(graph_slam_backend.bags.simulated.make_bag).
 
 Written bags must read back identically with rosbags, with mcap + mcap_ros2 and with
 rclpy.serialization, and carry the metadata rosbag2 Jazzy needs.
@@ -23,7 +24,12 @@ from graph_slam_backend.bags.bag_io import (
     jazzy_typestore,
     make_qos,
 )
-from graph_slam_backend.bags.make_bag import MakeBagConfig, bag_form, simulate_source, write_bag
+from graph_slam_backend.bags.simulated.make_bag import (
+    MakeBagConfig,
+    bag_form,
+    simulate_source,
+    write_bag,
+)
 from graph_slam_backend.geometry import se2
 from graph_slam_backend.graph.pose_graph import EdgeKind
 from msg_adapters import (

@@ -14,11 +14,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.params.config import BackendConfig
 
 T0 = 1_000_000_000_000  # 1000 s
 DT = 50_000_000  # 20 Hz
@@ -233,8 +233,8 @@ def test_history_extend_equals_appends(max_size):
 
 def test_session_batch_counts_as_per_message():
     """A session fed in batches counts and marks outputs as one fed message by message."""
-    from graph_slam_backend.backend.batch_feed import odometry_batch
-    from graph_slam_backend.backend.session import Session
+    from graph_slam_backend.session.driver import Session
+    from graph_slam_backend.session.replay_feed import odometry_batch
 
     config = BackendConfig(mode="2d")
     messages, _ = stream(2)
@@ -259,8 +259,8 @@ def test_replay_in_runs_equals_replay_per_message(tmp_path):
     the solver's tolerance only, because the output bag's publications flush the pending
     keyframes at other moments (as before the batched intake).
     """
-    from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-    from graph_slam_backend.bags.replay import ReplayOptions, replay
+    from graph_slam_backend.bags.replay.replay import ReplayOptions, replay
+    from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
 
     graph, truth = simulate_source("manhattan", 61, seed=3)
     made = write_bag(graph, tmp_path / "bag", MakeBagConfig(rate_hz=20, node_period_s=1.0,

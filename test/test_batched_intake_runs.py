@@ -20,14 +20,14 @@ import numpy as np
 import pytest
 from test_batched_intake import assert_same_backend, stream
 
-from graph_slam_backend.backend.batch_feed import paced_odometry_batch
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
-from graph_slam_backend.backend.keyframes import IntervalCovariance
+from graph_slam_backend.backend.odometry.keyframing import IntervalCovariance
+from graph_slam_backend.backend.odometry.planar_motion import PlanarMotionWatch
 from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
-from graph_slam_backend.backend.planar_motion import PlanarMotionWatch
-from graph_slam_backend.backend.session import Session
 from graph_slam_backend.geometry import group
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.session.driver import Session
+from graph_slam_backend.session.replay_feed import paced_odometry_batch
 
 
 def _motions(dim: int, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -197,7 +197,7 @@ def test_paced_session_batch_equals_per_message(dim):
 
 def test_session_batch_without_callback_equals_per_message():
     """``odometry_batch`` with no per-message step keeps the session's bookkeeping in one call."""
-    from graph_slam_backend.backend.batch_feed import odometry_batch
+    from graph_slam_backend.session.replay_feed import odometry_batch
 
     config = BackendConfig(mode="2d")
     messages, _ = stream(2)

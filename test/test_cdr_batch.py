@@ -1,11 +1,13 @@
 """The batched odometry decode gives the reference decoder's values on the same bytes.
 
-:func:`~graph_slam_backend.bags.cdr_batch.decode_poses` against
-:func:`~graph_slam_backend.bags.cdr_codec.decode_pose_with_covariance`, message by message, on
+:func:`~graph_slam_backend.bags.bag_io.cdr_batch.decode_poses` against
+:func:`~graph_slam_backend.bags.bag_io.cdr_codec.decode_pose_with_covariance`, message by message,
+on
 stretches that mix what a bag can hold: both pose types, other frame names (another length, or
 the same length and other bytes), big-endian CDR, truncated and garbled payloads (also as the
 first message), NaN / inf / huge values, stamps before 1970; and
-:func:`~graph_slam_backend.bags.replay_inputs.decode_stretch` against :func:`decode_input` on a
+:func:`~graph_slam_backend.bags.replay.replay_inputs.decode_stretch` against :func:`decode_input`
+on a
 stretch with closures and other topics.
 """
 
@@ -14,11 +16,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.bags import cdr_batch
-from graph_slam_backend.bags.bag_io import jazzy_typestore
-from graph_slam_backend.bags.cdr_batch import decode_poses
-from graph_slam_backend.bags.cdr_codec import decode_pose_with_covariance
-from graph_slam_backend.bags.replay_inputs import decode_input, decode_stretch
+from graph_slam_backend.bags.bag_io import cdr_batch, jazzy_typestore
+from graph_slam_backend.bags.bag_io.cdr_batch import decode_poses
+from graph_slam_backend.bags.bag_io.cdr_codec import decode_pose_with_covariance
+from graph_slam_backend.bags.replay.replay_inputs import decode_input, decode_stretch
 from msg_adapters import RosbagsTypes, make_odometry, make_pose_with_covariance_stamped
 
 ODOM = "nav_msgs/msg/Odometry"
@@ -166,7 +167,7 @@ def _pose_stamped(store, stamp_ns, frame, pose7, big=False):
 
 def _truth_both_ways(messages, store, monkeypatch):
     """read_ground_truth as it runs, and with the batched decode switched off (the loop)."""
-    from graph_slam_backend.bags import replay_truth
+    from graph_slam_backend.bags.replay import replay_truth
 
     def run():
         try:
@@ -184,7 +185,7 @@ def _truth_both_ways(messages, store, monkeypatch):
 @pytest.mark.parametrize("fault", [None, "non_unit", "other_frame", "big_endian", "nan",
                                    "far"])
 def test_ground_truth_decoded_at_once_equals_the_loop(fault, monkeypatch):
-    from graph_slam_backend.bags import replay_truth
+    from graph_slam_backend.bags.replay import replay_truth
 
     store = jazzy_typestore()
     rng = np.random.default_rng(7)
@@ -223,10 +224,10 @@ def test_ground_truth_decoded_at_once_equals_the_loop(fault, monkeypatch):
 @pytest.mark.parametrize("fault", [None, "garbled", "other_frame", "two_types"])
 def test_stretch_slots_as_columns_equal_message_by_message(fault, monkeypatch):
     """stretch_slots: a stretch's odometry loaded as columns, or message by message, alike."""
-    from graph_slam_backend.backend.config import BackendConfig
     from graph_slam_backend.backend.facade import Backend
-    from graph_slam_backend.bags import replay_inputs
-    from graph_slam_backend.bags.replay_inputs import IN_RUN, OdometryRun, stretch_slots
+    from graph_slam_backend.bags.replay import replay_inputs
+    from graph_slam_backend.bags.replay.replay_inputs import IN_RUN, OdometryRun, stretch_slots
+    from graph_slam_backend.params.config import BackendConfig
 
     types = RosbagsTypes(jazzy_typestore())
     store = types.typestore

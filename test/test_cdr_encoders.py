@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from graph_slam_backend.bags.bag_io import BagReader, jazzy_typestore
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.bags.replay import ReplayOptions, replay
+from graph_slam_backend.bags.replay.replay import ReplayOptions, replay
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
 from msg_adapters import (
     RosbagsTypes,
     make_pose_with_covariance_stamped,

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.clock_epochs import resolve_closure
-from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.closures.clock_epochs import resolve_closure
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.params.config import BackendConfig
 
 T0 = 1_000_000_000_000  # 1000 s: the first clock
 T1 = 1_000_000_000  # 1 s: the clock after the reset

@@ -16,13 +16,13 @@ import logging
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.closure_direction import COUNTER
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.bags.make_bag import MakeBagConfig, write_bag
-from graph_slam_backend.bags.replay import replay
+from graph_slam_backend.backend.closures.direction import COUNTER
+from graph_slam_backend.bags.replay.replay import replay
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, write_bag
 from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.params.config import BackendConfig
 
 SHIPPED = {f.name: f.default for f in dataclasses.fields(BackendConfig)
            if f.name.startswith("loop_closure_")}

@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 from test_batched_intake import DT, T0, _close, assert_same_backend, feed_per_message, stream
 
-from graph_slam_backend.backend import batch_intake, closure_batch
-from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.closures import in_runs as closure_batch
 from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend.odometry import run_intake as batch_intake
 from graph_slam_backend.geometry import group, pose_to_pose7
+from graph_slam_backend.params.config import BackendConfig
 
 
 def _segments(messages: list[dict], first: int, stop: int) -> list[tuple[int, int]]:
@@ -200,8 +201,8 @@ def feed_per_message_all(b: Backend, messages: list[dict], closures: list) -> li
 
 def test_session_with_closures_in_runs_publishes_as_one_at_a_time():
     """paced_inputs_batch: the session's counts, marks and due outputs of the replay's loop."""
-    from graph_slam_backend.backend.batch_feed import paced_inputs_batch
-    from graph_slam_backend.backend.session import Session
+    from graph_slam_backend.session.driver import Session
+    from graph_slam_backend.session.replay_feed import paced_inputs_batch
 
     config = BackendConfig(mode="2d")
     messages, closures = clean_stream(2, n=500, every=5)

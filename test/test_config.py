@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError
-from graph_slam_backend.backend.parameter_table import config_from_parameters, parameter_descriptors
-from graph_slam_backend.backend.parameters_file import (
+from graph_slam_backend.params.config import BackendConfig, ConfigError
+from graph_slam_backend.params.parameter_table import config_from_parameters, parameter_descriptors
+from graph_slam_backend.params.parameters_file import (
     config_from_yaml_dict,
     load_config,
     parameters_yaml,
@@ -35,7 +35,7 @@ def test_defaults_are_valid():
 
 
 def test_kernel_choices_match_the_solver():
-    from graph_slam_backend.backend.config import KERNELS as CONFIG_KERNELS
+    from graph_slam_backend.params.config import KERNELS as CONFIG_KERNELS
     from graph_slam_backend.solver.kernels import KERNELS
 
     assert CONFIG_KERNELS == KERNELS

@@ -1,6 +1,7 @@
 """The stream's covariance scale: measured at the optimum, taken by the gate and the kernels.
 
-Unit checks of :class:`~graph_slam_backend.backend.covariance_scale.CovarianceScale` on a
+Unit checks of :class:`~graph_slam_backend.backend.optimization.covariance_scale.CovarianceScale`
+on a
 simulated graph at its optimum (its noise drawn from the stated information, so chi2 is
 about its degrees of freedom), and a replay whose covariances state a third of the
 errors: every true closure kept with the scale, not without it.
@@ -15,14 +16,18 @@ import math
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.covariance_scale import MIN_DOF, PERSIST, CovarianceScale
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.bags.replay import replay
+from graph_slam_backend.backend.optimization.covariance_scale import (
+    MIN_DOF,
+    PERSIST,
+    CovarianceScale,
+)
+from graph_slam_backend.bags.replay.replay import replay
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.residuals import chi2

@@ -22,9 +22,9 @@ import pytest
 import yaml
 
 from graph_slam_backend.bags.bag_io import BagReader, BagWriter, encode_path
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.bags.mcap_salvage import SalvagedMcap
-from graph_slam_backend.bags.replay import NoInputMessagesError, ReplayOptions, replay
+from graph_slam_backend.bags.bag_io.mcap_salvage import SalvagedMcap
+from graph_slam_backend.bags.replay.replay import NoInputMessagesError, ReplayOptions, replay
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
 
 REPO = Path(__file__).resolve().parents[1]
 INPUTS = ["odometry", "loop_closure", "ground_truth"]
@@ -174,7 +174,7 @@ def test_cut_bag_replays_its_readable_prefix(chunked, tmp_path, caplog, fraction
 
 def made_config(bag: Path):
     """Default parameters with every other message a keyframe (fast, deterministic)."""
-    from graph_slam_backend.backend.config import BackendConfig
+    from graph_slam_backend.params.config import BackendConfig
 
     return BackendConfig(keyframe_time=0.4, optimization_period=5.0)
 

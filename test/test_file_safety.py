@@ -23,14 +23,14 @@ import numpy as np
 import pytest
 from recording_logger import Logger
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.persistence import saved_files, sidecar_path
 from graph_slam_backend.backend.reset_archives import archive_path, archives, prune
 from graph_slam_backend.backend.save_ownership import foreign_files, interrupted_save_g2o
-from graph_slam_backend.backend.session import Session
 from graph_slam_backend.io.g2o import format_g2o
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.ros.graph_file import GraphFile
+from graph_slam_backend.session.driver import Session
 from msg_adapters import parse_frame_id_stamp
 
 COV6 = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.001]).ravel()

@@ -12,13 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.backend.covariance_scale import CovarianceScale
 from graph_slam_backend.backend.facade import Backend, run_optimization
-from graph_slam_backend.backend.incremental_link import SmootherLink
+from graph_slam_backend.backend.optimization.covariance_scale import CovarianceScale
+from graph_slam_backend.backend.optimization.smoother_link import SmootherLink
 from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.kernel_dispatch import load_compiled
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.residuals import chi2
@@ -216,7 +216,7 @@ def test_tick_limits_cap_the_rounds_of_an_update(limit: dict) -> None:
 
 
 def test_auto_means_incremental_with_the_compiled_kernels_only() -> None:
-    from graph_slam_backend.backend.incremental_link import incremental_in_use
+    from graph_slam_backend.backend.optimization.smoother_link import incremental_in_use
     from graph_slam_backend.solver.kernel_dispatch import compiled
 
     assert incremental_in_use("auto", 2) == (compiled() is not None)

@@ -8,12 +8,12 @@ from types import SimpleNamespace
 import numpy as np
 from recording_logger import Logger
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
-from graph_slam_backend.backend.session import ODOMETRY, Session
-from graph_slam_backend.backend.stamp_gaps import StampGapCounter
+from graph_slam_backend.backend.odometry.stamp_gaps import StampGapCounter
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.ros.graph_file import AUTOSAVE_ERROR_LOG_PERIOD_S, GraphFile
 from graph_slam_backend.ros.input_health import LOSS_LOG_PERIOD_S, InputHealth
+from graph_slam_backend.session.driver import ODOMETRY, Session
 from msg_adapters import parse_frame_id_stamp
 
 COV6 = np.diag([0.01, 0.01, 1e6, 1e6, 1e6, 0.001]).ravel()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from graph_slam_backend.backend.parameter_table import ROS_BUILTIN_PARAMETERS, parameter_descriptors
+from graph_slam_backend.params.parameter_table import ROS_BUILTIN_PARAMETERS, parameter_descriptors
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 LAUNCH_FILE = REPO_ROOT / "launch" / "backend.launch.py"

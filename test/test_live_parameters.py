@@ -16,14 +16,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.facade import Backend
-from graph_slam_backend.backend.live_config import (
+from graph_slam_backend.params.config import BackendConfig, ConfigError
+from graph_slam_backend.params.live_config import (
     check_live_change,
     read_only_fields,
 )
-from graph_slam_backend.backend.parameter_table import parameter_descriptors
-from graph_slam_backend.backend.session import Session
+from graph_slam_backend.params.parameter_table import parameter_descriptors
+from graph_slam_backend.session.driver import Session
 from msg_adapters import parse_frame_id_stamp
 
 FIELDS = {f.name: f for f in dataclasses.fields(BackendConfig)}

@@ -15,13 +15,13 @@ import logging
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.bags.make_bag import MakeBagConfig, write_bag
-from graph_slam_backend.bags.replay import replay
+from graph_slam_backend.bags.replay.replay import replay
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, write_bag
 from graph_slam_backend.eval.long_loops import LongLoopConfig, simulate_long_loops
 from graph_slam_backend.eval.simulation import add_wrong_closures
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.kernel_dispatch import load_compiled
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 

@@ -36,9 +36,9 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from ros_harness import NODE, NodeProcess  # noqa: E402
 
 import msg_adapters  # noqa: E402
-from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.backend.facade import Backend  # noqa: E402
 from graph_slam_backend.backend.reset_archives import archives  # noqa: E402
+from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 
 T0_NS = 1_000_000_000_000
 DT_NS = 100_000_000

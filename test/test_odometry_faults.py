@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.params.config import BackendConfig
 
 T0 = 1_000_000_000_000  # 1000 s
 DT = 100_000_000  # 0.1 s

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 from trajectories import linear_trajectory
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.odometry_history import (
     OdometryHistory,
@@ -23,6 +22,7 @@ from graph_slam_backend.backend.odometry_history import (
     format_stamp,
 )
 from graph_slam_backend.geometry import group, pose_to_pose7, se3
+from graph_slam_backend.params.config import BackendConfig, ConfigError
 
 DIMS = (2, 3)
 T0 = 1_700_000_000_000_000_000  # a realistic epoch stamp in ns

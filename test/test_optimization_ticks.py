@@ -9,11 +9,11 @@ import math
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, run_optimization
-from graph_slam_backend.backend.tick_budget import TimeBudget
 from graph_slam_backend.geometry import pose_to_pose7
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.residuals import chi2
+from graph_slam_backend.solver.tick_budget import TimeBudget
 
 COV = np.diag([1e-3, 1e-3, 1e6, 1e6, 1e6, 1e-4]).tolist()
 STEP_NS = 100_000_000

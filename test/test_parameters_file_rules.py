@@ -6,8 +6,8 @@ and the order of the sections (a later one overrides an earlier one, a wildcard 
 A child process starts the real :class:`~graph_slam_backend.ros.node.BackendNode` in several
 namespaces on each file (``--ros-args --params-file``, one rclpy context per file) and prints
 the configuration the node builds from its parameters; replay's reader
-(:func:`~graph_slam_backend.bags.replay_params.load_parameters`, through
-:func:`~graph_slam_backend.backend.parameters_file.node_parameters`) must give the same.
+(:func:`~graph_slam_backend.bags.replay.replay_params.load_parameters`, through
+:func:`~graph_slam_backend.params.parameters_file.node_parameters`) must give the same.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from graph_slam_backend.bags.replay_params import load_parameters  # noqa: E402
+from graph_slam_backend.bags.replay.replay_params import load_parameters  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -100,8 +100,8 @@ import dataclasses, json, sys
 import rclpy
 from rclpy.context import Context
 from rclpy.signals import SignalHandlerOptions
-from graph_slam_backend.backend.config import BackendConfig
-from graph_slam_backend.backend.parameter_table import parameter_descriptors
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.params.parameter_table import parameter_descriptors
 from graph_slam_backend.ros.node import BackendNode
 
 names = [d.name for d in parameter_descriptors()]

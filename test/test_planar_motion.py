@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
-from graph_slam_backend.backend.planar_motion import PlanarMotionWatch, tilt_between
-from graph_slam_backend.backend.session import Session, SessionConfig
+from graph_slam_backend.backend.odometry.planar_motion import PlanarMotionWatch, tilt_between
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.session.driver import Session, SessionConfig
 from msg_adapters import parse_frame_id_stamp
 
 T0_NS = 1_000_000_000_000

@@ -25,7 +25,7 @@ from ros_harness import start_node
 from simulated_bags import manhattan_bag
 
 from graph_slam_backend.bags.bag_io import BagReader
-from graph_slam_backend.bags.replay import replay
+from graph_slam_backend.bags.replay.replay import replay
 
 NODE_MODULE = Path(__file__).resolve().parents[1] / "graph_slam_backend" / "node.py"
 

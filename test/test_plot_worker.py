@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from simulated_bags import manhattan_bag
 
-from graph_slam_backend.bags.replay import ReplayOptions, replay
+from graph_slam_backend.bags.replay.replay import ReplayOptions, replay
 from graph_slam_backend.eval import plot_worker
 from graph_slam_backend.eval.plot_worker import PlotWorker
 from graph_slam_backend.eval.plotting import plot_trajectory

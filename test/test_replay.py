@@ -1,4 +1,5 @@
-"""Offline replay (graph_slam_backend.bags.replay) of bags made by graph_slam_backend.bags.make_bag.
+"""Offline replay (graph_slam_backend.bags.replay.replay) of bags made by
+graph_slam_backend.bags.simulated.make_bag.
 
 Round trip: with parameters that make every graph node a keyframe and carry the graph's
 information, replaying a bag rebuilds the graph the bag encodes, and the optimized poses
@@ -16,17 +17,17 @@ import numpy as np
 import pytest
 import yaml
 
-from graph_slam_backend.backend.parameters_file import parameters_yaml
 from graph_slam_backend.bags.bag_io import BagReader, BagWriter, jazzy_typestore
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.bags.replay import (
+from graph_slam_backend.bags.replay.replay import (
     ReplayOptions,
     ReplayTopics,
     load_parameters,
     replay,
 )
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
 from graph_slam_backend.geometry import pose_to_pose7
 from graph_slam_backend.io.g2o import read_g2o
+from graph_slam_backend.params.parameters_file import parameters_yaml
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.residuals import chi2
 from msg_adapters import RosbagsTypes, make_pose_with_covariance_stamped, path_to_arrays

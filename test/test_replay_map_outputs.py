@@ -21,8 +21,8 @@ import pytest
 from simulated_bags import manhattan_bag
 
 from graph_slam_backend.bags.bag_io import BagReader, BagWriter, jazzy_typestore
-from graph_slam_backend.bags.replay import ReplayOptions, replay
-from graph_slam_backend.bags.replay_files import plot_title
+from graph_slam_backend.bags.replay.replay import ReplayOptions, replay
+from graph_slam_backend.bags.replay.replay_files import plot_title
 from graph_slam_backend.eval.trajectory_metrics import absolute_trajectory_error
 from msg_adapters import RosbagsTypes, make_odometry
 

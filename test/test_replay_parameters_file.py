@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from graph_slam_backend.backend.config import ConfigError
-from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-from graph_slam_backend.bags.replay_params import load_parameters, node_parameters
+from graph_slam_backend.bags.replay.replay_params import load_parameters, node_parameters
+from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
+from graph_slam_backend.params.config import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -12,8 +12,8 @@ import re
 import pytest
 from simulated_bags import manhattan_bag
 
-from graph_slam_backend.bags import replay as replay_module
-from graph_slam_backend.bags.replay import ReplayOptions, replay
+from graph_slam_backend.bags.replay import replay as replay_module
+from graph_slam_backend.bags.replay.replay import ReplayOptions, replay
 
 
 @pytest.fixture(scope="module")

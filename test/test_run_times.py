@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, run_optimization
-from graph_slam_backend.backend.run_times import RunTimes
-from graph_slam_backend.backend.session import Session
-from graph_slam_backend.bags.replay_summary import _run_times
+from graph_slam_backend.bags.replay.replay_summary import _run_times
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.session.driver import Session
+from graph_slam_backend.session.run_times import RunTimes
 from msg_adapters import parse_frame_id_stamp
 
 

@@ -29,8 +29,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from graph_slam_backend.backend import persistence
-from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.params.config import BackendConfig, ConfigError
 
 CONFIG = BackendConfig(mode="2d")
 T0 = 1_000_000_000_000

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.bags.typestore import jazzy_typestore
+from graph_slam_backend.bags.bag_io.typestore import jazzy_typestore
 from msg_adapters import (
     RclpyTypes,
     RosbagsTypes,

@@ -1,4 +1,4 @@
-"""The driver shared by the node and replay (graph_slam_backend.backend.session), ROS-free.
+"""The driver shared by the node and replay (graph_slam_backend.session.driver), ROS-free.
 
 Time is passed in (integer nanoseconds), so coalescing, the optimization cadence and the
 counting of rejected messages are tested without DDS or threads.  The last test feeds one
@@ -13,9 +13,9 @@ import contextlib
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, run_optimization
-from graph_slam_backend.backend.session import (
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.session.driver import (
     LOOP_CLOSURE,
     ODOMETRY,
     Outputs,
@@ -260,8 +260,8 @@ def test_node_intake_and_replay_count_the_same(tmp_path) -> None:
     from rclpy.serialization import deserialize_message, serialize_message
 
     from graph_slam_backend.bags.bag_io import BagWriter
-    from graph_slam_backend.bags.replay import ReplayOptions, replay
-    from graph_slam_backend.ros.intake import feed_message, pose_limits
+    from graph_slam_backend.bags.replay.replay import ReplayOptions, replay
+    from graph_slam_backend.ros.message_feed import feed_message, pose_limits
     from msg_adapters import RclpyTypes
 
     types = RclpyTypes()

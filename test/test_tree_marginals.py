@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from test_incremental_smoother import _graph, _prefix, _stream
 
-from graph_slam_backend.backend import incremental_link
+from graph_slam_backend.backend.optimization import smoother_link as incremental_link
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
 from graph_slam_backend.solver.consistency import screen_closures

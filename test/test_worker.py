@@ -16,13 +16,13 @@ from concurrent.futures import Future
 
 import numpy as np
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend, OptimizationSummary
-from graph_slam_backend.backend.session import Outputs, Session, SessionConfig
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.ros.worker import Worker
+from graph_slam_backend.session.driver import Outputs, Session, SessionConfig
 from msg_adapters import parse_frame_id_stamp
 
 COV = np.diag([2.5e-3, 2.5e-3, 2.5e-3, 1e-4, 1e-4, 1e-4]).tolist()

@@ -38,15 +38,15 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend import live_config, persistence
-from graph_slam_backend.backend.batch_intake import BatchedOdometryIntake, OdometryBatch
-from graph_slam_backend.backend.closure_anchoring import ClosureArrivals
-from graph_slam_backend.backend.closure_batch import closure_arrivals
-from graph_slam_backend.backend.closures import ClosureBook
-from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend import persistence
+from graph_slam_backend.backend.closures.anchoring import ClosureArrivals
+from graph_slam_backend.backend.closures.book import ClosureBook
+from graph_slam_backend.backend.closures.in_runs import closure_arrivals
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.optimization import OptimizationCycle, run_optimization
-from graph_slam_backend.backend.outcomes import (
+from graph_slam_backend.backend.odometry.run_intake import BatchedOdometryIntake, OdometryBatch
+from graph_slam_backend.backend.optimization.cycle import OptimizationCycle, run_optimization
+from graph_slam_backend.backend.outputs import Outputs
+from graph_slam_backend.backend.results import (
     ClosureOutcome,
     ClosureStatus,
     CorrectedPose,
@@ -56,9 +56,10 @@ from graph_slam_backend.backend.outcomes import (
     OptimizationStatus,
     OptimizationSummary,
 )
-from graph_slam_backend.backend.outputs import Outputs
-from graph_slam_backend.backend.parts import SharedState
+from graph_slam_backend.backend.shared_state import SharedState
 from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.params import live_config
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
 
 __all__ = [
@@ -194,7 +195,7 @@ class Backend:
 
         Runs of messages on the common path are validated and chained vectorised; any other
         message (a rejection, a clamp, a fault, a restart, a waiting closure) goes through
-        :meth:`add_odometry` (see :mod:`~graph_slam_backend.backend.batch_intake`).
+        :meth:`add_odometry` (see :mod:`~graph_slam_backend.backend.odometry.run_intake`).
 
         Parameters
         ----------

@@ -26,7 +26,8 @@ would give.
 Trajectory segments and clock epochs
 ------------------------------------
 A *segment* is a piece of trajectory with no trusted odometry link to the one before (see
-:mod:`graph_slam_backend.backend.segments`).  Its first keyframe ``b`` is linked to keyframe
+:mod:`graph_slam_backend.backend.odometry.segments`).  Its first keyframe ``b`` is linked to
+keyframe
 ``b - 1`` by a very weak ``SEGMENT_LINK`` edge instead of an odometry edge, and nothing is
 ever chained through ``between(O_{b-1}, O_b)`` (the two odometry poses may belong to
 different odometry frames): keyframe ``b`` starts at ``X_{b-1} * Z_link`` and the keyframes
@@ -36,7 +37,7 @@ in the newest epoch whose stamps span it (else the newest that began before it).
 recovered from the graph's edge kinds and the stamps on :meth:`KeyframeStore.restore`:
 nothing extra is saved.  The intake also says when a clock reset starts an epoch
 (:meth:`KeyframeStore.begin_epoch`), and a loop closure's stamps are looked up in the epoch
-:mod:`graph_slam_backend.backend.clock_epochs` resolves them to.
+:mod:`graph_slam_backend.backend.closures.clock_epochs` resolves them to.
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ Clock epochs
 A clock reset starts a new *epoch* (see :class:`OdometryHistory`): the messages of the
 older epochs are kept in the same arrays and a stamp is read in the epoch it belongs to
 (which epoch that is, for a loop closure, is decided by
-:mod:`graph_slam_backend.backend.clock_epochs`), so a closure back to a place stamped in an
+:mod:`graph_slam_backend.backend.closures.clock_epochs`), so a closure back to a place stamped in an
 older clock is re-anchored exactly as any other.
 """
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.backend.closures import ClosureBook
+from graph_slam_backend.backend.closures.book import ClosureBook
 from graph_slam_backend.backend.counters import LOG
-from graph_slam_backend.backend.intake import OdometryIntake
 from graph_slam_backend.backend.keyframe_store import KeyframeStore
-from graph_slam_backend.backend.outcomes import CorrectedPose, GraphSegments
+from graph_slam_backend.backend.odometry.intake import OdometryIntake
+from graph_slam_backend.backend.results import CorrectedPose, GraphSegments
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.noise.information import embed_2d, g2o_to_ros_covariance

@@ -36,13 +36,13 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.closures import ClosureBook, PendingClosure
-from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.backend.closures.book import ClosureBook, PendingClosure
 from graph_slam_backend.backend.counters import LOG, Counters
-from graph_slam_backend.backend.intake import OdometryIntake
 from graph_slam_backend.backend.keyframe_store import KeyframeStore
+from graph_slam_backend.backend.odometry.intake import OdometryIntake
 from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.io.atomic_file import atomic_write_text, keep_previous, stray_temporaries
+from graph_slam_backend.params.config import BackendConfig
 
 __all__ = [
     "SIDECAR_FORMAT",

@@ -22,7 +22,7 @@ class EdgeKind(enum.IntEnum):
     LOOP_CLOSURE = 1
     #: The very weak link from the last trusted keyframe to the first keyframe of a new
     #: trajectory segment (odometry fault or clock reset): never gated, robust kernels as
-    #: for odometry (see :mod:`graph_slam_backend.backend.segments`).
+    #: for odometry (see :mod:`graph_slam_backend.backend.odometry.segments`).
     SEGMENT_LINK = 2
 
 

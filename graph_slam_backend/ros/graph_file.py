@@ -38,7 +38,6 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.persistence import remove_stray_temporaries, saved_files
 from graph_slam_backend.backend.reset_archives import archive_path, prune
@@ -47,7 +46,8 @@ from graph_slam_backend.backend.save_ownership import (
     interrupted_save_g2o,
     vouched_hashes,
 )
-from graph_slam_backend.backend.session import Session
+from graph_slam_backend.params.config import BackendConfig
+from graph_slam_backend.session.driver import Session
 
 __all__ = [
     "AUTOSAVE_ERROR_LOG_PERIOD_S",

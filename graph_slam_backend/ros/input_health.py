@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from graph_slam_backend.backend.session import Session
+from graph_slam_backend.session.driver import Session
 
 __all__ = ["LOSS_COUNTERS", "LOSS_LOG_PERIOD_S", "SILENCE_LOG_PERIOD_S", "InputHealth"]
 

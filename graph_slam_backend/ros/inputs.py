@@ -15,7 +15,7 @@
 
 Both are overridable through ``qos_overrides`` (for example
 ``qos_overrides./odometry.subscription.reliability: reliable``).  Each gets a
-:class:`~graph_slam_backend.ros.intake.QueueDrain` (its callback takes the messages already
+:class:`~graph_slam_backend.ros.message_feed.QueueDrain` (its callback takes the messages already
 queued), an ``incompatible_qos`` event callback
 (:meth:`~graph_slam_backend.ros.topic_check.TopicCheck.incompatible_qos`: a warning
 naming both QoS) and a ``message_lost`` one
@@ -36,9 +36,8 @@ from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 
-from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY
 from graph_slam_backend.ros.input_health import InputHealth
-from graph_slam_backend.ros.intake import QueueDrain
+from graph_slam_backend.ros.message_feed import QueueDrain
 from graph_slam_backend.ros.topic_check import (
     ODOMETRY_TYPES,
     POSE_WITH_COVARIANCE_TYPE,
@@ -46,6 +45,7 @@ from graph_slam_backend.ros.topic_check import (
     detect_odometry_type,
     incompatibility,
 )
+from graph_slam_backend.session.driver import LOOP_CLOSURE, ODOMETRY
 
 __all__ = ["ODOMETRY_QUEUE_DEPTH", "Inputs"]
 
@@ -91,7 +91,7 @@ class Inputs:
     odometry, loop_closure
         The subscriptions (``odometry`` is replaced when ``auto`` changes its type).
     odometry_drain, closure_drain
-        Their :class:`~graph_slam_backend.ros.intake.QueueDrain`.
+        Their :class:`~graph_slam_backend.ros.message_feed.QueueDrain`.
     message_lost
         Whether the middleware reports lost messages.
     wrong_type_publishers

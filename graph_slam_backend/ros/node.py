@@ -2,10 +2,10 @@
 
 Glue only: subscriptions, publishers, services, parameters.  What a message, a rejected
 message or a timer tick triggers (outputs, coalescing, optimization cadence, counters) is
-decided by :class:`~graph_slam_backend.backend.session.Session`, which bag replay uses too;
+decided by :class:`~graph_slam_backend.session.driver.Session`, which bag replay uses too;
 keyframes, loop closures and covariances by its
 :class:`~graph_slam_backend.backend.facade.Backend`.  Messages are read by
-:mod:`graph_slam_backend.ros.intake`, outputs built by :mod:`graph_slam_backend.ros.outputs`,
+:mod:`graph_slam_backend.ros.message_feed`, outputs built by :mod:`graph_slam_backend.ros.outputs`,
 the solver runs on :mod:`graph_slam_backend.ros.worker`'s thread, :func:`main` is in
 :mod:`graph_slam_backend.ros.main`.
 
@@ -27,7 +27,7 @@ Publications (all in ``map_frame``):
 
 * ``optimized_path`` (``nav_msgs/Path``; reliable, transient local, depth 1): keyframe
   poses, after every optimization and on new keyframes (paced by
-  :mod:`~graph_slam_backend.backend.output_pacing`; sent as CDR bytes,
+  :mod:`~graph_slam_backend.session.output_pacing`; sent as CDR bytes,
   :mod:`msg_adapters.serialized`).
 * ``corrected_pose`` (``PoseWithCovarianceStamped``): one per odometry message (at most
   ``corrected_pose_max_rate``), in the map with the marginal covariance of its keyframe
@@ -59,13 +59,13 @@ Timers and coalescing run on the steady clock; output stamps come from the messa
 
 Parameters
 ----------
-Every parameter comes from :func:`graph_slam_backend.backend.parameter_table.parameter_descriptors`
-(declared in one loop, validated by :class:`~graph_slam_backend.backend.config.BackendConfig`).
+Every parameter comes from :func:`graph_slam_backend.params.parameter_table.parameter_descriptors`
+(declared in one loop, validated by :class:`~graph_slam_backend.params.config.BackendConfig`).
 Parameters are dynamically typed so that ``-p keyframe_distance:=1`` (an integer) is
 accepted; a bad value is refused with the configuration's message.  The table's read-only
 ones (frames, ``mode``, ``odometry_covariance``, the odometry history caps,
 ``resume_odometry``, ``graph_file``, ``reset_archives``:
-:mod:`graph_slam_backend.backend.live_config`) are declared read-only and refused with how
+:mod:`graph_slam_backend.params.live_config`) are declared read-only and refused with how
 to change them (restart; :class:`~graph_slam_backend.ros.parameters.ReadOnlyRefusal`);
 every other change applies at once, to the running back-end too
 (:meth:`~graph_slam_backend.backend.facade.Backend.apply_config`), keeping the graph.

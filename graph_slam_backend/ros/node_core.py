@@ -19,7 +19,7 @@ The plain :class:`~graph_slam_backend.ros.node.BackendNode` configures and activ
 constructor; :class:`~graph_slam_backend.ros.managed_node.ManagedBackendNode` calls the
 phases from its lifecycle transitions and creates lifecycle publishers (silent while
 inactive).  Parameter changes are applied at once while configured
-(:meth:`~graph_slam_backend.backend.session.Session.apply_config`); read-only ones are
+(:meth:`~graph_slam_backend.session.driver.Session.apply_config`); read-only ones are
 refused, with how to change them (:meth:`NodeCore.refuse_read_only`,
 :mod:`graph_slam_backend.ros.parameters`).
 
@@ -46,8 +46,7 @@ from rclpy.task import Future
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError
-from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session, SessionConfig
+from graph_slam_backend.params.config import BackendConfig, ConfigError
 from graph_slam_backend.ros import log_bridge
 from graph_slam_backend.ros.graph_file import (
     GraphFile,
@@ -57,11 +56,12 @@ from graph_slam_backend.ros.graph_file import (
 )
 from graph_slam_backend.ros.input_health import InputHealth
 from graph_slam_backend.ros.inputs import Inputs
-from graph_slam_backend.ros.intake import feed_batch, feed_message, pose_limits
+from graph_slam_backend.ros.message_feed import feed_batch, feed_message, pose_limits
 from graph_slam_backend.ros.outputs import OutputPublisher, Publishers
 from graph_slam_backend.ros.parameters import NodeParameters
 from graph_slam_backend.ros.timers import NodeTimers
 from graph_slam_backend.ros.worker import Worker, describe
+from graph_slam_backend.session.driver import LOOP_CLOSURE, ODOMETRY, Session, SessionConfig
 from msg_adapters import RclpyTypes, parse_frame_id_stamp
 
 try:  # a real ROS install has tf2_ros; the PyPI rclpy environment does not

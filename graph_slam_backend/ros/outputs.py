@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import msg_adapters
-from graph_slam_backend.backend.session import Outputs, Session
 from graph_slam_backend.geometry import pose_to_pose7
+from graph_slam_backend.session.driver import Outputs, Session
 
 __all__ = ["OutputPublisher", "Publishers", "TransformStamps"]
 

@@ -1,13 +1,13 @@
 """The node's parameters: declared from the configuration table, validated by it.
 
-The table's read-only fields (:func:`~graph_slam_backend.backend.live_config.read_only_fields`:
+The table's read-only fields (:func:`~graph_slam_backend.params.live_config.read_only_fields`:
 frames, ``mode``, ``graph_file``, ...) are declared ``read_only``, so ``ros2 param describe``
 shows it and rclpy itself refuses to set them; their values come from the start-up
 parameters (``-p``, a parameters file).  rclpy's own refusal (``Trying to set a read-only
 parameter``) does not say how to change one, so the parameter services' entry point
 (``set_parameters_atomically``, which ``~/set_parameters`` calls for each parameter) asks
 :meth:`NodeParameters.refuse_read_only` first, whose reason says to restart the node
-(:func:`~graph_slam_backend.backend.live_config.read_only_reason`).  Every other parameter is
+(:func:`~graph_slam_backend.params.live_config.read_only_reason`).  Every other parameter is
 live: the node applies an accepted change at once.
 
 No rclpy import: the node is passed in (``declare_parameter``, ``get_parameter``); the
@@ -20,9 +20,9 @@ from typing import Any
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 
-from graph_slam_backend.backend.config import BackendConfig, ConfigError
-from graph_slam_backend.backend.live_config import read_only_fields, read_only_reason
-from graph_slam_backend.backend.parameter_table import parameter_descriptors
+from graph_slam_backend.params.config import BackendConfig, ConfigError
+from graph_slam_backend.params.live_config import read_only_fields, read_only_reason
+from graph_slam_backend.params.parameter_table import parameter_descriptors
 
 __all__ = ["READ_ONLY_FIELDS", "NodeParameters", "ReadOnlyRefusal"]
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from graph_slam_backend.backend.config import BackendConfig
+from graph_slam_backend.params.config import BackendConfig
 
 __all__ = ["NodeTimers"]
 

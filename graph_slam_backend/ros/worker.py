@@ -7,7 +7,7 @@ Two threads, so that no output waits for a solve:
   :func:`~graph_slam_backend.backend.facade.run_optimization` without it, result applied
   under it), publishes the result at once and completes the futures after that (so the
   caller's next read sees the new path), waking the executor.
-* ``publisher`` waits until the :class:`~graph_slam_backend.backend.session.Session` has
+* ``publisher`` waits until the :class:`~graph_slam_backend.session.driver.Session` has
   outputs due (the per-message ``corrected_pose``, outputs whose coalescing interval is
   over), an autosave, or the stop, and publishes or saves, while a solve runs too: then the
   graph outputs hold the last applied estimate with the keyframes since placed by odometry
@@ -28,8 +28,8 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from graph_slam_backend.backend.facade import OptimizationSummary, run_optimization
-from graph_slam_backend.backend.run_times import RunTimes
-from graph_slam_backend.backend.session import Outputs, Session, StaleOptimization
+from graph_slam_backend.session.driver import Outputs, Session, StaleOptimization
+from graph_slam_backend.session.run_times import RunTimes
 
 __all__ = ["Worker", "describe"]
 

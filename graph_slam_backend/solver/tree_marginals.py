@@ -180,7 +180,7 @@ def smoother_pair_covariances(smoother: IncrementalSmoother, pose_i: np.ndarray,
     reference, :func:`~graph_slam_backend.solver.marginals.pair_covariances`, weighs every
     edge fully).  The reference linearizes at the estimate ``theta [+] delta``: a
     difference of first order in ``delta``, which the gate's innovation test after the
-    solve (:mod:`~graph_slam_backend.backend.incremental_link`) keeps away from its
+    solve (:mod:`~graph_slam_backend.backend.optimization.smoother_link`) keeps away from its
     decisions.
     """
     sm = smoother

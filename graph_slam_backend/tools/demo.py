@@ -2,10 +2,12 @@
 
 ``python -m graph_slam_backend.demo [--scenario manhattan|helix] [--duration S] [--out DIR]``
 
-1. :mod:`graph_slam_backend.bags.make_bag` simulates a robot (2D grid walk by default) and writes
+1. :mod:`graph_slam_backend.bags.simulated.make_bag` simulates a robot (2D grid walk by default)
+and writes
    the bag a front-end would have recorded: 10 Hz odometry with covariances, loop closures
    between stamps next to the graph nodes, recorded 0.5 s late, and ground truth.
-2. :mod:`graph_slam_backend.bags.replay` feeds it through the back-end with the node's parameters
+2. :mod:`graph_slam_backend.bags.replay.replay` feeds it through the back-end with the node's
+parameters
    (``config/backend.yaml``: keyframes every 0.5 m / 0.35 rad, so keyframes are *not* the
    simulated nodes and every closure is re-anchored through the odometry history, which
    keeps the whole run, so closures to any place visited before are re-anchored).
@@ -47,9 +49,9 @@ def _parameters_file() -> Path | None:
 def run_demo(out: Path, scenario: str = "manhattan", duration_s: float = 400.0,
              wrong_closure_fraction: float = 0.0, seed: int = 7) -> dict:
     """Run the demo into ``out`` and return the replay summary."""
-    from graph_slam_backend.backend.parameters_file import parameters_yaml
-    from graph_slam_backend.bags.make_bag import MakeBagConfig, simulate_source, write_bag
-    from graph_slam_backend.bags.replay import ReplayOptions, load_parameters, replay
+    from graph_slam_backend.bags.replay.replay import ReplayOptions, load_parameters, replay
+    from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag
+    from graph_slam_backend.params.parameters_file import parameters_yaml
 
     out.mkdir(parents=True, exist_ok=True)
     for name in ("bag", "replay", "params.yaml"):

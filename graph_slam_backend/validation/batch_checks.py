@@ -1,6 +1,6 @@
 """Vectorised checks of many odometry messages at once: which are clearly on the common path.
 
-The batched odometry intake (:mod:`graph_slam_backend.backend.batch_intake`) validates a run
+The batched odometry intake (:mod:`graph_slam_backend.backend.odometry.run_intake`) validates a run
 of consecutive messages with these functions and sends every message they do not clear to
 the per-message path, which runs the reference validators
 (:func:`~graph_slam_backend.validation.pose.check_pose7`,

@@ -1,0 +1,1 @@
+"""The odometry intake: checks, fault guards and segments, keyframing, the stream watches."""

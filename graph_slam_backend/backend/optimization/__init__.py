@@ -1,0 +1,1 @@
+"""The optimization cycle, its covariance scale and its link to the incremental smoother."""

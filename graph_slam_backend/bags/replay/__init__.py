@@ -1,0 +1,1 @@
+"""Offline replay of a bag on the session driver: command line, inputs, outputs, summary."""

@@ -1,0 +1,4 @@
+"""The driver the node and replay share.
+
+What a message or a tick triggers, output pacing, the corrected-pose stream, run times.
+"""
