@@ -303,7 +303,7 @@ def _chi2_or_nan(graph: PoseGraph, poses: np.ndarray) -> float:
 
 def profile_run(snapshot: object, top: int) -> str:
     """cProfile one more ``run_optimization`` of the last tick's snapshot (pure: same work)."""
-    from graph_slam_backend.backend.facade import run_optimization
+    from graph_slam_backend.backend import run_optimization
 
     profiler = cProfile.Profile()
     profiler.enable()

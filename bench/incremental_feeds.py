@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend, OptimizationSnapshot, run_optimization
+from graph_slam_backend.backend import Backend, OptimizationSnapshot, run_optimization
 from graph_slam_backend.bags.simulated.bag_form import edge_covariances
 from graph_slam_backend.geometry import group, pose_to_pose7, se2, se3
 from graph_slam_backend.graph.pose_graph import PoseGraph

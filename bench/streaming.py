@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.bags.simulated.bag_form import bag_form
 from graph_slam_backend.bags.simulated.bag_from_graph import MakeBagResult
 from graph_slam_backend.bags.simulated.bag_messages import bag_messages

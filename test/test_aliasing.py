@@ -163,7 +163,7 @@ def test_held_true_closures_are_supported_and_a_wrong_group_is_not(sim):
 
 def test_held_closures_rejoin_the_graph_and_the_counts(sim):
     """A closure held as aliased is judged again once accepted ones support its place."""
-    from graph_slam_backend.backend.facade import Backend
+    from graph_slam_backend.backend import Backend
     from graph_slam_backend.geometry import pose_to_pose7
     from graph_slam_backend.params.config import BackendConfig
 

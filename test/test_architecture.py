@@ -307,6 +307,37 @@ def test_the_node_module_is_thin_and_the_root_small():
     assert len(root_modules) <= 8, root_modules
 
 
+#: Modules a folder may hold at its own level (``__init__`` aside): a room that grows past it
+#: holds more than one concern and gets rooms of its own.
+FOLDER_MODULE_CAPS = {"backend": 12, "bags": 12}
+#: Every sub-folder of these holds at most this many modules.
+SUBFOLDER_MODULE_CAP = {"backend": 8}
+
+
+def _folder_modules(folder: Path) -> list[str]:
+    return sorted(p.stem for p in folder.glob("*.py") if p.stem != "__init__")
+
+
+@pytest.mark.parametrize("folder", sorted(FOLDER_MODULE_CAPS))
+def test_folders_hold_few_modules_at_their_own_level(folder):
+    modules = _folder_modules(PACKAGE / folder)
+    assert len(modules) <= FOLDER_MODULE_CAPS[folder], f"{folder}/: {len(modules)} {modules}"
+    for room in sorted(p for p in (PACKAGE / folder).iterdir() if p.is_dir()
+                       and p.name != "__pycache__"):
+        assert (room / "__init__.py").is_file(), f"{room}: no __init__.py (find_packages)"
+        inside = _folder_modules(room)
+        cap = SUBFOLDER_MODULE_CAP.get(folder)
+        assert cap is None or len(inside) <= cap, f"{folder}/{room.name}/: {len(inside)} {inside}"
+
+
+def test_every_package_folder_is_a_package():
+    """``find_packages`` installs only folders with an ``__init__.py``: none is left out."""
+    missing = [str(d.relative_to(REPO)) for d in PACKAGE.rglob("*")
+               if d.is_dir() and d.name != "__pycache__" and any(d.glob("*.py"))
+               and not (d / "__init__.py").is_file()]
+    assert not missing, f"folders with modules but no __init__.py: {missing}"
+
+
 #: Third-party packages each ROS-free tier may import. The solver's optional accelerators
 #: (imported inside ``try``, never required) are named here one by one: cvxopt (CHOLMOD) and
 #: threadpoolctl (BLAS pools). Its compiled loops are its own extension modules

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from trajectories import linear_trajectory
 
-from graph_slam_backend.backend.closures.anchoring import ANCHOR_HORIZON_NS
-from graph_slam_backend.backend.facade import (
+from graph_slam_backend.backend import (
     Backend,
     ClosureStatus,
     OptimizationResult,
     OptimizationStatus,
     run_optimization,
 )
+from graph_slam_backend.backend.closures.anchoring import ANCHOR_HORIZON_NS
 from graph_slam_backend.backend.odometry.keyframing import IntervalCovariance
 from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange
 from graph_slam_backend.geometry import group, pose7_to_pose, pose_to_pose7, se2, se3

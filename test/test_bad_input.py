@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 import msg_adapters as ma
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.closures.anchoring import ANCHOR_HORIZON_NS
-from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.geometry import pose_to_pose7, se2, se3
 from graph_slam_backend.noise.information import embed_2d
 from graph_slam_backend.params.config import BackendConfig

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from test_batched_intake import assert_same_backend, stream
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.odometry.keyframing import IntervalCovariance
 from graph_slam_backend.backend.odometry.planar_motion import PlanarMotionWatch
 from graph_slam_backend.backend.odometry_history import OdometryHistory, StampOutOfRange

@@ -224,7 +224,7 @@ def test_ground_truth_decoded_at_once_equals_the_loop(fault, monkeypatch):
 @pytest.mark.parametrize("fault", [None, "garbled", "other_frame", "two_types"])
 def test_stretch_slots_as_columns_equal_message_by_message(fault, monkeypatch):
     """stretch_slots: a stretch's odometry loaded as columns, or message by message, alike."""
-    from graph_slam_backend.backend.facade import Backend
+    from graph_slam_backend.backend import Backend
     from graph_slam_backend.bags.replay import replay_inputs
     from graph_slam_backend.bags.replay.replay_inputs import IN_RUN, OdometryRun, stretch_slots
     from graph_slam_backend.params.config import BackendConfig

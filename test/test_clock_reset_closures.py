@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.closures.clock_epochs import resolve_closure
-from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from test_batched_intake import DT, T0, _close, assert_same_backend, feed_per_message, stream
 
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.closures import in_runs as closure_batch
-from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.backend.odometry import run_intake as batch_intake
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.params.config import BackendConfig

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from recording_logger import Logger
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.persistence import saved_files, sidecar_path
 from graph_slam_backend.backend.reset_archives import archive_path, archives, prune
 from graph_slam_backend.backend.save_ownership import foreign_files, interrupted_save_g2o

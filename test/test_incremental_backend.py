@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.facade import Backend, run_optimization
+from graph_slam_backend.backend import Backend, run_optimization
 from graph_slam_backend.backend.optimization.covariance_scale import CovarianceScale
 from graph_slam_backend.backend.optimization.smoother_link import SmootherLink
 from graph_slam_backend.eval.simulation import SimulationConfig, add_wrong_closures, simulate

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 from recording_logger import Logger
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.odometry.stamp_gaps import StampGapCounter
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.ros.graph_file import AUTOSAVE_ERROR_LOG_PERIOD_S, GraphFile

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from test_batched_intake import _close, assert_same_backend, feed_per_message, stream
 
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.closures import book as closures_module
-from graph_slam_backend.backend.facade import Backend
 from graph_slam_backend.noise.information import InvalidCovarianceError, covariance_to_information
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.validation.covariance import covariance_problem, is_clearly_definite_6x6

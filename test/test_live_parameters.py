@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.params.config import BackendConfig, ConfigError
 from graph_slam_backend.params.live_config import (
     check_live_change,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.geometry import group
 from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.params.config import BackendConfig

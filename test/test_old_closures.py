@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from trajectories import linear_trajectory
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.odometry_history import (
     OdometryHistory,
     StampOutOfRange,

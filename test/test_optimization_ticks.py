@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend, run_optimization
+from graph_slam_backend.backend import Backend, run_optimization
 from graph_slam_backend.geometry import pose_to_pose7
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.residuals import chi2

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.odometry.planar_motion import PlanarMotionWatch, tilt_between
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.session.driver import Session, SessionConfig

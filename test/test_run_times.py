@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend, run_optimization
+from graph_slam_backend.backend import Backend, run_optimization
 from graph_slam_backend.bags.replay.replay_summary import _run_times
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.session.driver import Session

@@ -28,8 +28,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from graph_slam_backend.backend import persistence
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend, persistence
 from graph_slam_backend.params.config import BackendConfig, ConfigError
 
 CONFIG = BackendConfig(mode="2d")

@@ -13,7 +13,7 @@ import contextlib
 import numpy as np
 import pytest
 
-from graph_slam_backend.backend.facade import Backend, run_optimization
+from graph_slam_backend.backend import Backend, run_optimization
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.session.driver import (
     LOOP_CLOSURE,

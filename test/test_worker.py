@@ -16,7 +16,7 @@ from concurrent.futures import Future
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend, OptimizationSummary
+from graph_slam_backend.backend import Backend, OptimizationSummary
 from graph_slam_backend.eval.simulation import SimulationConfig, simulate
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind

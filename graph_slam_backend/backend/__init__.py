@@ -1,6 +1,40 @@
-"""The ROS-free back-end: pose graph, configuration table and session driver.
+"""The ROS-free back-end: it grows the pose graph from odometry and loop closures.
 
-The back-end grows the pose graph from odometry and loop closures, optimizes it, saves and
-resumes it; the package also holds the configuration table and the session driver that both
-the rclpy node and bag replay run on.
+The public surface is re-exported here (``from graph_slam_backend.backend import Backend``):
+the :class:`Backend` facade, the configuration it takes (:class:`BackendConfig`, defined in
+:mod:`graph_slam_backend.params`) and the result types its methods return.  The rooms below
+are its parts: ``odometry/`` (the intake), ``closures/`` (the loop-closure book),
+``optimization/`` (the cycle); beside them the keyframe store, the odometry history, the
+measurements, the published quantities, save/load and the result types.
 """
+
+from graph_slam_backend.backend.facade import Backend, OptimizationResult, run_optimization
+from graph_slam_backend.backend.results import (
+    ACCEPTED_STATUSES,
+    ClosureOutcome,
+    ClosureStatus,
+    CorrectedPose,
+    GraphSegments,
+    OdometryOutcome,
+    OptimizationSnapshot,
+    OptimizationStatus,
+    OptimizationSummary,
+)
+from graph_slam_backend.params.config import BackendConfig, ConfigError
+
+__all__ = [
+    "ACCEPTED_STATUSES",
+    "Backend",
+    "BackendConfig",
+    "ClosureOutcome",
+    "ClosureStatus",
+    "ConfigError",
+    "CorrectedPose",
+    "GraphSegments",
+    "OdometryOutcome",
+    "OptimizationResult",
+    "OptimizationSnapshot",
+    "OptimizationStatus",
+    "OptimizationSummary",
+    "run_optimization",
+]

@@ -38,14 +38,14 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend import persistence
+import graph_slam_backend.backend.persistence as persistence
 from graph_slam_backend.backend.closures.anchoring import ClosureArrivals
 from graph_slam_backend.backend.closures.book import ClosureBook
 from graph_slam_backend.backend.closures.in_runs import closure_arrivals
 from graph_slam_backend.backend.counters import Counters
 from graph_slam_backend.backend.odometry.run_intake import BatchedOdometryIntake, OdometryBatch
 from graph_slam_backend.backend.optimization.cycle import OptimizationCycle, run_optimization
-from graph_slam_backend.backend.outputs import Outputs
+from graph_slam_backend.backend.outputs import PublishedQuantities
 from graph_slam_backend.backend.results import (
     ClosureOutcome,
     ClosureStatus,
@@ -104,7 +104,7 @@ class Backend:
         self._intake = BatchedOdometryIntake(shared)
         self._closures = ClosureBook(shared)
         self._optimization = OptimizationCycle(shared, self._closures, self._generation)
-        self._outputs = Outputs(self._keyframes, self._intake, self._closures)
+        self._outputs = PublishedQuantities(self._keyframes, self._intake, self._closures)
 
     def apply_config(self, config: BackendConfig) -> set[str]:
         """Take a new configuration at once, keeping the graph, odometry, queues and counters.

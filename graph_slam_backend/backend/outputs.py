@@ -2,7 +2,7 @@
 
 Covariance frames
 -----------------
-Published covariances (:meth:`Outputs.corrected_pose`) are ROS ordered, along the
+Published covariances (:meth:`PublishedQuantities.corrected_pose`) are ROS ordered, along the
 ``map_frame`` axes.  The marginal covariance of the last keyframe comes from the graph
 (:mod:`graph_slam_backend.solver.marginals`) once per estimate and set of loop closures, and
 is carried along the newer keyframes and the odometry since by first-order propagation.
@@ -26,12 +26,12 @@ from graph_slam_backend.noise.propagation import (
     propagate_covariance,
 )
 
-__all__ = ["Outputs"]
+__all__ = ["PublishedQuantities"]
 
 _IDENTITY_POSE7 = pose_to_pose7(np.zeros(3), 2)
 
 
-class Outputs:
+class PublishedQuantities:
     """The published quantities, computed from the keyframes, the odometry and the closures.
 
     Holds the cached marginal covariance of the last keyframe (see

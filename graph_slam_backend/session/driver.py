@@ -40,7 +40,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from graph_slam_backend.backend.facade import (
+from graph_slam_backend.backend import (
     Backend,
     ClosureOutcome,
     ClosureStatus,

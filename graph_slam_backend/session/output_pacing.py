@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from graph_slam_backend.backend.results import CorrectedPose
+from graph_slam_backend.backend import CorrectedPose
 
 __all__ = ["PUBLISH_MAX_BYTES_PER_S", "PUBLISH_MAX_DUTY", "PUBLISH_MIN_INTERVAL_S", "Outputs",
            "SessionConfig"]

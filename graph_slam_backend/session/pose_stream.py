@@ -15,7 +15,7 @@ import math
 from collections import deque
 from collections.abc import Callable
 
-from graph_slam_backend.backend.results import CorrectedPose
+from graph_slam_backend.backend import CorrectedPose
 
 __all__ = ["QUEUE_SIZE", "CorrectedPoseStream"]
 

@@ -15,8 +15,8 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from graph_slam_backend.backend import ClosureOutcome, OdometryOutcome
 from graph_slam_backend.backend.odometry.run_intake import OdometryBatch
-from graph_slam_backend.backend.results import ClosureOutcome, OdometryOutcome
 from graph_slam_backend.session.driver import Session
 from graph_slam_backend.session.output_pacing import Outputs
 

@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend, OptimizationSummary
+from graph_slam_backend.backend import Backend, OptimizationSummary
 from graph_slam_backend.bags.replay.replay_files import (
     png_worker,
     prepare_out_dir,

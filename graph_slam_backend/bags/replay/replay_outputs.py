@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.facade import Backend
+from graph_slam_backend.backend import Backend
 from graph_slam_backend.bags.replay.replay_params import ReplayTopics
 from graph_slam_backend.geometry import pose_to_pose7
 from msg_adapters import POSE_WITH_COVARIANCE_TYPE

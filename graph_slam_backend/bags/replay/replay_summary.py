@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from graph_slam_backend.backend.facade import OptimizationSummary
+from graph_slam_backend.backend import OptimizationSummary
 from graph_slam_backend.bags.bag_io.mcap_salvage import SalvageReport
 from graph_slam_backend.bags.replay.replay_files import reasons
 from graph_slam_backend.bags.replay.replay_params import ReplayTopics
