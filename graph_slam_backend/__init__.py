@@ -15,15 +15,20 @@ tier            holds                                                       impo
 ``solver``      residuals, sparse system, Cholesky, GN/LM, kernels, gate    numpy, scipy
 ``io``          g2o files, atomic writes                                    numpy
 ``eval``        trajectory metrics, simulation, plots                       (matplotlib)
-``backend``     keyframes, closures, optimization bookkeeping, save/load,   numpy, PyYAML
-                the parameter table, the session driver
+``params``      the parameter table, live/read-only sets, parameters files  numpy, PyYAML
+``backend``     odometry intake, closure book, optimization cycle, keyframe numpy
+                store, save/load (rooms ``odometry``, ``closures``,
+                ``optimization``)
+``session``     the driver node and replay share, output pacing             numpy
 ``msg_adapters`` (top-level package) ROS messages <-> numpy                 message types
 ``ros``         the rclpy node (glue), its worker thread, ``main``          rclpy
 ``bags``        bag I/O, replay (on the session driver), play, make_bag     rosbags
+                (rooms ``bag_io``, ``replay``, ``simulated``)
 ``tools``       ``optimize``, ``demo``                                      the above
 ==============  ==========================================================  ==============
 
-``ros`` and ``bags`` are independent of each other.  Everything up to ``backend`` is
+``ros`` and ``bags`` are independent of each other, as are ``session`` and
+``msg_adapters``.  Everything up to ``session`` is
 ROS-free: it loads no ``rclpy``, ``rosbags`` or message module, so the engine runs on a
 laptop without ROS.  The modules at the package root (``optimize``, ``replay``, ``node``,
 ``play``, ``make_bag``, ``demo``) are thin entry points that keep the documented commands
