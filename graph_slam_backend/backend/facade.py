@@ -125,6 +125,7 @@ class Backend:
         changed = live_config.check_live_change(self.config, config)
         if changed:
             self.config = config
+            self._keyframes.reconfigure(config)
             for part in (self._intake, self._closures, self._optimization):
                 part.reconfigure(config)
         return changed

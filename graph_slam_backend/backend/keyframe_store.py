@@ -42,18 +42,43 @@ nothing extra is saved.  The intake also says when a clock reset starts an epoch
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
+from graph_slam_backend.backend.counters import LOG, Counters
+from graph_slam_backend.backend.measurements import edge_information
 from graph_slam_backend.geometry import group, se3
 from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
+from graph_slam_backend.noise.information import (
+    CovarianceLimits,
+    InvalidCovarianceError,
+    cleared_information,
+)
+from graph_slam_backend.noise.propagation import stddev_covariance
+from graph_slam_backend.params.config import BackendConfig
 
-__all__ = ["Converter", "KeyframeStore", "renumbered"]
+__all__ = ["CovarianceRules", "KeyframeStore", "renumbered"]
 
-#: Converts one covariance into an information matrix.
-Converter = Callable[[np.ndarray], np.ndarray]
+
+@dataclass(frozen=True)
+class CovarianceRules:
+    """How the store turns the covariances of its pending edges into information.
+
+    ``limits``: the variance bounds of every input covariance; ``odometry_default``: the
+    ``odometry_stddev`` covariance, whose information an odometry edge gets when its
+    interval covariance is unusable (counted ``odometry_default_covariance``, warned).
+    """
+
+    limits: CovarianceLimits
+    odometry_default: np.ndarray
+
+    @classmethod
+    def from_config(cls, config: BackendConfig) -> CovarianceRules:
+        """Return the rules of ``config``: its variance bounds and ``odometry_stddev``."""
+        return cls(CovarianceLimits(config.min_variance, config.max_variance),
+                   stddev_covariance(config.odometry_stddev, config.dim))
 
 
 def renumbered(edges: np.ndarray, removed: np.ndarray) -> np.ndarray:
@@ -85,8 +110,10 @@ class KeyframeStore:
         per-message path.
     """
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, dim: int, rules: CovarianceRules, counters: Counters) -> None:
         self.dim = dim
+        self.rules = rules
+        self._counters = counters
         self._graph = PoseGraph(dim)
         self._edge_i: list[int] = []  # pending edges, in order: odometry, links, closures
         self._edge_j: list[int] = []
@@ -95,13 +122,8 @@ class KeyframeStore:
         self._kinds: list[int] = []
         self._chain_edges: list[int] = []  # positions of the pending keyframes' own edges
         self._pieces: list[int] = []  # store size at each pending closure (piece boundaries)
-        # pending edge -> its covariance, and what converts it one at a time
-        self._covariances: dict[int, tuple[np.ndarray, Converter]] = {}
-        self.information_of: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
-        """Converts the ``(K, d, d)`` covariances of the pending edges into information in one
-        batch at the flush: ``(information, converted)``, the rows not converted going to
-        their own converter (set by the odometry intake:
-        :func:`~graph_slam_backend.noise.information.cleared_information`)."""
+        # pending edge -> its covariance, made information at the flush (:meth:`_converted`)
+        self._covariances: dict[int, np.ndarray] = {}
         self._links: dict[int, np.ndarray] = {}  # segment start -> its link's measurement
         self._epochs: list[int] = [0]  # first keyframe of each clock epoch
         self._epoch_pending = False
@@ -139,27 +161,48 @@ class KeyframeStore:
         return index
 
     def add_with_covariance(
-        self, stamp: int, pose: np.ndarray, measurement: np.ndarray, covariance: np.ndarray,
-        convert: Converter,
+        self, stamp: int, pose: np.ndarray, measurement: np.ndarray, covariance: np.ndarray
     ) -> int:
-        """:meth:`add`, the information to come from ``covariance`` at the flush.
-
-        In one batch with the other pending covariances (:attr:`information_of`), or by
-        ``convert(covariance)`` if the batch does not convert it.
-        """
-        self._covariances[len(self._kinds)] = (covariance, convert)
+        """:meth:`add`, the information to come from ``covariance`` at the flush."""
+        self._covariances[len(self._kinds)] = covariance
         return self._add_pending(stamp, pose, measurement, None, EdgeKind.ODOMETRY)
 
+    def reconfigure(self, config: BackendConfig) -> None:
+        """Take live parameter changes: the covariance rules (see :class:`CovarianceRules`)."""
+        self.rules = CovarianceRules.from_config(config)
+
     def _converted(self) -> None:
-        """Turn the covariances of the pending edges into information (:attr:`information_of`)."""
+        """Turn the covariances of the pending edges into information.
+
+        In one batch (:func:`~graph_slam_backend.noise.information.cleared_information`);
+        a row the batch does not clear is converted on its own (:meth:`_information_of`).
+        """
         if self._covariances:
             positions = list(self._covariances)
             pending = [self._covariances[k] for k in positions]
-            infos, converted = self.information_of(np.array([cov for cov, _ in pending]))
-            for k, (cov, convert), info, ok in zip(positions, pending, infos,
-                                                   converted.tolist(), strict=True):
-                self._information[k] = info if ok else convert(cov)
+            infos, converted = cleared_information(np.array(pending), self.dim,
+                                                   self.rules.limits)
+            for k, cov, info, ok in zip(positions, pending, infos, converted.tolist(),
+                                        strict=True):
+                self._information[k] = info if ok else self._information_of(cov, self._kinds[k])
             self._covariances.clear()
+
+    def _information_of(self, cov: np.ndarray, kind: int) -> np.ndarray:
+        """Information of one pending edge's covariance.
+
+        An odometry interval covariance that is unusable gives the ``odometry_stddev``
+        information (counted, warned); a closure's was checked definite when it was added.
+        """
+        limits = self.rules.limits
+        if kind != EdgeKind.ODOMETRY:
+            return edge_information(cov, self.dim, limits, "loop closure covariance")
+        try:
+            return edge_information(cov, self.dim, limits, "odometry interval covariance")
+        except InvalidCovarianceError as exc:
+            self._counters.count("odometry_default_covariance")
+            LOG.warning("odometry edge covariance unusable (%s): using odometry_stddev", exc)
+            return edge_information(self.rules.odometry_default, self.dim, limits,
+                                    "odometry_stddev")
 
     def add_segment_start(
         self, stamp: int, pose: np.ndarray, link: np.ndarray, information: np.ndarray
@@ -323,13 +366,13 @@ class KeyframeStore:
 
     def add_loop_closure(
         self, k: int, l_: int, z: np.ndarray, information: np.ndarray | None,
-        covariance: tuple[np.ndarray, Converter] | None = None,
+        covariance: np.ndarray | None = None,
     ) -> int:
         """Add a loop closure edge between keyframes ``k`` and ``l_``; return its index.
 
         It waits for the next :meth:`flush` with the pending keyframes (see the module
-        docstring).  ``covariance``: ``(covariance, convert)`` whose information is to come
-        at the flush (``information`` is then ``None``), as :meth:`add_with_covariance`.
+        docstring).  ``covariance``: a covariance whose information is to come at the flush
+        (``information`` is then ``None``), as :meth:`add_with_covariance`.
         """
         if self.size > self._graph.num_poses:
             self._pieces.append(self.size)

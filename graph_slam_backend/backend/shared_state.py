@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.keyframe_store import KeyframeStore
+from graph_slam_backend.backend.keyframe_store import CovarianceRules, KeyframeStore
 from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group
 from graph_slam_backend.noise.information import CovarianceLimits
@@ -61,7 +61,8 @@ class SharedState:
             nanoseconds_or_none(max_age),
         )
         limits = CovarianceLimits(config.min_variance, config.max_variance)
-        return cls(config, KeyframeStore(config.dim), history, counters, limits)
+        store = KeyframeStore(config.dim, CovarianceRules.from_config(config), counters)
+        return cls(config, store, history, counters, limits)
 
 
 class BackendPart:

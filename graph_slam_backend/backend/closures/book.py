@@ -404,7 +404,7 @@ class ClosureBook(BackendPart):
         cov_kl = propagate_covariance(c.cov_body, g.adjoint(b_inv))
         if _CLEARLY_DEFINITE[self.dim](cov_kl.tolist()):
             # surely invertible: converted at the flush, in one batch with the others
-            edge = store.add_loop_closure(k, l_, z_kl, None, (cov_kl, self._information))
+            edge = store.add_loop_closure(k, l_, z_kl, None, cov_kl)
         else:
             try:
                 info = self._information(cov_kl)

@@ -141,7 +141,7 @@ def insert_planned(book: Any, planned: tuple) -> ClosureOutcome:
     k, l_, z_kl, z_inverted, cov_kl, stamp_i, stamp_j = planned
     counters = book._counters
     counters.values["closures_received"] += 1
-    edge = book._store.add_loop_closure(k, l_, z_kl, None, (cov_kl, book._information))
+    edge = book._store.add_loop_closure(k, l_, z_kl, None, cov_kl)
     book.edge_stamps[edge] = (stamp_i, stamp_j)
     book.keys.add((stamp_i, stamp_j))
     book.unverified.add(edge)

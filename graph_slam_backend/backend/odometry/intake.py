@@ -49,7 +49,6 @@ from graph_slam_backend.backend.measurements import (
     INTERNAL_POSE,
     checked_covariance,
     covariance_message,
-    edge_information,
 )
 from graph_slam_backend.backend.odometry.keyframing import (
     IntervalCovariance,
@@ -75,7 +74,6 @@ from graph_slam_backend.backend.odometry_history import format_stamp
 from graph_slam_backend.backend.results import OdometryOutcome
 from graph_slam_backend.backend.shared_state import BackendPart, SharedState
 from graph_slam_backend.geometry import group
-from graph_slam_backend.noise.information import InvalidCovarianceError, cleared_information
 from graph_slam_backend.noise.propagation import parent_to_body_covariance, stddev_covariance
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.validation.pose import check_pose7, stamp_reason
@@ -120,7 +118,6 @@ class OdometryIntake(BackendPart):
         self._last_ref: Reference = ()
         self._step_sigmas: float | None = None  # of the step last tested (_is_plausible)
         self._last_sigmas: float | None = None  # of the step into the last taken message
-        self._store.information_of = self._batch_information
         self.reconfigure(config)
 
     def reconfigure(self, config: BackendConfig) -> None:
@@ -430,23 +427,10 @@ class OdometryIntake(BackendPart):
         cov, defaulted = self.interval.covariance(rel)
         if defaulted:
             self._counters.count("odometry_default_covariance")
-        index = self._store.add_with_covariance(stamp, pose, rel, cov, self.interval_information)
+        index = self._store.add_with_covariance(stamp, pose, rel, cov)
         self._start_interval(pose, block)
         self._counters.count("keyframes")
         return index
-
-    def _batch_information(self, covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Information of the pending edges' covariances, where the batch clears them."""
-        return cleared_information(covs, self.dim, self._limits)
-
-    def interval_information(self, cov: np.ndarray) -> np.ndarray:
-        """Return the information of an odometry edge's interval covariance (or the default)."""
-        try:
-            return edge_information(cov, self.dim, self._limits, "odometry interval covariance")
-        except InvalidCovarianceError as exc:
-            self._counters.count("odometry_default_covariance")
-            LOG.warning("odometry edge covariance unusable (%s): using odometry_stddev", exc)
-            return edge_information(self.default_cov, self.dim, self._limits, "odometry_stddev")
 
     # ----------------------------------------------------------------- resume
     def _restart(self, pose: np.ndarray, block: np.ndarray | None) -> None:

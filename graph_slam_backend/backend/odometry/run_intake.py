@@ -420,8 +420,7 @@ class BatchedOdometryIntake(OdometryIntake):
         for _, stamp, pose, rel, cov, defaulted in made:
             if defaulted:
                 self._counters.count("odometry_default_covariance")
-            indices.append(self._store.add_with_covariance(stamp, pose, rel, cov,
-                                                           self.interval_information))
+            indices.append(self._store.add_with_covariance(stamp, pose, rel, cov))
         if made:
             self._counters.count("keyframes", len(made))
         return indices
