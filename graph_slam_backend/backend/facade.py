@@ -468,10 +468,10 @@ class Backend:
             Missing/foreign sidecar, mode mismatch, or a g2o file that does not match it.
         """
         config = config or BackendConfig()
-        graph, stamps, state = persistence.read_saved(path, config)
+        graph, _, state = persistence.read_saved(path, config)
         backend = cls(config)
         persistence.restore(
-            graph, stamps, state, backend._keyframes, backend._intake, backend._closures,
+            graph, state, backend._keyframes, backend._intake, backend._closures,
             backend._counters,
         )
         return backend

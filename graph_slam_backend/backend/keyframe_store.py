@@ -43,6 +43,7 @@ nothing extra is saved.  The intake also says when a clock reset starts an epoch
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -410,7 +411,42 @@ class KeyframeStore:
         self.estimate_version += 1
         return max(extra, 0) if n > 0 else 0
 
-    def restore(self, graph: PoseGraph, stamps: np.ndarray, odometry: np.ndarray) -> None:
+    # ----------------------------------------------------------------- save / resume
+    def state(self) -> dict[str, Any]:
+        """Return what a save keeps of the store beside the g2o file (JSON-ready).
+
+        The keyframe stamps and odometry poses, and what g2o cannot say: the edge kinds
+        and the fixed gauge.  :meth:`restore` takes it back.
+        """
+        graph = self.flush()
+        return {
+            "keyframe_stamps": self.stamps.view().tolist(),
+            "keyframe_odometry": self.odometry.view().tolist(),
+            "edge_kinds": graph.edge_kind.astype(int).tolist(),
+            "fixed": np.flatnonzero(graph.fixed).tolist(),
+        }
+
+    def restore(self, graph: PoseGraph, state: dict[str, Any]) -> None:
+        """Take a saved graph (as read from its g2o file) and :meth:`state` back.
+
+        Raises
+        ------
+        ValueError
+            The saved edge kinds do not match the graph.
+        """
+        kinds = np.asarray(state["edge_kinds"], dtype=np.int8)
+        if kinds.shape != (graph.num_edges,):
+            raise ValueError("resume data: edge kinds do not match the graph")
+        fixed = np.zeros(graph.num_poses, dtype=bool)
+        fixed[np.asarray(state["fixed"], dtype=np.int64)] = True
+        rebuilt = PoseGraph(graph.dim)  # the g2o file says neither the kinds nor the gauge
+        rebuilt.add_poses(graph.poses, fixed=fixed)
+        rebuilt.add_edges(graph.edge_i, graph.edge_j, graph.measurements, graph.information,
+                          kinds, check_definite=False)
+        self._take(rebuilt, np.asarray(state["keyframe_stamps"], dtype=np.int64),
+                   np.asarray(state["keyframe_odometry"], dtype=float))
+
+    def _take(self, graph: PoseGraph, stamps: np.ndarray, odometry: np.ndarray) -> None:
         """Take a saved graph (with edge kinds and gauge) and its keyframe rows."""
         self._graph = graph
         for pending in (self._edge_i, self._edge_j, self._measurements, self._information,

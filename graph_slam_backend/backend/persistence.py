@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.closures.book import ClosureBook, PendingClosure
+from graph_slam_backend.backend.closures.book import ClosureBook
 from graph_slam_backend.backend.counters import LOG, Counters
 from graph_slam_backend.backend.keyframe_store import KeyframeStore
 from graph_slam_backend.backend.odometry.intake import OdometryIntake
@@ -152,32 +152,6 @@ def current_pair_complete(path: Path) -> bool:
     return recorded is not None and file_sha256(path) == recorded
 
 
-def _last_odometry(intake: OdometryIntake) -> dict[str, Any] | None:
-    if intake.last_stamp is None:
-        return None
-    block = intake.last_cov_block
-    return {
-        "stamp_ns": intake.last_stamp,
-        "pose": intake.last_pose.tolist(),
-        "covariance_block": None if block is None else block.tolist(),
-    }
-
-
-def _pending_to_json(c: PendingClosure) -> dict[str, Any]:
-    return {
-        "stamp_i": c.stamp_i, "stamp_j": c.stamp_j,
-        "measurement": c.measurement.tolist(), "cov_body": c.cov_body.tolist(),
-        "defaulted": c.defaulted,
-    }
-
-
-def _pending_from_json(c: dict[str, Any]) -> PendingClosure:
-    return PendingClosure(
-        int(c["stamp_i"]), int(c["stamp_j"]), np.asarray(c["measurement"], dtype=float),
-        np.asarray(c["cov_body"], dtype=float), bool(c["defaulted"]),
-    )
-
-
 def save(
     path: str | os.PathLike,
     config: BackendConfig,
@@ -206,23 +180,14 @@ def save(
         keep_previous(path, previous_path(path))
         keep_previous(sidecar_path(path), previous_sidecar_path(path))
     atomic_write_text(path, g2o_text)
-    state = {
+    state = {  # the order is the format's: the hash stays within the first 4 kB
         "format": SIDECAR_FORMAT,
         "mode": config.mode,
         "g2o_sha256": hashlib.sha256(g2o_text.encode("utf-8")).hexdigest(),
-        "keyframe_stamps": store.stamps.view().tolist(),
-        "keyframe_odometry": store.odometry.view().tolist(),
-        "edge_kinds": graph.edge_kind.astype(int).tolist(),
-        "fixed": np.flatnonzero(graph.fixed).tolist(),
+        **store.state(),
         "counters": counters.values,
-        "last_odometry": _last_odometry(intake),
-        "relative_since_keyframe": np.asarray(intake.rel).tolist(),
-        "interval": intake.interval.state(),
-        "closure_stamps": [
-            [edge, ti, tj] for edge, (ti, tj) in sorted(closures.edge_stamps.items())
-        ],
-        "unverified_closures": sorted(closures.unverified),
-        "pending_closures": [_pending_to_json(c) for c in closures.queue],
+        **intake.state(),
+        **closures.state(),
         "config": config.to_dict(),
     }
     sidecar = sidecar_path(path)
@@ -295,47 +260,20 @@ def read_saved(
     return graph, stamps, state
 
 
-def _rebuilt_graph(graph: PoseGraph, state: dict[str, Any]) -> PoseGraph:
-    """Rebuild the g2o graph with the edge kinds and the gauge of the sidecar.
-
-    The g2o file does not say which edges are closures or which poses are fixed.
-    """
-    kinds = np.asarray(state["edge_kinds"], dtype=np.int8)
-    if kinds.shape != (graph.num_edges,):
-        raise ValueError("resume data: edge kinds do not match the graph")
-    fixed = np.zeros(graph.num_poses, dtype=bool)
-    fixed[np.asarray(state["fixed"], dtype=np.int64)] = True
-    rebuilt = PoseGraph(graph.dim)
-    rebuilt.add_poses(graph.poses, fixed=fixed)
-    rebuilt.add_edges(graph.edge_i, graph.edge_j, graph.measurements, graph.information,
-                      kinds, check_definite=False)
-    return rebuilt
-
-
 def restore(
     graph: PoseGraph,
-    stamps: np.ndarray,
     state: dict[str, Any],
     store: KeyframeStore,
     intake: OdometryIntake,
     closures: ClosureBook,
     counters: Counters,
 ) -> None:
-    """Put what :func:`read_saved` returned into a fresh back-end's parts."""
-    store.restore(
-        _rebuilt_graph(graph, state), stamps,
-        np.asarray(state["keyframe_odometry"], dtype=float),
-    )
+    """Put what :func:`read_saved` returned into a fresh back-end's parts.
+
+    Each part takes its own share back (``restore``), the store first: the intake resumes
+    on its keyframes.
+    """
+    store.restore(graph, state)
     counters.restore(state["counters"])
-    closures.edge_stamps = {
-        int(e): (int(ti), int(tj)) for e, ti, tj in state.get("closure_stamps", [])
-    }
-    closures.keys = set(closures.edge_stamps.values())
-    closures.unverified = {int(e) for e in state.get("unverified_closures", [])}
-    for c in state["pending_closures"]:
-        pending = _pending_from_json(c)
-        closures.queue.append(pending)
-        closures.keys.add((pending.stamp_i, pending.stamp_j))
-    last = state["last_odometry"]
-    if last is not None and stamps.size:
-        intake.resume(last, state["relative_since_keyframe"], state["interval"])
+    closures.restore(state)
+    intake.restore(state)

@@ -119,6 +119,19 @@ class PendingClosure:
     epoch_i: int | None = None  # clock epochs of the stamps (None: not resolved yet)
     epoch_j: int | None = None
 
+    def to_json(self) -> dict[str, Any]:
+        """Return the closure as a save keeps it (its epochs are resolved again on resume)."""
+        return {"stamp_i": self.stamp_i, "stamp_j": self.stamp_j,
+                "measurement": self.measurement.tolist(), "cov_body": self.cov_body.tolist(),
+                "defaulted": self.defaulted}
+
+    @classmethod
+    def from_json(cls, c: dict[str, Any]) -> PendingClosure:
+        """Return the closure :meth:`to_json` wrote."""
+        return cls(int(c["stamp_i"]), int(c["stamp_j"]),
+                   np.asarray(c["measurement"], dtype=float),
+                   np.asarray(c["cov_body"], dtype=float), bool(c["defaulted"]))
+
 
 class ClosureBook(BackendPart):
     """Loop closures: checks, queue, insertion into the graph, and their bookkeeping.
@@ -473,6 +486,32 @@ class ClosureBook(BackendPart):
         )
 
     # ----------------------------------------------------------------- edge removal
+    def state(self) -> dict[str, Any]:
+        """Return what a save keeps of the book (JSON-ready); :meth:`restore` takes it back.
+
+        The stamps of the closures in the graph, those the gate has not judged yet, and the
+        closures waiting in the queue.
+        """
+        return {
+            "closure_stamps": [
+                [edge, ti, tj] for edge, (ti, tj) in sorted(self.edge_stamps.items())
+            ],
+            "unverified_closures": sorted(self.unverified),
+            "pending_closures": [c.to_json() for c in self.queue],
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take :meth:`state` back (saves from before a field existed lack it)."""
+        self.edge_stamps = {
+            int(e): (int(ti), int(tj)) for e, ti, tj in state.get("closure_stamps", [])
+        }
+        self.keys = set(self.edge_stamps.values())
+        self.unverified = {int(e) for e in state.get("unverified_closures", [])}
+        for c in state["pending_closures"]:
+            pending = PendingClosure.from_json(c)
+            self.queue.append(pending)
+            self.keys.add((pending.stamp_i, pending.stamp_j))
+
     def forget_edges(self, removed: np.ndarray) -> None:
         """Drop removed closure edges (sorted, unique) and renumber the remaining ones.
 

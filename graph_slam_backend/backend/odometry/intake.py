@@ -440,6 +440,26 @@ class OdometryIntake(BackendPart):
         self._start_interval(pose, block)
         LOG.info("odometry restarted after resume: re-anchored keyframe %d", self._store.size - 1)
 
+    def state(self) -> dict[str, Any]:
+        """Return what a save keeps of the intake (JSON-ready); :meth:`restore` takes it back.
+
+        The latest accepted message (stamp, pose, covariance block), the motion since the
+        last keyframe and the interval covariance accumulated over it.
+        """
+        last = None
+        if self.last_stamp is not None:
+            block = self.last_cov_block
+            last = {"stamp_ns": self.last_stamp, "pose": self.last_pose.tolist(),
+                    "covariance_block": None if block is None else block.tolist()}
+        return {"last_odometry": last, "relative_since_keyframe": np.asarray(self.rel).tolist(),
+                "interval": self.interval.state()}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take :meth:`state` back, after the keyframe store took its own (see :meth:`resume`)."""
+        last = state["last_odometry"]
+        if last is not None and self._store.size:
+            self.resume(last, state["relative_since_keyframe"], state["interval"])
+
     def resume(self, last: dict[str, Any], relative: list, interval: dict) -> None:
         """Continue after the saved last message (``resume_odometry``: see :meth:`Backend.load`).
 
