@@ -70,9 +70,9 @@ import numpy as np
 from graph_slam_backend.backend.closures.anchoring import (
     ANCHOR_HORIZON_NS,
     anchor_settled,
-    keyframe_near,
 )
 from graph_slam_backend.backend.closures.clock_epochs import epoch_spans, resolve_closure
+from graph_slam_backend.backend.closures.stamp_resolver import Located, StampResolver, Unlocated
 from graph_slam_backend.backend.counters import LOG, WarnOnce
 from graph_slam_backend.backend.keyframe_store import renumbered
 from graph_slam_backend.backend.measurements import (
@@ -162,6 +162,7 @@ class ClosureBook(BackendPart):
         self.keys: set[tuple[int, int]] = set()
         self.unverified: set[int] = set()
         self.inverted: dict[int, np.ndarray] = {}
+        self._resolver = StampResolver(self._store, self._history, shared.config)
         self.reconfigure(shared.config)
 
     def reconfigure(self, config: BackendConfig) -> None:
@@ -170,6 +171,7 @@ class ClosureBook(BackendPart):
         self._default_cov = stddev_covariance(config.loop_default_stddev, self.dim)
         self._future_ns = nanoseconds_or_none(config.closure_future_seconds)
         self._max_gap_ns = nanoseconds_or_none(config.max_interpolation_gap)
+        self._resolver.reconfigure(config)
         if self.rejected.maxlen != config.rejected_closures_kept:
             self.rejected = deque(self.rejected, maxlen=config.rejected_closures_kept)
 
@@ -328,14 +330,10 @@ class ClosureBook(BackendPart):
 
     def _early_stamp_problem(self, ti: int, epoch_i: int | None) -> tuple[str, str] | None:
         """Reject the older stamp before queueing if it can already never be resolved."""
-        if not self._store.size or epoch_i is None:
-            return None
-        if self._store.is_keyframe_stamp(ti, epoch_i):
-            return None
-        oldest = self._history.oldest_in(epoch_i)
-        gone = oldest is None and epoch_i < self._history.epoch
-        if (oldest is not None and ti < oldest) or gone:
-            return Reason.TOO_OLD, self._too_old_message(ti, oldest)
+        try:
+            self._resolver.check_age(ti, epoch_i)
+        except Unlocated as why:
+            return Reason.TOO_OLD, self._too_old_message(ti, why.oldest)
         return None
 
     def _too_old_message(self, stamp: int, oldest: int | None) -> str:
@@ -352,12 +350,43 @@ class ClosureBook(BackendPart):
         )
 
     # ----------------------------------------------------------------- into the graph
-    def _odometry_at(self, stamp: int, keyframe: int, epoch: int) -> np.ndarray:
-        """Odometry pose at ``stamp`` of ``epoch`` (exact at keyframe stamps, else history)."""
-        exact = self._store.exact_odometry(stamp, keyframe)
-        if exact is not None:
-            return exact
-        return self._history.lookup(stamp, self._max_gap_ns, epoch)
+    def _located(self, stamp: int, epoch: int, horizon: int | None = None,
+                 check_age: bool = True) -> Located | Unlocated:
+        """:meth:`StampResolver.locate`, the reason returned instead of raised."""
+        try:
+            return self._resolver.locate(stamp, epoch, horizon, check_age)
+        except Unlocated as why:
+            return why
+
+    def _anchors(self, c: PendingClosure) -> tuple[Located, Located] | ClosureOutcome:
+        """Both stamps located, or the rejection of the first check that fails.
+
+        The checks report in this order: the older stamp's age, both stamps' keyframes (the
+        newer first), the self loop, both odometry poses.
+        """
+        i = self._located(c.stamp_i, c.epoch_i)
+        j = self._located(c.stamp_j, c.epoch_j, ANCHOR_HORIZON_NS, check_age=False)
+        if isinstance(i, Unlocated) and i.stage == Unlocated.TOO_OLD:
+            return self.reject(Reason.TOO_OLD, self._too_old_message(c.stamp_i, i.oldest),
+                               c.stamp_i, c.stamp_j)
+        if any(isinstance(s, Unlocated) and s.stage == Unlocated.NO_KEYFRAME for s in (j, i)):
+            return self.reject(
+                Reason.IN_GAP,
+                f"closure ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}): no keyframe "
+                "in the trajectory segment of a stamp (it lies before a break's first keyframe)",
+                c.stamp_i, c.stamp_j,
+            )
+        k, l_ = i.keyframe, j.keyframe
+        if k >= l_:
+            return self.reject(
+                Reason.SELF_LOOP,
+                f"both stamps ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}) are nearest "
+                f"to keyframe {min(k, l_)}",
+            )
+        for s in (i, j):
+            if isinstance(s, Unlocated):
+                return self._unresolved(c, s.cause)
+        return i, j
 
     def _unresolved(self, c: PendingClosure, exc: StampOutOfRange) -> ClosureOutcome:
         """Reject a closure whose stamp the odometry history cannot resolve."""
@@ -385,30 +414,10 @@ class ClosureBook(BackendPart):
         store = self._store
         if not store.size:
             return self.reject(Reason.UNKNOWN_STAMP, "no odometry received yet")
-        early = self._early_stamp_problem(c.stamp_i, c.epoch_i)
-        if early is not None:
-            return self.reject(early[0], early[1], c.stamp_i, c.stamp_j)
-        l_ = keyframe_near(store, self._history, c.stamp_j, c.epoch_j, ANCHOR_HORIZON_NS)
-        k = keyframe_near(store, self._history, c.stamp_i, c.epoch_i)
-        k = k if k is None or l_ is None else min(k, l_)
-        if k is None or l_ is None:
-            return self.reject(
-                Reason.IN_GAP,
-                f"closure ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}): no keyframe "
-                "in the trajectory segment of a stamp (it lies before a break's first keyframe)",
-                c.stamp_i, c.stamp_j,
-            )
-        if k == l_:
-            return self.reject(
-                Reason.SELF_LOOP,
-                f"both stamps ({format_stamp(c.stamp_i)}, {format_stamp(c.stamp_j)}) are nearest "
-                f"to keyframe {k}",
-            )
-        try:
-            o_i = self._odometry_at(c.stamp_i, k, c.epoch_i)
-            o_j = self._odometry_at(c.stamp_j, l_, c.epoch_j)
-        except StampOutOfRange as exc:
-            return self._unresolved(c, exc)
+        anchors = self._anchors(c)
+        if isinstance(anchors, ClosureOutcome):
+            return anchors
+        (k, o_i), (l_, o_j) = ((a.keyframe, a.pose) for a in anchors)
         g = group(self.dim)
         # both re-anchorings in one call (the same arithmetic row by row)
         a, b_inv = g.between(store.odometry.view()[[k, l_]], np.array([o_i, o_j]))
