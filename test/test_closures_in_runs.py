@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_batched_intake import DT, T0, _close, assert_same_backend, feed_per_message, stream
+from test_odometry_run_intake import DT, T0, _close, assert_same_backend, feed_per_message, stream
 
 from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.closures import in_runs as closure_batch

@@ -29,7 +29,7 @@ at construction (nanosecond thresholds, the keyframe policy, covariances made fr
 deviations, the variance limits) derive them again in their ``reconfigure`` method
 (:meth:`~graph_slam_backend.backend.shared_state.BackendPart.reconfigure`).  That the result
 equals a back-end freshly built with the new configuration is tested field by field
-(``test/test_live_parameters.py``), so a part that starts caching another value fails there.
+(``test/test_params_live.py``), so a part that starts caching another value fails there.
 """
 
 from __future__ import annotations

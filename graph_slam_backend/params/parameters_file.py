@@ -3,7 +3,7 @@
 A ROS 2 parameters file maps node keys to ``{ros__parameters: {...}}``.  This module reads
 them with the rules of rcl, the parser the live node's ``--params-file`` goes through, so
 that every offline reader (``replay``, :func:`load_config`) gives a node the values the
-node itself gets from the same file (``test/test_parameters_file_rules.py`` starts the
+node itself gets from the same file (``test/test_params_file_rules.py`` starts the
 node on the same files):
 
 * a key is a node's fully qualified name, ``/namespace/name``; a key without a leading

@@ -18,7 +18,7 @@ import logging
 
 import numpy as np
 import pytest
-from test_batched_intake import assert_same_backend, stream
+from test_odometry_run_intake import assert_same_backend, stream
 
 from graph_slam_backend.backend import Backend
 from graph_slam_backend.backend.odometry.keyframing import IntervalCovariance
