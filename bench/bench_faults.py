@@ -39,7 +39,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from graph_slam_backend.backend.facade import Backend  # noqa: E402
+from graph_slam_backend.backend import Backend  # noqa: E402
 from graph_slam_backend.bags.simulated.bag_form import bag_form  # noqa: E402
 from graph_slam_backend.bags.simulated.bag_messages import bag_messages  # noqa: E402
 from graph_slam_backend.bags.simulated.make_bag_config import MakeBagConfig  # noqa: E402

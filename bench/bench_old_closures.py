@@ -39,7 +39,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from graph_slam_backend.backend.facade import Backend  # noqa: E402
+from graph_slam_backend.backend import Backend  # noqa: E402
 from graph_slam_backend.backend.odometry_history import OdometryHistory  # noqa: E402
 from graph_slam_backend.bags.replay.replay import ReplayOptions, load_parameters, replay  # noqa: E402
 from graph_slam_backend.bags.simulated.make_bag import MakeBagConfig, simulate_source, write_bag  # noqa: E402

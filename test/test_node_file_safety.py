@@ -36,7 +36,7 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from ros_harness import NODE, NodeProcess  # noqa: E402
 
 import msg_adapters  # noqa: E402
-from graph_slam_backend.backend.facade import Backend  # noqa: E402
+from graph_slam_backend.backend import Backend  # noqa: E402
 from graph_slam_backend.backend.reset_archives import archives  # noqa: E402
 from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 

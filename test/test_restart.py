@@ -67,7 +67,7 @@ import ros_harness  # noqa: E402
 from ros_harness import NodeProcess, ros_client  # noqa: E402
 
 import msg_adapters  # noqa: E402
-from graph_slam_backend.backend.facade import Backend  # noqa: E402
+from graph_slam_backend.backend import Backend  # noqa: E402
 from graph_slam_backend.geometry import se2  # noqa: E402
 from graph_slam_backend.graph.pose_graph import EdgeKind  # noqa: E402
 from graph_slam_backend.io.g2o import read_g2o  # noqa: E402

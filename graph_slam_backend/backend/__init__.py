@@ -8,7 +8,7 @@ are its parts: ``odometry/`` (the intake), ``closures/`` (the loop-closure book)
 measurements, the published quantities, save/load and the result types.
 """
 
-from graph_slam_backend.backend.facade import Backend, OptimizationResult, run_optimization
+from graph_slam_backend.backend.facade import Backend, run_optimization
 from graph_slam_backend.backend.results import (
     ACCEPTED_STATUSES,
     ClosureOutcome,
@@ -21,6 +21,7 @@ from graph_slam_backend.backend.results import (
     OptimizationSummary,
 )
 from graph_slam_backend.params.config import BackendConfig, ConfigError
+from graph_slam_backend.solver.optimizer import OptimizationResult
 
 __all__ = [
     "ACCEPTED_STATUSES",

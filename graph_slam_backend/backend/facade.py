@@ -48,12 +48,10 @@ from graph_slam_backend.backend.optimization.cycle import OptimizationCycle, run
 from graph_slam_backend.backend.outputs import PublishedQuantities
 from graph_slam_backend.backend.results import (
     ClosureOutcome,
-    ClosureStatus,
     CorrectedPose,
     GraphSegments,
     OdometryOutcome,
     OptimizationSnapshot,
-    OptimizationStatus,
     OptimizationSummary,
 )
 from graph_slam_backend.backend.shared_state import SharedState
@@ -62,19 +60,7 @@ from graph_slam_backend.params import live_config
 from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
 
-__all__ = [
-    "Backend",
-    "ClosureOutcome",
-    "ClosureStatus",
-    "CorrectedPose",
-    "GraphSegments",
-    "OdometryOutcome",
-    "OptimizationResult",
-    "OptimizationSnapshot",
-    "OptimizationStatus",
-    "OptimizationSummary",
-    "run_optimization",
-]
+__all__ = ["Backend", "run_optimization"]
 
 
 class Backend:

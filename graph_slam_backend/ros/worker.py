@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from typing import Any, TypeVar
 
-from graph_slam_backend.backend.facade import OptimizationSummary, run_optimization
+from graph_slam_backend.backend import OptimizationSummary, run_optimization
 from graph_slam_backend.session.driver import Outputs, Session, StaleOptimization
 from graph_slam_backend.session.run_times import RunTimes
 
