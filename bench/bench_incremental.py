@@ -73,9 +73,9 @@ from incremental_feeds import (  # noqa: E402
     tick_boundaries,
 )
 
-from graph_slam_backend.backend.config import BackendConfig  # noqa: E402
 from graph_slam_backend.geometry import group, se2, se3  # noqa: E402
 from graph_slam_backend.graph.pose_graph import PoseGraph  # noqa: E402
+from graph_slam_backend.params.config import BackendConfig  # noqa: E402
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize  # noqa: E402
 from graph_slam_backend.solver.residuals import chi2  # noqa: E402
 
@@ -303,7 +303,7 @@ def _chi2_or_nan(graph: PoseGraph, poses: np.ndarray) -> float:
 
 def profile_run(snapshot: object, top: int) -> str:
     """cProfile one more ``run_optimization`` of the last tick's snapshot (pure: same work)."""
-    from graph_slam_backend.backend.facade import run_optimization
+    from graph_slam_backend.backend import run_optimization
 
     profiler = cProfile.Profile()
     profiler.enable()

@@ -38,42 +38,29 @@ from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend import live_config, persistence
-from graph_slam_backend.backend.batch_intake import BatchedOdometryIntake, OdometryBatch
-from graph_slam_backend.backend.closure_anchoring import ClosureArrivals
-from graph_slam_backend.backend.closure_batch import closure_arrivals
-from graph_slam_backend.backend.closures import ClosureBook
-from graph_slam_backend.backend.config import BackendConfig
+import graph_slam_backend.backend.persistence as persistence
+from graph_slam_backend.backend.closures.anchoring import ClosureArrivals
+from graph_slam_backend.backend.closures.book import ClosureBook
+from graph_slam_backend.backend.closures.in_runs import closure_arrivals
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.optimization import OptimizationCycle, run_optimization
-from graph_slam_backend.backend.outcomes import (
+from graph_slam_backend.backend.odometry.run_intake import BatchedOdometryIntake, OdometryBatch
+from graph_slam_backend.backend.optimization.cycle import OptimizationCycle, run_optimization
+from graph_slam_backend.backend.outputs import PublishedQuantities
+from graph_slam_backend.backend.results import (
     ClosureOutcome,
-    ClosureStatus,
     CorrectedPose,
     GraphSegments,
     OdometryOutcome,
     OptimizationSnapshot,
-    OptimizationStatus,
     OptimizationSummary,
 )
-from graph_slam_backend.backend.outputs import Outputs
-from graph_slam_backend.backend.parts import SharedState
+from graph_slam_backend.backend.shared_state import SharedState
 from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.params import live_config
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig
 
-__all__ = [
-    "Backend",
-    "ClosureOutcome",
-    "ClosureStatus",
-    "CorrectedPose",
-    "GraphSegments",
-    "OdometryOutcome",
-    "OptimizationResult",
-    "OptimizationSnapshot",
-    "OptimizationStatus",
-    "OptimizationSummary",
-    "run_optimization",
-]
+__all__ = ["Backend", "run_optimization"]
 
 
 class Backend:
@@ -103,7 +90,7 @@ class Backend:
         self._intake = BatchedOdometryIntake(shared)
         self._closures = ClosureBook(shared)
         self._optimization = OptimizationCycle(shared, self._closures, self._generation)
-        self._outputs = Outputs(self._keyframes, self._intake, self._closures)
+        self._outputs = PublishedQuantities(self._keyframes, self._intake, self._closures)
 
     def apply_config(self, config: BackendConfig) -> set[str]:
         """Take a new configuration at once, keeping the graph, odometry, queues and counters.
@@ -124,6 +111,7 @@ class Backend:
         changed = live_config.check_live_change(self.config, config)
         if changed:
             self.config = config
+            self._keyframes.reconfigure(config)
             for part in (self._intake, self._closures, self._optimization):
                 part.reconfigure(config)
         return changed
@@ -194,7 +182,7 @@ class Backend:
 
         Runs of messages on the common path are validated and chained vectorised; any other
         message (a rejection, a clamp, a fault, a restart, a waiting closure) goes through
-        :meth:`add_odometry` (see :mod:`~graph_slam_backend.backend.batch_intake`).
+        :meth:`add_odometry` (see :mod:`~graph_slam_backend.backend.odometry.run_intake`).
 
         Parameters
         ----------
@@ -466,10 +454,10 @@ class Backend:
             Missing/foreign sidecar, mode mismatch, or a g2o file that does not match it.
         """
         config = config or BackendConfig()
-        graph, stamps, state = persistence.read_saved(path, config)
+        graph, _, state = persistence.read_saved(path, config)
         backend = cls(config)
         persistence.restore(
-            graph, stamps, state, backend._keyframes, backend._intake, backend._closures,
+            graph, state, backend._keyframes, backend._intake, backend._closures,
             backend._counters,
         )
         return backend

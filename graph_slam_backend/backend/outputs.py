@@ -2,7 +2,7 @@
 
 Covariance frames
 -----------------
-Published covariances (:meth:`Outputs.corrected_pose`) are ROS ordered, along the
+Published covariances (:meth:`PublishedQuantities.corrected_pose`) are ROS ordered, along the
 ``map_frame`` axes.  The marginal covariance of the last keyframe comes from the graph
 (:mod:`graph_slam_backend.solver.marginals`) once per estimate and set of loop closures, and
 is carried along the newer keyframes and the odometry since by first-order propagation.
@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.backend.closures import ClosureBook
+from graph_slam_backend.backend.closures.book import ClosureBook
 from graph_slam_backend.backend.counters import LOG
-from graph_slam_backend.backend.intake import OdometryIntake
 from graph_slam_backend.backend.keyframe_store import KeyframeStore
-from graph_slam_backend.backend.outcomes import CorrectedPose, GraphSegments
+from graph_slam_backend.backend.odometry.intake import OdometryIntake
+from graph_slam_backend.backend.results import CorrectedPose, GraphSegments
 from graph_slam_backend.geometry import group, pose_to_pose7
 from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.noise.information import embed_2d, g2o_to_ros_covariance
@@ -26,12 +26,12 @@ from graph_slam_backend.noise.propagation import (
     propagate_covariance,
 )
 
-__all__ = ["Outputs"]
+__all__ = ["PublishedQuantities"]
 
 _IDENTITY_POSE7 = pose_to_pose7(np.zeros(3), 2)
 
 
-class Outputs:
+class PublishedQuantities:
     """The published quantities, computed from the keyframes, the odometry and the closures.
 
     Holds the cached marginal covariance of the last keyframe (see
