@@ -244,6 +244,13 @@
     # Node: warn (throttled) when no odometry message arrived for this many seconds after the
     # first one (steady clock); 0 disables the warning.
     odometry_timeout: 5.0
+    # Node: the odometry status on /diagnostics is ERROR after this many seconds without an
+    # odometry message (steady clock; WARN from odometry_timeout); 0: never ERROR for a
+    # silence.
+    odometry_error_timeout: 30.0
+    # Node: seconds between /diagnostics publications (steady clock; the rates and the
+    # rejections in each status are over this window); 0 disables /diagnostics.
+    diagnostics_period: 1.0
     # Node: message type of the odometry topic: 'pose_with_covariance'
     # (geometry_msgs/PoseWithCovarianceStamped), 'odometry' (nav_msgs/Odometry: pose, pose
     # covariance, child_frame_id checked against base_frame), or 'auto' (the type of the

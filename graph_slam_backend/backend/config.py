@@ -422,6 +422,19 @@ class BackendConfig(_StreamParameters):
         "after the first one (steady clock); 0 disables the warning.",
         minimum=0.0,
     )
+    odometry_error_timeout: float = _param(
+        30.0,
+        "Node: the odometry status on /diagnostics is ERROR after this many seconds without "
+        "an odometry message (steady clock; WARN from odometry_timeout); 0: never ERROR for "
+        "a silence.",
+        minimum=0.0,
+    )
+    diagnostics_period: float = _param(
+        1.0,
+        "Node: seconds between /diagnostics publications (steady clock; the rates and the "
+        "rejections in each status are over this window); 0 disables /diagnostics.",
+        minimum=0.0,
+    )
     odometry_message_type: str = _param(
         "auto",
         "Node: message type of the odometry topic: 'pose_with_covariance' "

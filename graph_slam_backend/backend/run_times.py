@@ -35,6 +35,7 @@ class RunTimes:
         self.count = 0
         self.total_ms = 0.0
         self.max_ms = 0.0
+        self.last_ms: float | None = None  # the latest run (None before the first)
 
     def add(self, ms: float) -> None:
         """Take one run's wall time (ms)."""
@@ -43,6 +44,7 @@ class RunTimes:
         self.count += 1
         self.total_ms += ms
         self.max_ms = max(self.max_ms, ms)
+        self.last_ms = ms
 
     def as_dict(self) -> dict[str, Any]:
         """Return ``count``, ``total_ms``, ``p50_ms``, ``p95_ms``, ``max_ms`` (None: no run)."""

@@ -40,6 +40,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from graph_slam_backend.backend.config import BackendConfig
 from graph_slam_backend.backend.facade import (
     Backend,
@@ -118,8 +120,11 @@ class Session:
         self._interval_ns = int(round(self.config.publish_min_interval_s * _NS))
         self._messages = {ODOMETRY: 0, LOOP_CLOSURE: 0}
         self._lost = {ODOMETRY: 0, LOOP_CLOSURE: 0}  # reported by the middleware
+        self._set_aside = {ODOMETRY: 0, LOOP_CLOSURE: 0}  # received while paused
+        self._aside_run = 0  # odometry set aside since the last one taken
         self._stamp_gaps = StampGapCounter()  # over the accepted odometry stamps
         self.run_times = RunTimes()  # wall time of each optimization, snapshot to applied
+        self.last_summary: OptimizationSummary | None = None  # of the latest optimization
         self._odometry_refused = 0  # odometry refused since the last accepted one
         self._graph = self._pose = self._now = False
         self._optimize = False
@@ -169,13 +174,22 @@ class Session:
         self._poses.restart()
         if self._planar is not None:
             self._planar.restart()
-        self._odometry_refused = 0
+        self._odometry_refused = self._aside_run = 0
         self.request_outputs(now=True)
 
     # ----------------------------------------------------------------- inputs
     def odometry(self, stamp_ns: int, pose7: Any, cov6: Any = None, frame_id: str | None = None,
                  child_frame_id: str | None = None) -> OdometryOutcome:
-        """One odometry message (arguments as :meth:`Backend.add_odometry`)."""
+        """One odometry message (arguments as :meth:`Backend.add_odometry`).
+
+        The first one after messages set aside (:meth:`set_aside`) carries, with
+        ``odometry_covariance: delta``, its covariance times the messages set aside plus
+        one: the random-walk sum of the steps the back-end did not see.
+        """
+        if self._aside_run:
+            if cov6 is not None and self.backend.config.odometry_covariance == "delta":
+                cov6 = np.asarray(cov6, dtype=float) * (self._aside_run + 1)
+            self._aside_run = 0
         outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
         self.odometry_taken(stamp_ns, pose7, outcome)
         return outcome
@@ -300,6 +314,21 @@ class Session:
             raise ValueError(f"role must be {ODOMETRY!r} or {LOOP_CLOSURE!r}, got {role!r}")
         self._lost[role] += int(count)
 
+    def set_aside(self, role: str) -> None:
+        """Count a message of ``role`` received while the caller is paused (the node's ``~/pause``).
+
+        It is not given to the back-end: nothing in the graph, the odometry or the queues
+        changes.  Counted as ``odometry_paused`` / ``closures_paused``; a paused odometry
+        message fills the stamp gap it leaves, as a refused one does (the pause is not
+        counted as lost messages).
+        """
+        if role not in self._set_aside:
+            raise ValueError(f"role must be {ODOMETRY!r} or {LOOP_CLOSURE!r}, got {role!r}")
+        self._set_aside[role] += 1
+        if role == ODOMETRY:
+            self._odometry_refused += 1
+            self._aside_run += 1
+
     def reject_error(
         self, role: str, exc: BaseException, undecodable: bool = False
     ) -> OdometryOutcome | ClosureOutcome:
@@ -374,6 +403,7 @@ class Session:
             raise StaleOptimization("the back-end was reset during the optimization")
         summary = self.backend.apply_optimization(prepared.snapshot, result)
         self.run_times.add(1e3 * (time.perf_counter() - prepared.began))
+        self.last_summary = summary
         return summary
 
     def optimize_now(self, force: bool = False) -> OptimizationSummary | None:
@@ -385,6 +415,7 @@ class Session:
         began = time.perf_counter()
         summary = self.backend.optimize_now(force)
         self.run_times.add(1e3 * (time.perf_counter() - began))
+        self.last_summary = summary
         self.request_outputs(now=True)
         return summary
 
@@ -463,7 +494,9 @@ class Session:
         ``odometry_messages`` / ``loop_closure_messages``: every message offered (the
         back-end's ``*_received``); faults: ``*_rejected_<reason>``; messages that never
         arrived: ``*_lost_middleware`` (reported by the middleware) and
-        ``odometry_stamp_gaps`` / ``odometry_missing_estimate`` (from the stamps).
+        ``odometry_stamp_gaps`` / ``odometry_missing_estimate`` (from the stamps); messages
+        received while paused and not given to the back-end: ``odometry_paused`` /
+        ``closures_paused`` (:meth:`set_aside`).
         """
         out = self.backend.counters
         out["odometry_messages"] = self._messages[ODOMETRY]
@@ -472,6 +505,8 @@ class Session:
         out["closures_lost_middleware"] = self._lost[LOOP_CLOSURE]
         out["odometry_stamp_gaps"] = self._stamp_gaps.gaps
         out["odometry_missing_estimate"] = self._stamp_gaps.missing
+        out["odometry_paused"] = self._set_aside[ODOMETRY]
+        out["closures_paused"] = self._set_aside[LOOP_CLOSURE]
         out["odometry_out_of_plane"] = self._planar.out_of_plane if self._planar else 0
         if self.config.pose_per_message:
             out["corrected_pose_dropped"] = self._poses.dropped
