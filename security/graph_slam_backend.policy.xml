@@ -24,6 +24,7 @@
             <topic>corrected_pose</topic>  <!-- the corrected odometry pose -->
             <topic>map_to_odom</topic>  <!-- the map -> odom transform (latched) -->
             <topic>graph_markers</topic>  <!-- RViz / Foxglove markers (latched) -->
+            <topic>/diagnostics</topic>  <!-- diagnostic_msgs/DiagnosticArray (diagnostics_period) -->
             <topic>/tf</topic>  <!-- map -> odom on tf (a ROS install has tf2_ros; publish_tf) -->
             <topic>/rosout</topic>  <!-- the node's log -->
             <topic>/parameter_events</topic>  <!-- rclpy: parameter changes -->
@@ -38,6 +39,8 @@
             <service>~/reset</service>
             <service>~/save_graph</service>
             <service>~/stats</service>
+            <service>~/pause</service>
+            <service>~/resume</service>
             <service>~/describe_parameters</service>
             <service>~/get_parameter_types</service>
             <service>~/get_parameters</service>
@@ -57,6 +60,7 @@
             <topic>corrected_pose</topic>  <!-- the corrected odometry pose -->
             <topic>map_to_odom</topic>  <!-- the map -> odom transform (latched) -->
             <topic>graph_markers</topic>  <!-- RViz / Foxglove markers (latched) -->
+            <topic>/diagnostics</topic>  <!-- diagnostic_msgs/DiagnosticArray (diagnostics_period) -->
             <topic>/tf</topic>  <!-- map -> odom on tf (a ROS install has tf2_ros; publish_tf) -->
             <topic>/rosout</topic>  <!-- the node's log -->
             <topic>/parameter_events</topic>  <!-- rclpy: parameter changes -->
@@ -72,6 +76,8 @@
             <service>~/reset</service>
             <service>~/save_graph</service>
             <service>~/stats</service>
+            <service>~/pause</service>
+            <service>~/resume</service>
             <service>~/describe_parameters</service>
             <service>~/get_parameter_types</service>
             <service>~/get_parameters</service>

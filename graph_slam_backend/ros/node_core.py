@@ -23,11 +23,11 @@ inactive).  Parameter changes are applied at once while configured
 refused, with how to change them (:meth:`NodeCore.refuse_read_only`,
 :mod:`graph_slam_backend.ros.parameters`).
 
-The services that change state (``~/optimize``, ``~/reset``, ``~/save_graph``) log each call
-and count it (``service_calls_<name>`` in ``~/stats``).  rclpy does not say who called: its
-executor takes the request header (whose request id names only the client's DDS writer) and
-hands the callback the request alone, so the log line says the caller is unknown
-(:data:`CALLER`).
+The services that change state (``~/optimize``, ``~/reset``, ``~/save_graph``,
+``~/pause``, ``~/resume``) log each call and count it (``service_calls_<name>`` in
+``~/stats``).  rclpy does not say who called: its executor takes the request header (whose
+request id names only the client's DDS writer) and hands the callback the request alone,
+so the log line says the caller is unknown (:data:`CALLER`).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ import threading
 import time
 from typing import Any
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Path
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -49,6 +50,7 @@ from visualization_msgs.msg import MarkerArray
 from graph_slam_backend.backend.config import BackendConfig, ConfigError
 from graph_slam_backend.backend.session import LOOP_CLOSURE, ODOMETRY, Session, SessionConfig
 from graph_slam_backend.ros import log_bridge
+from graph_slam_backend.ros.diagnostics import DiagnosticsReport, Limits, to_message
 from graph_slam_backend.ros.graph_file import (
     GraphFile,
     StartupError,
@@ -60,6 +62,7 @@ from graph_slam_backend.ros.inputs import Inputs
 from graph_slam_backend.ros.intake import feed_batch, feed_message, pose_limits
 from graph_slam_backend.ros.outputs import OutputPublisher, Publishers
 from graph_slam_backend.ros.parameters import NodeParameters
+from graph_slam_backend.ros.pause import PauseGate
 from graph_slam_backend.ros.timers import NodeTimers
 from graph_slam_backend.ros.worker import Worker, describe
 from msg_adapters import RclpyTypes, parse_frame_id_stamp
@@ -74,7 +77,7 @@ __all__ = ["CALLER", "ODOMETRY_DRAIN_BATCH", "STATE_SERVICES", "NodeCore"]
 #: What the log says of the caller of a service: rclpy (Jazzy) passes callbacks no identity.
 CALLER = "caller unknown: rclpy passes service callbacks no client identity"
 #: The services that change state: each call is logged and counted.
-STATE_SERVICES = ("optimize", "reset", "save_graph")
+STATE_SERVICES = ("optimize", "reset", "save_graph", "pause", "resume")
 
 #: After the message the executor hands over, an input callback takes up to this many
 #: more already-queued messages itself (bounded so services and timers still get turns).
@@ -173,13 +176,17 @@ class NodeCore:
             markers=publisher(MarkerArray, "graph_markers", LATCHED),
             tf_broadcaster=broadcaster,
         )
+        self._diagnostics = publisher(DiagnosticArray, "/diagnostics", 10)
+        self._report = DiagnosticsReport(node.get_name())
+        self._pause = PauseGate()
         # ~/optimize suspends (awaits the worker) until the run is over: its own reentrant
         # group, so the default (mutually exclusive) group keeps serving the subscriptions.
         self._made(node.create_service(Trigger, "~/optimize", self._srv_optimize,
                                        callback_group=ReentrantCallbackGroup()),
                    node.destroy_service)
         for name, callback in (("~/reset", self._srv_reset), ("~/stats", self._srv_stats),
-                               ("~/save_graph", self._srv_save_graph)):
+                               ("~/save_graph", self._srv_save_graph),
+                               ("~/pause", self._srv_pause), ("~/resume", self._srv_resume)):
             self._made(node.create_service(Trigger, name, callback), node.destroy_service)
         # Wakes the executor when the worker completes an ~/optimize future.
         wakeup = self._made(node.create_guard_condition(
@@ -231,7 +238,8 @@ class NodeCore:
         self._inputs = Inputs(node, self._on_odometry, self._on_loop_closure, self._health,
                               cfg.odometry_message_type, cfg.odometry_reliability)
         self._periodic = NodeTimers(node, self._steady, self._on_optimize_timer,
-                                    self._worker.request_save, self._output.publish_transform)
+                                    self._worker.request_save, self._output.publish_transform,
+                                    self._publish_diagnostics)
         self._periodic.update(cfg)
         self._active = [node.create_timer(1.0, self._check_inputs, clock=self._steady)]
         self._wake(session.request_outputs)
@@ -309,6 +317,10 @@ class NodeCore:
                    ODOMETRY_DRAIN_BATCH)
 
     def _take(self, role: str, msg: PoseWithCovarianceStamped) -> None:
+        if self._pause.paused:  # counted, not given to the back-end (ros/pause.py)
+            with self._lock:
+                self._session.set_aside(role)
+            return
         if feed_message(self._session, role, msg, self._limits, self._lock):
             self._worker.notify()
 
@@ -351,6 +363,33 @@ class NodeCore:
         response.success, response.message = self._graph_file.save("~/save_graph")
         return response
 
+    def _srv_pause(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Set the inputs aside from now on (:class:`~graph_slam_backend.ros.pause.PauseGate`)."""
+        self._called("pause")
+        with self._lock:
+            counters, keyframes = self._session.counters(), self._session.backend.num_keyframes
+            response.message = self._pause.pause(counters, keyframes)
+        response.success = True
+        self._node.get_logger().info(f"~/pause: {response.message}")
+        return response
+
+    def _srv_resume(self, request: Trigger.Request, response: Trigger.Response
+                    ) -> Trigger.Response:
+        """Add the inputs to the graph again."""
+        self._called("resume")
+        with self._lock:
+            response.message = self._pause.resume(self._session.counters())
+        response.success = True
+        self._node.get_logger().info(f"~/resume: {response.message}")
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        """Publish one ``DiagnosticArray`` (the ``diagnostics_period`` timer)."""
+        statuses = self._report.statuses(self.stats(), Limits.from_config(self._config))
+        self._diagnostics.publish(to_message(
+            statuses, self._node.get_clock().now().nanoseconds,
+            self._node.get_fully_qualified_name(), DiagnosticArray, DiagnosticStatus, KeyValue))
+
     def _srv_stats(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success, response.message = True, json.dumps(self.stats(), sort_keys=True)
         return response
@@ -365,11 +404,23 @@ class NodeCore:
         latest one; comparable between processes on one machine), for intake benchmarks;
         ``active``: whether the inputs are subscribed (a managed node's state);
         ``optimization_lag_ms``: the optimizations during which outputs were published
-        ahead of their result (:attr:`~graph_slam_backend.ros.worker.Worker.lag`).
+        ahead of their result (:attr:`~graph_slam_backend.ros.worker.Worker.lag`);
+        ``optimization_last_ms`` (the latest run's wall time) and ``last_optimization``
+        (its ``status``, ``accepted``, ``iterations``, ``chi2_initial``, ``chi2_final``,
+        ``message``; null before the first); ``paused``, ``paused_s``, ``pauses``
+        (:class:`~graph_slam_backend.ros.pause.PauseGate`).
         """
         with self._lock:
-            out = self._session.stats()
-            out["last_odometry_stamp"] = self._session.backend.last_odometry_stamp
+            session = self._session
+            out = session.stats()
+            out["last_odometry_stamp"] = session.backend.last_odometry_stamp
+            out["optimization_last_ms"] = session.run_times.last_ms
+            last = session.last_summary
+        out["last_optimization"] = None if last is None else {
+            "status": str(last.status), "accepted": last.accepted, "iterations": last.iterations,
+            "chi2_initial": last.chi2_initial, "chi2_final": last.chi2_final,
+            "message": last.message}
+        out.update(self._pause.stats())
         out["odometry_callback_seconds"], out["last_odometry_callback_monotonic"] = (
             self._odometry_timing)
         out.update(self._health.stats(), **self._graph_file.counts, active=self.active)
