@@ -31,7 +31,9 @@ Tests and launch file
 ``extras_require["test"]`` names pytest, which is how ``colcon test`` (colcon-core's pytest
 step) recognises the package's tests; ``package.xml`` declares it as a ``test_depend`` for
 rosdep. ``launch/*.launch.py`` is installed to ``share/graph_slam_backend/launch``, the SROS2
-permissions policy ``security/*.policy.xml`` to ``share/graph_slam_backend/security``.
+permissions policy ``security/*.policy.xml`` to ``share/graph_slam_backend/security``, the
+parameters file and the Foxglove layout (``config/*.yaml``, ``config/*.json``) to
+``share/graph_slam_backend/config``.
 
 Compiled solver loops
 ---------------------
@@ -100,7 +102,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml"))),
+        (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.json"))),
         (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         (f"share/{PACKAGE}/security", sorted(glob("security/*.policy.xml"))),
         (f"lib/{PACKAGE}", [f"launchers/{name}" for name in ROS_EXECUTABLES]),

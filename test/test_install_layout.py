@@ -73,6 +73,13 @@ def test_security_policy_installed(installed_prefix) -> None:
         assert (security / source.name).read_bytes() == source.read_bytes()
 
 
+def test_foxglove_layout_installed(installed_prefix) -> None:
+    """The Foxglove layout goes to share/graph_slam_backend/config beside the parameters."""
+    source = REPO_ROOT / "config" / "foxglove_layout.json"
+    installed = installed_prefix.prefix / "share" / PACKAGE / "config" / source.name
+    assert installed.read_bytes() == source.read_bytes()
+
+
 def test_no_generic_console_script_on_path(installed_prefix) -> None:
     bin_dir = installed_prefix.bin_dir
     installed = sorted(p.name for p in bin_dir.iterdir()) if bin_dir.is_dir() else []
