@@ -322,3 +322,49 @@ def test_node_intake_and_replay_count_the_same(tmp_path) -> None:
     assert summary["odometry"]["rejected"] == rejected
     old = ("odometry_invalid_", "loop_closure_invalid_")  # the node's names before
     assert not any(name.startswith(old) for name in node_stats)
+
+
+def _walk(session: Session, first: int, count: int, aside: bool = False) -> None:
+    """Odometry ``first .. first+count-1`` at 10 Hz, 0.1 m apart (``aside``: paused)."""
+    for k in range(first, first + count):
+        if aside:
+            session.set_aside(ODOMETRY)
+        else:
+            session.odometry(T0 + k * DT, _pose(0.1 * k), COV.ravel(), "odom", None)
+
+
+def test_set_aside_counts_and_changes_nothing_else() -> None:
+    session = Session(Backend(BackendConfig(keyframe_distance=0.0)), parse_frame_id_stamp)
+    _walk(session, 0, 20)
+    before = session.stats()
+    _walk(session, 20, 30, aside=True)
+    session.set_aside(LOOP_CLOSURE)
+    during = session.stats()
+    assert during["odometry_paused"] == 30 and during["closures_paused"] == 1
+    assert {k: v for k, v in during.items() if not k.endswith("_paused")} == {
+        k: v for k, v in before.items() if not k.endswith("_paused")}
+    with pytest.raises(ValueError, match="role"):
+        session.set_aside("gps")
+
+
+def test_the_first_odometry_after_the_pause_is_chained_in() -> None:
+    """6 m in 6 s set aside: chained to the last message taken, no segment, no loss.
+
+    With ``delta`` covariances the step's covariance is scaled by the 61 steps it spans;
+    unscaled, the step is 431 sigmas of one message's covariance: a teleport.
+    """
+    cfg = BackendConfig(keyframe_distance=0.0)
+    session = Session(Backend(cfg), parse_frame_id_stamp)
+    _walk(session, 0, 20)
+    _walk(session, 20, 60, aside=True)
+    _walk(session, 80, 20)
+    counters = session.counters()
+    assert counters["odometry_accepted"] == 40 and counters["keyframes"] == 40
+    assert counters.get("odometry_segments", 0) == 0 and counters.get("odometry_held", 0) == 0
+    assert counters["odometry_stamp_gaps"] == 0 and counters["odometry_missing_estimate"] == 0
+    poses = session.backend.keyframe_poses()
+    assert poses[20, 0] - poses[19, 0] == pytest.approx(6.1)
+    plain = Session(Backend(cfg), parse_frame_id_stamp)
+    _walk(plain, 0, 20)
+    _walk(plain, 80, 20)  # the same jump, not announced: a teleport, a new segment
+    assert plain.counters()["odometry_segments"] == 1
