@@ -36,6 +36,9 @@ Publications (all in ``map_frame``):
   ``tf_publish_period`` and on changes, also broadcast on ``/tf`` when ``tf2_ros`` is
   importable and ``publish_tf`` is true.
 * ``graph_markers`` (``visualization_msgs/MarkerArray``; transient local, depth 1).
+* ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``, every ``diagnostics_period``):
+  the statuses ``<node>: odometry``, ``<node>: loop_closure``, ``<node>: optimizer``, levels
+  as :mod:`graph_slam_backend.ros.diagnostics` documents them.
 
 Services (``std_srvs/Trigger``): ``~/optimize`` (responds after the run, with the
 summary), ``~/reset`` (archives the map beside the save path first, refused if it cannot,
@@ -43,7 +46,8 @@ summary), ``~/reset`` (archives the map beside the save path first, refused if i
 data at ``graph_file``; empty: under ``ROS_HOME``,
 :func:`~graph_slam_backend.ros.graph_file.default_graph_file`; never over a file that is not
 a save of this back-end), ``~/stats`` (:meth:`Session.stats` and intake timing, as JSON in
-``message``).  The first three log and count every call.
+``message``), ``~/pause`` and ``~/resume`` (inputs counted but not added while paused,
+:mod:`graph_slam_backend.ros.pause`).  All but ``~/stats`` log and count every call.
 
 Threads
 -------
