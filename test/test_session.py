@@ -368,3 +368,14 @@ def test_the_first_odometry_after_the_pause_is_chained_in() -> None:
     _walk(plain, 0, 20)
     _walk(plain, 80, 20)  # the same jump, not announced: a teleport, a new segment
     assert plain.counters()["odometry_segments"] == 1
+
+
+def test_a_rejected_first_message_after_the_pause_leaves_the_scale_to_the_next() -> None:
+    session = Session(Backend(BackendConfig(keyframe_distance=0.0)), parse_frame_id_stamp)
+    _walk(session, 0, 20)
+    _walk(session, 20, 60, aside=True)
+    rejected = session.odometry(T0 + 80 * DT, _pose(8.0), COV.ravel(), "laser", None)
+    assert rejected.reason == Reason.BAD_FRAME
+    _walk(session, 81, 20)
+    counters = session.counters()
+    assert counters["odometry_accepted"] == 40 and counters.get("odometry_segments", 0) == 0

@@ -184,13 +184,15 @@ class Session:
 
         The first one after messages set aside (:meth:`set_aside`) carries, with
         ``odometry_covariance: delta``, its covariance times the messages set aside plus
-        one: the random-walk sum of the steps the back-end did not see.
+        one: the random-walk sum of the steps the back-end did not see (until one is
+        taken or held: a rejected one leaves the scale to the next).
         """
-        if self._aside_run:
-            if cov6 is not None and self.backend.config.odometry_covariance == "delta":
-                cov6 = np.asarray(cov6, dtype=float) * (self._aside_run + 1)
-            self._aside_run = 0
+        aside = self._aside_run
+        if aside and cov6 is not None and self.backend.config.odometry_covariance == "delta":
+            cov6 = np.asarray(cov6, dtype=float) * (aside + 1)
         outcome = self.backend.add_odometry(stamp_ns, pose7, cov6, frame_id, child_frame_id)
+        if aside and (outcome.accepted or outcome.reason == Reason.HELD):
+            self._aside_run = 0
         self.odometry_taken(stamp_ns, pose7, outcome)
         return outcome
 
