@@ -30,7 +30,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.solver.factor_linearization import FactorProblem
 from graph_slam_backend.solver.initialization import (
     PlanarStage,
     SpatialStage,
@@ -162,6 +164,10 @@ class OptimizationResult:
         ``"gn"`` or ``"lm"``: what the last iteration used.
     linear_solver : str
         Which sparse solver ran.
+    points : np.ndarray, optional
+        The point estimate ``(L, dim)`` of a :class:`FactorGraph` (``None`` for a pose graph).
+    undetermined_points : int
+        Points the observations cannot determine, held at their initial estimate.
 
     """
 
@@ -176,6 +182,8 @@ class OptimizationResult:
     initialization: str = "none"
     algorithm: str = "gn"
     linear_solver: str = "scipy"
+    points: np.ndarray | None = None
+    undetermined_points: int = 0
 
     @property
     def success(self) -> bool:
@@ -241,6 +249,28 @@ class Optimizer:
             self._cached = _Structure(key, fixed, blocks, order, pattern)
         return self._cached
 
+    def _optimize_factors(self, graph: FactorGraph, edge_weights: np.ndarray | None,
+                          config: SolverConfig) -> OptimizationResult:
+        """Optimize a graph with points or priors: the same iterations, its own system.
+
+        The structure is built for this call (the caller's estimate starts it; no chordal
+        initialization, which knows only pose-pose edges).
+        """
+        start = time.perf_counter()
+        problem = FactorProblem.build(graph, Objective(graph.poses, config.kernels,
+                                                       edge_weights))
+        self._solver.analyze(problem.pattern, problem.ordering)
+        current = problem.start()
+        run = _Iterations(problem.objective, problem.pattern, self._solver, config, problem)
+        status, message = run.iterate(current)
+        best = run.best
+        return OptimizationResult(
+            poses=best.poses, status=status, message=message, iterations=run.iterations,
+            chi2_initial=current.chi2, chi2_final=best.chi2, chi2_history=run.history,
+            time_s=time.perf_counter() - start, algorithm="lm" if run.damped else "gn",
+            linear_solver=self._solver.name, points=best.points,
+            undetermined_points=problem.undetermined)
+
     def _chordal_guess(self, graph: PoseGraph, structure: _Structure) -> np.ndarray | None:
         """Return the chordal estimate (``None`` when its linear systems are singular)."""
         try:
@@ -252,10 +282,16 @@ class Optimizer:
         except NotPositiveDefiniteError:
             return None
 
-    def optimize(self, graph: PoseGraph, edge_weights: np.ndarray | None = None,
+    def optimize(self, graph: PoseGraph | FactorGraph, edge_weights: np.ndarray | None = None,
                  config: SolverConfig | None = None) -> OptimizationResult:
         """Optimize ``graph`` (see :func:`optimize`); ``config`` overrides this one's."""
         config = config or self.config
+        if isinstance(graph, FactorGraph):
+            if not graph.pose_only:
+                return self._optimize_factors(graph, edge_weights, config)
+            result = self.optimize(graph.poses, edge_weights, config)
+            result.points = graph.points.copy()
+            return result
         start = time.perf_counter()
         structure = self._structure(graph)
         pattern = structure.pattern
@@ -282,9 +318,13 @@ class Optimizer:
             algorithm="lm" if run.damped else "gn", linear_solver=self._solver.name)
 
 
-def optimize(graph: PoseGraph, config: SolverConfig | None = None,
+def optimize(graph: PoseGraph | FactorGraph, config: SolverConfig | None = None,
              edge_weights: np.ndarray | None = None) -> OptimizationResult:
-    """Minimize ``chi2 = sum e^T Omega e`` over the poses of a graph.
+    """Minimize ``chi2 = sum e^T Omega e`` over the poses (and points) of a graph.
+
+    A :class:`FactorGraph` with points or priors adds their factors to the same system
+    (:mod:`graph_slam_backend.solver.factor_linearization`) and runs the same iterations;
+    ``edge_weights`` and robust kernels then apply to its pose-pose edges.
 
     With robust kernels in ``config.kernels`` the sum is of ``rho(e^T Omega e)``; with
     ``edge_weights`` every term is multiplied by its edge's fixed weight (graduated
@@ -292,8 +332,8 @@ def optimize(graph: PoseGraph, config: SolverConfig | None = None,
 
     Parameters
     ----------
-    graph : PoseGraph
-        The graph; its poses are the initial estimate. It is not modified.
+    graph : PoseGraph or FactorGraph
+        The graph; its poses (and points) are the initial estimate. It is not modified.
     config : SolverConfig, optional
         Settings; the defaults suit batch optimization of a g2o file.
     edge_weights : np.ndarray, optional
@@ -312,8 +352,9 @@ class _Iterations:
     """The iteration loop of :func:`optimize`, with its state."""
 
     def __init__(self, objective: Objective, pattern: SparsityPattern, solver,
-                 config: SolverConfig) -> None:
+                 config: SolverConfig, problem: FactorProblem | None = None) -> None:
         self.objective, self.pattern, self.solver, self.config = objective, pattern, solver, config
+        self.problem = problem
         self.graph = objective.graph
         self.damped = config.algorithm == "lm"
         self.damping = 0.0
@@ -323,6 +364,15 @@ class _Iterations:
         self.current: Linearization | None = None
         self.best: Linearization | None = None
         self.increases = 0
+
+    def _candidate(self, old: Linearization, dx: np.ndarray, final: bool = False
+                   ) -> Linearization:
+        """Return the linearization after the step ``dx`` from ``old``."""
+        if self.problem is not None:
+            return self.problem.candidate(old, dx, final)
+        increments = expand_step(self.pattern, dx, self.graph.num_poses)
+        return Linearization(self.objective, self.pattern,
+                             retract(self.graph.dim, old.poses, increments), final=final)
 
     def _step(self, h_data: np.ndarray, grad: np.ndarray) -> np.ndarray:
         """Solve ``(H + damping I) dx = -b``."""
@@ -382,9 +432,7 @@ class _Iterations:
         """Evaluate a step, accept or reject it, and check the stopping rules."""
         cfg = self.config
         old = self.current
-        increments = expand_step(self.pattern, dx, self.graph.num_poses)
-        candidate = Linearization(self.objective, self.pattern,
-                                   retract(self.graph.dim, old.poses, increments))
+        candidate = self._candidate(old, dx)
         predicted = float(-grad @ dx)
         if self.damping:
             diag = old.system()[0][self.pattern.diagonal_position]
@@ -471,10 +519,7 @@ class _Iterations:
         if not 0.0 <= predicted <= self.config.relative_tolerance * self.current.chi2:
             return False
         if np.all(np.isfinite(dx)):
-            increments = expand_step(self.pattern, dx, self.graph.num_poses)
-            polished = Linearization(self.objective, self.pattern,
-                                     retract(self.graph.dim, self.current.poses, increments),
-                                     final=True)
+            polished = self._candidate(self.current, dx, final=True)
             if polished.chi2 <= self.current.chi2:
                 self.current = self.best = polished
         self.history.append(self.current.chi2)

@@ -1,0 +1,227 @@
+"""The objective of a factor graph at one estimate, as the optimizer's iterations see it.
+
+The counterpart of :mod:`graph_slam_backend.solver.linearization` for graphs with points and
+factor kinds beside the pose-pose edges: the same interface (``chi2``, ``system()``,
+``gradient()``, ``poses``) so that the one Gauss-Newton / Levenberg-Marquardt loop of
+:mod:`graph_slam_backend.solver.optimizer` runs on it unchanged. The pose-pose edges go
+through the pose graph's own error, Jacobian and fill code (robust kernels and fixed edge
+weights apply to them as in a pose graph); each other kind adds its blocks
+(:mod:`graph_slam_backend.solver.factor_system`). Those kinds are plain least squares.
+
+:class:`FactorProblem` is the structure (gauge, layout, pattern) of one graph; it is built
+once and every linearization refers to it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from graph_slam_backend.geometry import se2, se3
+from graph_slam_backend.graph.factor_graph import FactorGraph
+from graph_slam_backend.solver.factor_system import (
+    FactorSlots,
+    KindPositions,
+    VariableLayout,
+    factor_pattern,
+    kind_gradient,
+    kind_hessian,
+    variable_layout,
+)
+from graph_slam_backend.solver.linear_system import (
+    SparsityPattern,
+    gradient_values,
+    hessian_values,
+)
+from graph_slam_backend.solver.linearization import Objective
+from graph_slam_backend.solver.point_factors import observation_terms
+from graph_slam_backend.solver.prior_factors import pose_prior_terms, position_prior_terms
+from graph_slam_backend.solver.residuals import edge_terms, linearize, weighted_squares
+
+LOG = logging.getLogger(__name__)
+
+#: A point's own information (the sum of ``J_l^T Omega J_l`` over its observations) whose
+#: smallest eigenvalue is below this fraction of its largest cannot be determined.
+UNDETERMINED_RATIO = 1e-10
+
+
+class UndeterminedError(ValueError):
+    """Raised when the estimate of a point is not finite and nothing could start it."""
+
+
+def factor_gauge(graph: FactorGraph) -> np.ndarray:
+    """Return the poses to hold fixed.
+
+    The graph's own fixed poses; when there are none and no factor ties a pose to the world
+    (no prior), the first pose, as for pose graphs.
+    """
+    fixed = graph.poses.fixed.copy()
+    if graph.poses.num_poses and not fixed.any() and not graph.has_absolute_factors:
+        fixed[0] = True
+    return fixed
+
+
+def undetermined_points(graph: FactorGraph) -> np.ndarray:
+    """Return which points the observations cannot determine (at the graph's estimate).
+
+    A point is determined when its own information block, the sum of ``J_l^T Omega J_l``
+    over its observations, is positive definite: never observed, observed only along one
+    direction (e.g. a bearing without range), or with a singular information, it is not.
+    """
+    obs = graph.observations
+    dim = graph.dim
+    block = np.zeros((graph.num_points, dim, dim))
+    if obs.count:
+        _, _, j_point = observation_terms(dim, graph.poses.poses, graph.points, obs.pose,
+                                          obs.point, obs.measurement, obs.offset)
+        np.add.at(block, obs.point, np.swapaxes(j_point, 1, 2) @ obs.information @ j_point)
+    eig = np.linalg.eigvalsh(block) if graph.num_points else np.zeros((0, dim))
+    top = np.maximum(eig[:, -1], 0.0) if graph.num_points else np.zeros(0)
+    return ~(eig[:, 0] > UNDETERMINED_RATIO * np.maximum(top, 1e-300))
+
+
+@dataclass
+class FactorProblem:
+    """One factor graph's structure: gauge, layout, pattern, and each kind's positions."""
+
+    graph: FactorGraph
+    objective: Objective
+    layout: VariableLayout
+    pattern: SparsityPattern
+    kinds: list[KindPositions]
+    ordering: np.ndarray
+    undetermined: int
+
+    @classmethod
+    def build(cls, graph: FactorGraph, objective: Objective) -> FactorProblem:
+        """Compute the structure; points that cannot be determined are held and reported."""
+        held = undetermined_points(graph)
+        if held.any():
+            LOG.warning("%d of %d points cannot be determined by their observations; held "
+                        "at their initial estimate", int(held.sum()), graph.num_points)
+        if not np.all(np.isfinite(graph.points[~held])):
+            raise UndeterminedError("a point's estimate is not finite")
+        dim = graph.dim
+        layout = variable_layout(graph.poses.num_poses, graph.poses.tangent_size,
+                                 graph.num_points, dim, factor_gauge(graph), held)
+        obs, pp, xp = graph.observations, graph.pose_priors, graph.position_priors
+        slots = [FactorSlots((layout.pose_node(obs.pose), layout.point_node(obs.point))),
+                 FactorSlots((layout.pose_node(pp.pose),)),
+                 FactorSlots((layout.pose_node(xp.pose),))]
+        pattern, kinds, ordering = factor_pattern(layout, graph.poses.edge_i,
+                                                  graph.poses.edge_j, slots)
+        return cls(graph, objective, layout, pattern, kinds, ordering, int(held.sum()))
+
+    def residual_count(self) -> int:
+        """Return the number of scalar residuals of every factor."""
+        g = self.graph
+        return (g.poses.num_edges * g.poses.tangent_size + g.observations.count * g.dim
+                + g.pose_priors.count * g.poses.tangent_size + g.position_priors.count * g.dim)
+
+    def kind_terms(self, poses: np.ndarray, points: np.ndarray, jacobians: bool) -> list:
+        """Return ``(errors, jacobians per slot, information)`` of every other kind.
+
+        An empty kind is ``None`` (nothing is evaluated for it).
+        """
+        g, dim = self.graph, self.graph.dim
+        obs, pp, xp = g.observations, g.pose_priors, g.position_priors
+        out: list = [None, None, None]
+        if obs.count:
+            e_o, jx, jl = observation_terms(dim, poses, points, obs.pose, obs.point,
+                                            obs.measurement, obs.offset, jacobians)
+            out[0] = (e_o, (jx, jl), obs.information)
+        if pp.count:
+            e_p, jp = pose_prior_terms(dim, poses, pp.pose, pp.measurement, pp.offset,
+                                       jacobians)
+            out[1] = (e_p, (jp,), pp.information)
+        if xp.count:
+            e_x, jq = position_prior_terms(dim, poses, xp.pose, xp.measurement, jacobians)
+            out[2] = (e_x, (jq,), xp.information)
+        return out
+
+    def start(self, poses: np.ndarray | None = None, points: np.ndarray | None = None
+              ) -> FactorLinearization:
+        """Return the linearization at an estimate (default: the graph's)."""
+        return FactorLinearization(self, self.graph.poses.poses.copy() if poses is None
+                                   else poses, self.graph.points.copy() if points is None
+                                   else points)
+
+    def candidate(self, old: FactorLinearization, dx: np.ndarray, final: bool = False
+                  ) -> FactorLinearization:
+        """Return the linearization after the step ``dx`` from ``old``."""
+        d_pose, d_point = self.layout.increments(dx)
+        retract = se2.retract if self.graph.dim == 2 else se3.retract
+        return FactorLinearization(self, retract(old.poses, d_pose), old.points + d_point)
+
+
+class FactorLinearization:
+    """The errors and objective of a factor graph at one estimate; ``H`` and ``b`` on use."""
+
+    def __init__(self, problem: FactorProblem, poses: np.ndarray, points: np.ndarray) -> None:
+        self.problem, self.poses, self.points = problem, poses, points
+        pg = problem.graph.poses
+        self.edge_errors = edge_terms(pg.dim, poses, pg.edge_i, pg.edge_j, pg.measurements,
+                                      False)[0]
+        chi2, self._weights = problem.objective.evaluate(self.edge_errors)
+        self._terms = problem.kind_terms(poses, points, jacobians=False)
+        self._linearized = False
+        for terms in self._terms:
+            if terms is not None:
+                chi2 += float(np.sum(weighted_squares(terms[0], terms[2])))
+        self.chi2 = chi2
+        self._gradient: np.ndarray | None = None
+        self._h_data: np.ndarray | None = None
+        self._ab: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _edge_jacobians(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._ab is None:
+            _, a, b = linearize(self.problem.graph.poses, self.poses)
+            self._ab = (a, b)
+        return self._ab
+
+    def gradient(self) -> np.ndarray:
+        """Return ``b`` over the free variables (computed on first use)."""
+        if self._gradient is None:
+            p = self.problem
+            grad = np.zeros(p.pattern.num_vars)
+            if p.graph.poses.num_edges:
+                a, b = self._edge_jacobians()
+                grad += gradient_values(p.pattern, a, b, p.graph.poses.information,
+                                        self.edge_errors, self._weights)
+            pos, val = self._kind_parts(kind_gradient, with_errors=True)
+            if pos.size:
+                grad += np.bincount(pos, val, minlength=p.pattern.num_vars + 1)[:-1]
+            self._gradient = grad
+        return self._gradient
+
+    def system(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(H data, b)`` (computed on first use)."""
+        if self._h_data is None:
+            p = self.problem
+            nnz = p.pattern.nnz
+            h = np.zeros(nnz)
+            if p.graph.poses.num_edges:
+                a, b = self._edge_jacobians()
+                h += hessian_values(p.pattern, a, b, p.graph.poses.information, self._weights)
+            pos, val = self._kind_parts(kind_hessian, with_errors=False)
+            if pos.size:
+                h += np.bincount(pos, val, minlength=nnz + 1)[:-1]
+            self._h_data = h
+        return self._h_data, self.gradient()
+
+    def _kind_parts(self, fn, with_errors: bool) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+        if not self._linearized:  # errors were computed with the chi2; Jacobians on use
+            self._terms = self.problem.kind_terms(self.poses, self.points, jacobians=True)
+            self._linearized = True
+        pos, val = [np.zeros(0, np.int64)], [np.zeros(0)]
+        for terms, where in zip(self._terms, self.problem.kinds, strict=True):
+            if terms is None:
+                continue
+            errors, jacobians, info = terms
+            args = (where, jacobians, info, errors) if with_errors else (where, jacobians, info)
+            p, v = fn(*args)
+            pos.append(p)
+            val.append(v)
+        return np.concatenate(pos), np.concatenate(val)
