@@ -28,8 +28,8 @@ names: note ``EDGE_SE3_XYZ_PRIOR``), ``vertex_point_xy.cpp``, ``vertex_pointxyz.
 ``parameter_se3_offset.cpp`` (field order; errors and Jacobians are in
 :mod:`graph_slam_backend.solver.point_factors` and ``prior_factors``).
 
-Missing vertices (GTSAM's landmark files have none): a pose without a ``VERTEX`` line
-starts at the composition of the pose-pose measurements along a spanning tree from the
+Missing vertices (GTSAM's landmark files have none): in a file without any pose vertex
+line, every pose starts at the composition of the pose-pose measurements along a spanning tree from the
 smallest pose id (at the origin), as GTSAM's ``readG2o`` initialises an odometry chain; a
 point without one starts where its first observation puts it (``X P z``, g2o's
 ``initialEstimate``). Written back, every vertex is written; a point id that repeats a
@@ -86,7 +86,10 @@ def _spanning_poses(dim: int, ids: np.ndarray, edges: np.ndarray, z: np.ndarray
 
 
 def _vertex_lines(dim: int, rows: FactorRows, pose_lines: list[str]) -> list[str]:
-    """Return ``VERTEX`` lines for the poses that factors name but no vertex line defines."""
+    """Return ``VERTEX`` lines for the poses of a file that has none (else nothing).
+
+    A file that defines some poses and names another is left to fail on the unknown pose.
+    """
     vtag, etag = ("VERTEX_SE2", "EDGE_SE2") if dim == 2 else ("VERTEX_SE3:QUAT",
                                                                "EDGE_SE3:QUAT")
     defined, edges, meas = set(), [], []
@@ -102,9 +105,8 @@ def _vertex_lines(dim: int, rows: FactorRows, pose_lines: list[str]) -> list[str
     missing = sorted(named - defined)
     if not missing:
         return []
-    if defined:
-        LOG.warning("g2o: %d poses have no vertex line; started from the measurements",
-                    len(missing))
+    if defined:  # a g2o file that defines its vertices: a missing one is an error
+        return []
     ids = np.array(sorted(named), np.int64)
     z = np.array(meas, float).reshape(-1, p)
     if dim == 3 and z.shape[0]:

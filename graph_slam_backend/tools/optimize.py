@@ -7,6 +7,11 @@ also ``python -m graph_slam_backend.optimize`` and ``ros2 run graph_slam_backend
 A file ending in ``.graph`` is TORO (:mod:`graph_slam_backend.io.toro`: ``VERTEX2``/``EDGE2``,
 ``VERTEX3``/``EDGE3``), any other g2o (:mod:`graph_slam_backend.io.g2o`), for the input and
 for ``-o`` alike, so ``optimize in.graph -o out.g2o`` converts as it optimizes.
+A g2o file with points or priors (``VERTEX_XY``/``EDGE_SE2_XY``, ``VERTEX_TRACKXYZ``/
+``EDGE_SE3_TRACKXYZ``/``PARAMS_SE3OFFSET``, ``EDGE_PRIOR_SE2``, ``EDGE_PRIOR_SE2_XY``,
+``EDGE_SE3_PRIOR``, ``EDGE_SE3_XYZ_PRIOR``, GTSAM's ``LANDMARK2``;
+:mod:`graph_slam_backend.io.g2o_factors`) is read as a factor graph, optimized from its
+estimate (missing vertices started from the measurements) and written back as g2o.
 Edges between consecutive vertex ids are odometry, all others loop closures. With wrong loop
 closures in the file, ``--robust`` runs
 :func:`graph_slam_backend.solver.robust_pipeline.optimize_robust`
@@ -20,8 +25,16 @@ import json
 import logging
 import sys
 
+from pathlib import Path
+
+from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport, read_g2o, write_g2o
+from graph_slam_backend.io.g2o_factors import (
+    has_factor_tags,
+    read_factor_graph,
+    write_factor_graph,
+)
 from graph_slam_backend.io.toro import read_toro, write_toro
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
@@ -80,14 +93,27 @@ def _kernel(text: str) -> RobustKernel:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
+def summary(graph: PoseGraph | FactorGraph, result: OptimizationResult, report: G2oReport,
             rejected: int | None = None) -> dict:
-    """Return the JSON summary of a run (``rejected``: loop closures dropped by --robust)."""
+    """Return the JSON summary of a run (``rejected``: loop closures dropped by --robust).
+
+    For a factor graph ``vertices`` counts poses and points, ``edges`` every factor, and
+    ``factors`` gives the count per kind.
+    """
+    extra = {}
+    if isinstance(graph, FactorGraph):
+        extra = {"points": graph.num_points, "undetermined_points": result.undetermined_points,
+                 "factors": {"pose_pose": graph.poses.num_edges,
+                             "observations": graph.observations.count,
+                             "pose_priors": graph.pose_priors.count,
+                             "position_priors": graph.position_priors.count}}
+    poses = graph.poses if isinstance(graph, FactorGraph) else graph
     return {
         "rejected_loop_closures": rejected,
-        "vertices": graph.num_poses,
-        "edges": graph.num_edges,
-        "dimension": graph.dim,
+        "vertices": poses.num_poses + (graph.num_points if extra else 0),
+        "edges": graph.num_factors if extra else poses.num_edges,
+        "dimension": poses.dim,
+        **extra,
         "iterations": result.iterations,
         "chi2_initial": result.chi2_initial,
         "chi2_final": result.chi2_final,
@@ -103,6 +129,36 @@ def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
     }
 
 
+def _config(args: argparse.Namespace) -> SolverConfig:
+    tolerance = {} if args.relative_tolerance is None else {
+        "relative_tolerance": args.relative_tolerance}
+    return SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
+                        initialization=args.initialization, linear_solver=args.linear_solver,
+                        kernels=RobustKernels(args.odometry_kernel, args.loop_kernel),
+                        **tolerance)
+
+
+def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
+                           report: G2oReport) -> int:
+    """Optimize a graph with points or priors (``--robust`` and TORO output take poses only)."""
+    if args.robust or (args.output and is_toro(args.output)):
+        what = "--robust" if args.robust else "a TORO output"
+        print(f"optimize: {args.input}: {what} takes a pose graph; this file has points or "
+              "priors", file=sys.stderr)
+        return 2
+    result = optimize(graph, _config(args))
+    if args.output:
+        write_factor_graph(graph.with_estimate(result.poses, result.points), args.output)
+    if args.json:
+        print(json.dumps(summary(graph, result, report)))
+    else:
+        print(f"{args.input}: {graph.poses.num_poses} poses, {graph.num_points} points, "
+              f"{graph.num_factors} factors, {result.status} after {result.iterations} "
+              f"iterations ({result.algorithm}, {result.linear_solver}), chi2 "
+              f"{result.chi2_initial:.6g} -> {result.chi2_final:.10g} in {result.time_s:.3f} s")
+    return 0 if result.status in ("converged", "max_iterations") else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command; return the exit status (0 converged, 1 not converged, 2 bad input)."""
     args = build_parser().parse_args(argv)
@@ -114,16 +170,15 @@ def main(argv: list[str] | None = None) -> int:
     report = G2oReport()
     try:
         read = read_toro if is_toro(args.input) else read_g2o
+        if not is_toro(args.input) and has_factor_tags(Path(args.input).read_text()):
+            read = read_factor_graph
         graph = read(args.input, report, indefinite=args.indefinite_information)
-    except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, never a traceback
+    except (OSError, G2oParseError, GraphError, UnicodeDecodeError) as exc:  # bad input
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
-    tolerance = {} if args.relative_tolerance is None else {
-        "relative_tolerance": args.relative_tolerance}
-    config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
-                          initialization=args.initialization, linear_solver=args.linear_solver,
-                          kernels=RobustKernels(args.odometry_kernel, args.loop_kernel),
-                          **tolerance)
+    if isinstance(graph, FactorGraph):
+        return _optimize_factor_graph(args, graph, report)
+    config = _config(args)
     rejected = None
     if args.robust:
         robust = optimize_robust(graph, config)
