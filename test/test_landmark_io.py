@@ -12,8 +12,8 @@ import json
 
 import numpy as np
 import pytest
-
 from factor_graphs import make_graph
+
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport
 from graph_slam_backend.io.g2o_factors import (
     format_factor_graph,

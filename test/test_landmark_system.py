@@ -12,9 +12,9 @@ import logging
 
 import numpy as np
 import pytest
+from factor_graphs import group_of, make_graph
 from scipy.optimize import least_squares
 
-from factor_graphs import group_of, make_graph
 from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.solver.factor_linearization import FactorProblem, factor_gauge
 from graph_slam_backend.solver.kernels import RobustKernels

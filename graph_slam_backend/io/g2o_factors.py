@@ -29,11 +29,13 @@ names: note ``EDGE_SE3_XYZ_PRIOR``), ``vertex_point_xy.cpp``, ``vertex_pointxyz.
 :mod:`graph_slam_backend.solver.point_factors` and ``prior_factors``).
 
 Missing vertices (GTSAM's landmark files have none): in a file without any pose vertex
-line, every pose starts at the composition of the pose-pose measurements along a spanning tree from the
-smallest pose id (at the origin), as GTSAM's ``readG2o`` initialises an odometry chain; a
-point without one starts where its first observation puts it (``X P z``, g2o's
-``initialEstimate``). Written back, every vertex is written; a point id that repeats a
-pose id (``LANDMARK2``) is written as ``id + max pose id + 1``, since g2o has one id space.
+line, every pose starts at the composition of the pose-pose measurements along a
+breadth-first spanning tree from the smallest pose id, which starts at the origin (GTSAM's
+``load2D`` composes the same way, in file order: the same on an odometry chain); a point
+without a vertex line starts where its first observation puts it (``X P z``, g2o's
+``initialEstimate``). A file that defines some pose vertices and names another pose is an
+error. Written back, every vertex is written; a point id that repeats a pose id
+(``LANDMARK2``) is written as ``id + max pose id + 1``, since g2o has one id space.
 """
 
 from __future__ import annotations

@@ -24,7 +24,6 @@ import argparse
 import json
 import logging
 import sys
-
 from pathlib import Path
 
 from graph_slam_backend.graph.factor_graph import FactorGraph
