@@ -26,8 +26,7 @@ from graph_slam_backend.solver.factor_system import (
     KindPositions,
     VariableLayout,
     factor_pattern,
-    kind_gradient,
-    kind_hessian,
+    kind_blocks,
     variable_layout,
 )
 from graph_slam_backend.solver.linear_system import (
@@ -93,6 +92,16 @@ class FactorProblem:
     kinds: list[KindPositions]
     ordering: np.ndarray
     undetermined: int
+    kind_hessian_position: np.ndarray = None  # type: ignore[assignment]
+    kind_gradient_position: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        """Concatenate the positions of the kinds that have factors, in kind order."""
+        used = [k for k in self.kinds if k.hessian.shape[0]]
+        self.kind_hessian_position = np.concatenate(
+            [k.hessian.reshape(-1) for k in used] + [np.zeros(0, np.int64)])
+        self.kind_gradient_position = np.concatenate(
+            [k.gradient.reshape(-1) for k in used] + [np.zeros(0, np.int64)])
 
     @classmethod
     def build(cls, graph: FactorGraph, objective: Objective) -> FactorProblem:
@@ -174,6 +183,8 @@ class FactorLinearization:
         self._gradient: np.ndarray | None = None
         self._h_data: np.ndarray | None = None
         self._ab: tuple[np.ndarray, np.ndarray] | None = None
+        self._kind_h: np.ndarray | float | None = None
+        self._kind_g: np.ndarray | float = 0.0
 
     def _edge_jacobians(self) -> tuple[np.ndarray, np.ndarray]:
         if self._ab is None:
@@ -190,10 +201,7 @@ class FactorLinearization:
                 a, b = self._edge_jacobians()
                 grad += gradient_values(p.pattern, a, b, p.graph.poses.information,
                                         self.edge_errors, self._weights)
-            pos, val = self._kind_parts(kind_gradient, with_errors=True)
-            if pos.size:
-                grad += np.bincount(pos, val, minlength=p.pattern.num_vars + 1)[:-1]
-            self._gradient = grad
+            self._gradient = grad + self._kind_sums(hessian=False)
         return self._gradient
 
     def system(self) -> tuple[np.ndarray, np.ndarray]:
@@ -205,23 +213,30 @@ class FactorLinearization:
             if p.graph.poses.num_edges:
                 a, b = self._edge_jacobians()
                 h += hessian_values(p.pattern, a, b, p.graph.poses.information, self._weights)
-            pos, val = self._kind_parts(kind_hessian, with_errors=False)
-            if pos.size:
-                h += np.bincount(pos, val, minlength=nnz + 1)[:-1]
-            self._h_data = h
+            self._h_data = h + self._kind_sums(hessian=True)
         return self._h_data, self.gradient()
 
-    def _kind_parts(self, fn, with_errors: bool) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
-        if not self._linearized:  # errors were computed with the chi2; Jacobians on use
-            self._terms = self.problem.kind_terms(self.poses, self.points, jacobians=True)
-            self._linearized = True
-        pos, val = [np.zeros(0, np.int64)], [np.zeros(0)]
-        for terms, where in zip(self._terms, self.problem.kinds, strict=True):
-            if terms is None:
-                continue
-            errors, jacobians, info = terms
-            args = (where, jacobians, info, errors) if with_errors else (where, jacobians, info)
-            p, v = fn(*args)
-            pos.append(p)
-            val.append(v)
-        return np.concatenate(pos), np.concatenate(val)
+    def _kind_sums(self, hessian: bool) -> np.ndarray | float:
+        """Return the other kinds' blocks summed into ``H``'s data or ``b`` (0 if none).
+
+        ``H`` and ``b`` are built together the first time either is asked for.
+        """
+        if self._kind_h is None:
+            if not self._linearized:  # the errors came with the chi2; Jacobians on use
+                self._terms = self.problem.kind_terms(self.poses, self.points, True)
+                self._linearized = True
+            h_vals, g_vals = [], []
+            for terms in self._terms:
+                if terms is not None:
+                    h, g = kind_blocks(terms[1], terms[2], terms[0])
+                    h_vals.append(h.reshape(-1))
+                    g_vals.append(g.reshape(-1))
+            p = self.problem
+            if not h_vals:
+                self._kind_h, self._kind_g = 0.0, 0.0
+            else:
+                self._kind_h = np.bincount(p.kind_hessian_position, np.concatenate(h_vals),
+                                           minlength=p.pattern.nnz + 1)[:-1]
+                self._kind_g = np.bincount(p.kind_gradient_position, np.concatenate(g_vals),
+                                           minlength=p.pattern.num_vars + 1)[:-1]
+        return self._kind_h if hessian else self._kind_g

@@ -92,14 +92,15 @@ class FactorSlots:
 
 @dataclass(frozen=True)
 class KindPositions:
-    """Where one factor kind's blocks go.
+    """Where one factor kind's blocks go, its slots' variables side by side (``s`` wide).
 
-    Per slot pair ``(a, b)``, ``(K, da, db)`` positions in the CSC data (``nnz`` if dropped);
-    per slot, ``(K, da)`` positions in ``b`` (``num_vars`` if dropped).
+    ``hessian``: ``(K, s, s)`` positions of ``J^T W J`` in the CSC data (``nnz`` if
+    dropped); ``gradient``: ``(K, s)`` positions of ``J^T W e`` in ``b`` (``num_vars`` if
+    dropped), ``J = [J_slot0, J_slot1, ...]``.
     """
 
-    hessian: dict[tuple[int, int], np.ndarray]
-    gradient: tuple[np.ndarray, ...]
+    hessian: np.ndarray
+    gradient: np.ndarray
 
 
 def _node_pairs(edge_i: np.ndarray, edge_j: np.ndarray, kinds: list[FactorSlots]
@@ -213,10 +214,15 @@ def _kind_positions(layout: VariableLayout, kinds: list[FactorSlots],
                     kind_pairs: list, positions: list) -> list[KindPositions]:
     out, at = [], 0
     for kind, pairs in zip(kinds, kind_pairs, strict=True):
-        hessian = {pair: positions[at + idx] for idx, pair in enumerate(pairs)}
+        sizes = [int(layout.size[nodes[0]]) if nodes.size else 0 for nodes in kind.nodes]
+        first = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        count = kind.nodes[0].shape[0]
+        hessian = np.empty((count, first[-1], first[-1]), np.int64)
+        for idx, (a, b) in enumerate(pairs):
+            hessian[:, first[a]:first[a + 1], first[b]:first[b + 1]] = positions[at + idx]
         at += len(pairs)
-        out.append(KindPositions(hessian, tuple(_scalars(layout, nodes)
-                                                for nodes in kind.nodes)))
+        gradient = np.concatenate([_scalars(layout, nodes) for nodes in kind.nodes], 1)
+        out.append(KindPositions(hessian, gradient))
     return out
 
 
@@ -240,21 +246,11 @@ def _scalar_order(layout: VariableLayout, edge_i: np.ndarray, edge_j: np.ndarray
     return np.repeat(starts, sizes) + offsets
 
 
-def kind_hessian(positions: KindPositions, jacobians: tuple[np.ndarray, ...],
-                 omega: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(positions, values)`` of one kind's ``J_a^T W J_b`` blocks, flattened."""
-    weighted = [np.swapaxes(j, 1, 2) @ omega for j in jacobians]  # J_a^T W
-    pos, val = [], []
-    for (a, b), where in positions.hessian.items():
-        pos.append(where.reshape(-1))
-        val.append((weighted[a] @ jacobians[b]).reshape(-1))
-    return np.concatenate(pos), np.concatenate(val)
-
-
-def kind_gradient(positions: KindPositions, jacobians: tuple[np.ndarray, ...],
-                  omega: np.ndarray, errors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(positions, values)`` of one kind's ``J_a^T W e`` blocks, flattened."""
-    w_e = omega @ errors[:, :, None]
-    pos = [where.reshape(-1) for where in positions.gradient]
-    val = [(np.swapaxes(j, 1, 2) @ w_e).reshape(-1) for j in jacobians]
-    return np.concatenate(pos), np.concatenate(val)
+def kind_blocks(jacobians: tuple[np.ndarray, ...], omega: np.ndarray, errors: np.ndarray,
+                gradient_only: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
+    """Return one kind's ``J^T W J`` ``(K, s, s)`` (unless ``gradient_only``) and
+    ``J^T W e`` ``(K, s)``, ``J`` its slots' Jacobians side by side."""
+    j = jacobians[0] if len(jacobians) == 1 else np.concatenate(jacobians, 2)
+    jt_w = np.swapaxes(j, 1, 2) @ omega
+    grad = (jt_w @ errors[:, :, None])[..., 0]
+    return (None if gradient_only else jt_w @ j), grad

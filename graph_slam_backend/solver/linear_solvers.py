@@ -37,13 +37,16 @@ class SparseCholesky:
     name = "abstract"
 
     def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None,
-                complex_values: bool = False) -> None:  # pragma: no cover - interface
+                complex_values: bool = False, supernodal: bool | None = True
+                ) -> None:  # pragma: no cover - interface
         """Compute the symbolic structure for this pattern.
 
         ``ordering`` is a fill-reducing permutation of the variables (``ordering[k]`` is
         eliminated ``k``-th, see :mod:`graph_slam_backend.solver.ordering`); without it the
         back-end computes its own. With ``complex_values`` the values (and right sides)
-        are complex and the matrix Hermitian.
+        are complex and the matrix Hermitian. ``supernodal`` (CHOLMOD only): ``True`` a
+        supernodal factorization, ``None`` CHOLMOD's choice by the flops per nonzero (it
+        takes the simplicial one for small, sparse factors).
         """
         raise NotImplementedError
 
@@ -62,7 +65,7 @@ class ScipyCholesky(SparseCholesky):
     name = "scipy"
 
     def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None,
-                complex_values: bool = False) -> None:
+                complex_values: bool = False, supernodal: bool | None = True) -> None:
         """Use ``ordering`` (else compute a minimum-degree one) and the map that applies it."""
         n = pattern.num_vars
         self._n = n
@@ -121,7 +124,7 @@ class CholmodCholesky(SparseCholesky):
         self._cholmod = cvxopt.cholmod
 
     def analyze(self, pattern: SparsityPattern, ordering: np.ndarray | None = None,
-                complex_values: bool = False) -> None:
+                complex_values: bool = False, supernodal: bool | None = True) -> None:
         """Build the cvxopt matrix of the lower triangle once and run the symbolic analysis.
 
         The lower triangle's CSC arrays go straight into a cvxopt matrix
@@ -151,7 +154,7 @@ class CholmodCholesky(SparseCholesky):
         else:
             self._matrix, self._values = made
         options = self._cholmod.options
-        options["supernodal"] = 2
+        options["supernodal"] = 2 if supernodal else 1
         if ordering is None:
             self._factor = self._cholmod.symbolic(self._matrix, uplo="L")
             return

@@ -259,7 +259,7 @@ class Optimizer:
         start = time.perf_counter()
         problem = FactorProblem.build(graph, Objective(graph.poses, config.kernels,
                                                        edge_weights))
-        self._solver.analyze(problem.pattern, problem.ordering)
+        self._solver.analyze(problem.pattern, problem.ordering, supernodal=None)
         current = problem.start()
         run = _Iterations(problem.objective, problem.pattern, self._solver, config, problem)
         status, message = run.iterate(current)
