@@ -246,11 +246,12 @@ def _scalar_order(layout: VariableLayout, edge_i: np.ndarray, edge_j: np.ndarray
     return np.repeat(starts, sizes) + offsets
 
 
-def kind_blocks(jacobians: tuple[np.ndarray, ...], omega: np.ndarray, errors: np.ndarray,
-                gradient_only: bool = False) -> tuple[np.ndarray | None, np.ndarray]:
-    """Return one kind's ``J^T W J`` ``(K, s, s)`` (unless ``gradient_only``) and
-    ``J^T W e`` ``(K, s)``, ``J`` its slots' Jacobians side by side."""
+def kind_blocks(jacobians: tuple[np.ndarray, ...], omega: np.ndarray, errors: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Return one kind's ``J^T W J`` ``(K, s, s)`` and ``J^T W e`` ``(K, s)``.
+
+    ``J`` is its slots' Jacobians side by side (the layout of :class:`KindPositions`).
+    """
     j = jacobians[0] if len(jacobians) == 1 else np.concatenate(jacobians, 2)
     jt_w = np.swapaxes(j, 1, 2) @ omega
-    grad = (jt_w @ errors[:, :, None])[..., 0]
-    return (None if gradient_only else jt_w @ j), grad
+    return jt_w @ j, (jt_w @ errors[:, :, None])[..., 0]
