@@ -154,7 +154,7 @@ def test_cli_optimizes_and_writes_a_factor_graph(tmp_path, capsys) -> None:  # n
     assert summary["factors"]["observations"] == 48
     written = read_factor_graph(out)
     assert optimize(written).chi2_initial == pytest.approx(summary["chi2_final"], rel=1e-12)
-    assert main([str(src), "--robust"]) == 2
+    assert main([str(src), "-o", str(tmp_path / "out.graph")]) == 2
     assert "takes a pose graph" in capsys.readouterr().err
 
 

@@ -229,12 +229,33 @@ class FactorGraph:
         if pose.size and (pose.min() < 0 or pose.max() >= self.poses.num_poses):
             raise GraphError("a factor refers to an unknown pose")
 
+    def without(self, loop_closures: np.ndarray | None = None,
+                pose_priors: np.ndarray | None = None,
+                position_priors: np.ndarray | None = None) -> FactorGraph:
+        """Return a copy without the given pose-pose edges and priors (indices)."""
+        graph = self.poses.copy()
+        if loop_closures is not None and len(loop_closures):
+            graph.remove_edges(np.asarray(loop_closures, np.int64))
+        kinds = {}
+        for name, drop in (("pose_priors", pose_priors), ("position_priors", position_priors)):
+            kind = getattr(self, name)
+            keep = np.ones(kind.count, bool)
+            if drop is not None:
+                keep[np.asarray(drop, np.int64)] = False
+            kinds[name] = _rows(kind, keep)
+        return replace(self, poses=graph, points=self.points.copy(), **kinds)
+
     def with_estimate(self, poses: np.ndarray, points: np.ndarray | None = None) -> FactorGraph:
         """Return a copy holding another estimate (factors shared, not copied)."""
         graph = self.poses.copy()
         graph.set_poses(poses)
         return replace(self, poses=graph,
                        points=self.points.copy() if points is None else np.asarray(points))
+
+
+def _rows(kind, keep: np.ndarray):  # noqa: ANN001, ANN202 - any of the factor kinds
+    """Return the rows of a factor kind where ``keep`` holds."""
+    return type(kind)(*(getattr(kind, f)[keep] for f in kind.__dataclass_fields__))
 
 
 def _concat(old, new):  # noqa: ANN001, ANN202 - any of the factor kinds

@@ -15,9 +15,14 @@ The tags read and written, field for field (nothing else is read; no other tag i
   reader takes any number of ids per line, as this one does).
 
 An edge measures ``X_id1^-1 X_id2``.  Lines whose first word starts with ``#`` are
-comments; any other tag (g2o has many more: ``VERTEX_XY``, ``EDGE_SE2_XY``,
-``PARAMS_SE3OFFSET``, ...) is skipped, counted and reported (a warning through
-:mod:`logging` and in :attr:`G2oReport.unknown_tags`).  Malformed lines raise
+comments; any other tag is skipped, counted and reported here (a warning through
+:mod:`logging` and in :attr:`G2oReport.unknown_tags`).  The point and prior tags
+(``VERTEX_XY``, ``EDGE_SE2_XY``, ``VERTEX_TRACKXYZ``, ``EDGE_SE3_TRACKXYZ``,
+``PARAMS_SE3OFFSET``, ``EDGE_PRIOR_SE2``, ``EDGE_PRIOR_SE2_XY``, ``EDGE_SE3_PRIOR``,
+``EDGE_SE3_XYZ_PRIOR``, and GTSAM's ``LANDMARK2``) are read and written by
+:mod:`graph_slam_backend.io.g2o_factors` into a
+:class:`~graph_slam_backend.graph.factor_graph.FactorGraph`; ``optimize`` takes that reader
+when a file holds any of them.  Malformed lines raise
 :class:`G2oParseError` naming the line.  Checked against RainerKuemmerle/g2o:
 ``types_slam2d.cpp``/``types_slam3d.cpp`` (tag names), ``vertex_se2.cpp``,
 ``edge_se2.cpp``, ``vertex_se3.cpp``, ``edge_se3.cpp`` (field order; the measurement,

@@ -6,7 +6,9 @@ factor kinds beside the pose-pose edges: the same interface (``chi2``, ``system(
 :mod:`graph_slam_backend.solver.optimizer` runs on it unchanged. The pose-pose edges go
 through the pose graph's own error, Jacobian and fill code (robust kernels and fixed edge
 weights apply to them as in a pose graph); each other kind adds its blocks
-(:mod:`graph_slam_backend.solver.factor_system`). Those kinds are plain least squares.
+(:mod:`graph_slam_backend.solver.factor_system`). The pose and position priors take the
+kernel ``kernels.priors`` and fixed per-prior weights (IRLS as for the edges: cost
+``w rho(s)``, information scaled by ``w rho'(s)``); the observations are least squares.
 
 :class:`FactorProblem` is the structure (gauge, layout, pattern) of one graph; it is built
 once and every linearization refers to it.
@@ -94,6 +96,8 @@ class FactorProblem:
     undetermined: int
     kind_hessian_position: np.ndarray = None  # type: ignore[assignment]
     kind_gradient_position: np.ndarray = None  # type: ignore[assignment]
+    #: Fixed weights of the pose priors and of the position priors (``None``: all 1).
+    prior_weights: tuple = (None, None)
 
     def __post_init__(self) -> None:
         """Concatenate the positions of the kinds that have factors, in kind order."""
@@ -104,8 +108,12 @@ class FactorProblem:
             [k.gradient.reshape(-1) for k in used] + [np.zeros(0, np.int64)])
 
     @classmethod
-    def build(cls, graph: FactorGraph, objective: Objective) -> FactorProblem:
-        """Compute the structure; points that cannot be determined are held and reported."""
+    def build(cls, graph: FactorGraph, objective: Objective,
+              prior_weights: tuple = (None, None)) -> FactorProblem:
+        """Compute the structure; points that cannot be determined are held and reported.
+
+        ``prior_weights``: fixed weights of the pose priors and of the position priors.
+        """
         held = undetermined_points(graph)
         if held.any():
             LOG.warning("%d of %d points cannot be determined by their observations; held "
@@ -121,7 +129,26 @@ class FactorProblem:
                  FactorSlots((layout.pose_node(xp.pose),))]
         pattern, kinds, ordering = factor_pattern(layout, graph.poses.edge_i,
                                                   graph.poses.edge_j, slots)
-        return cls(graph, objective, layout, pattern, kinds, ordering, int(held.sum()))
+        return cls(graph, objective, layout, pattern, kinds, ordering, int(held.sum()),
+                   prior_weights=tuple(None if w is None else np.asarray(w, float)
+                                       for w in prior_weights))
+
+    def kind_costs(self, terms: list) -> tuple[float, list]:
+        """Return the other kinds' objective and per-factor IRLS weights (``None``: 1)."""
+        total, weights = 0.0, [None, None, None]
+        kernel = self.objective.kernels.priors
+        for index, kind in enumerate(terms):
+            if kind is None:
+                continue
+            s = weighted_squares(kind[0], kind[2])
+            fixed = self.prior_weights[index - 1] if index else None
+            if index and kernel.name != "none":
+                s, w = kernel.cost_and_weight(s)
+                weights[index] = w if fixed is None else w * fixed
+            elif fixed is not None:
+                weights[index] = fixed
+            total += float(np.sum(s if fixed is None else s * fixed))
+        return total, weights
 
     def residual_count(self) -> int:
         """Return the number of scalar residuals of every factor."""
@@ -176,10 +203,8 @@ class FactorLinearization:
         chi2, self._weights = problem.objective.evaluate(self.edge_errors)
         self._terms = problem.kind_terms(poses, points, jacobians=False)
         self._linearized = False
-        for terms in self._terms:
-            if terms is not None:
-                chi2 += float(np.sum(weighted_squares(terms[0], terms[2])))
-        self.chi2 = chi2
+        kinds, self._kind_weights = problem.kind_costs(self._terms)
+        self.chi2 = chi2 + kinds
         self._gradient: np.ndarray | None = None
         self._h_data: np.ndarray | None = None
         self._ab: tuple[np.ndarray, np.ndarray] | None = None
@@ -226,9 +251,10 @@ class FactorLinearization:
                 self._terms = self.problem.kind_terms(self.poses, self.points, True)
                 self._linearized = True
             h_vals, g_vals = [], []
-            for terms in self._terms:
+            for terms, weight in zip(self._terms, self._kind_weights, strict=True):
                 if terms is not None:
-                    h, g = kind_blocks(terms[1], terms[2], terms[0])
+                    omega = terms[2] if weight is None else terms[2] * weight[:, None, None]
+                    h, g = kind_blocks(terms[1], omega, terms[0])
                     h_vals.append(h.reshape(-1))
                     g_vals.append(g.reshape(-1))
             p = self.problem

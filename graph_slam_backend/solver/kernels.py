@@ -67,14 +67,20 @@ class RobustKernel:
 
 @dataclass(frozen=True)
 class RobustKernels:
-    """Which kernel applies to which edge kind (default: none for both)."""
+    """Which kernel applies to which edge kind (default: none for all).
+
+    ``priors`` applies to the pose and position priors of a factor graph
+    (:mod:`graph_slam_backend.solver.factor_linearization`); :attr:`active` and
+    :meth:`cost_and_weight` are about the pose-pose edges.
+    """
 
     odometry: RobustKernel = RobustKernel()
     loop_closure: RobustKernel = RobustKernel()
+    priors: RobustKernel = RobustKernel()
 
     @property
     def active(self) -> bool:
-        """Whether any kernel other than least squares is set."""
+        """Whether any kernel other than least squares is set on the pose-pose edges."""
         return self.odometry.name != "none" or self.loop_closure.name != "none"
 
     def cost_and_weight(self, s: np.ndarray, kind: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -250,7 +250,7 @@ class Optimizer:
         return self._cached
 
     def _optimize_factors(self, graph: FactorGraph, edge_weights: np.ndarray | None,
-                          config: SolverConfig) -> OptimizationResult:
+                          config: SolverConfig, prior_weights: tuple) -> OptimizationResult:
         """Optimize a graph with points or priors: the same iterations, its own system.
 
         The structure is built for this call (the caller's estimate starts it; no chordal
@@ -258,7 +258,7 @@ class Optimizer:
         """
         start = time.perf_counter()
         problem = FactorProblem.build(graph, Objective(graph.poses, config.kernels,
-                                                       edge_weights))
+                                                       edge_weights), prior_weights)
         self._solver.analyze(problem.pattern, problem.ordering, supernodal=None)
         current = problem.start()
         run = _Iterations(problem.objective, problem.pattern, self._solver, config, problem)
@@ -283,12 +283,16 @@ class Optimizer:
             return None
 
     def optimize(self, graph: PoseGraph | FactorGraph, edge_weights: np.ndarray | None = None,
-                 config: SolverConfig | None = None) -> OptimizationResult:
-        """Optimize ``graph`` (see :func:`optimize`); ``config`` overrides this one's."""
+                 config: SolverConfig | None = None, prior_weights: tuple = (None, None)
+                 ) -> OptimizationResult:
+        """Optimize ``graph`` (see :func:`optimize`); ``config`` overrides this one's.
+
+        ``prior_weights``: fixed weights of a factor graph's pose and position priors.
+        """
         config = config or self.config
         if isinstance(graph, FactorGraph):
             if not graph.pose_only:
-                return self._optimize_factors(graph, edge_weights, config)
+                return self._optimize_factors(graph, edge_weights, config, prior_weights)
             result = self.optimize(graph.poses, edge_weights, config)
             result.points = graph.points.copy()
             return result

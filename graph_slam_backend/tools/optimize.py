@@ -11,7 +11,10 @@ A g2o file with points or priors (``VERTEX_XY``/``EDGE_SE2_XY``, ``VERTEX_TRACKX
 ``EDGE_SE3_TRACKXYZ``/``PARAMS_SE3OFFSET``, ``EDGE_PRIOR_SE2``, ``EDGE_PRIOR_SE2_XY``,
 ``EDGE_SE3_PRIOR``, ``EDGE_SE3_XYZ_PRIOR``, GTSAM's ``LANDMARK2``;
 :mod:`graph_slam_backend.io.g2o_factors`) is read as a factor graph, optimized from its
-estimate (missing vertices started from the measurements) and written back as g2o.
+estimate (missing vertices started from the measurements) and written back as g2o; with
+``--robust`` its loop closures and priors (position fixes) may be wrong
+(:func:`graph_slam_backend.solver.robust_priors.optimize_robust_factors`), and the dropped
+ones are left out of the output.
 Edges between consecutive vertex ids are odometry, all others loop closures. With wrong loop
 closures in the file, ``--robust`` runs
 :func:`graph_slam_backend.solver.robust_pipeline.optimize_robust`
@@ -39,6 +42,7 @@ from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
 from graph_slam_backend.solver.process_setup import prepare_solver_process
 from graph_slam_backend.solver.robust_pipeline import optimize_robust
+from graph_slam_backend.solver.robust_priors import optimize_robust_factors
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,17 +143,30 @@ def _config(args: argparse.Namespace) -> SolverConfig:
 
 def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
                            report: G2oReport) -> int:
-    """Optimize a graph with points or priors (``--robust`` and TORO output take poses only)."""
-    if args.robust or (args.output and is_toro(args.output)):
-        what = "--robust" if args.robust else "a TORO output"
-        print(f"optimize: {args.input}: {what} takes a pose graph; this file has points or "
-              "priors", file=sys.stderr)
+    """Optimize a graph with points or priors (a TORO output takes poses only)."""
+    if args.output and is_toro(args.output):
+        print(f"optimize: {args.input}: a TORO output takes a pose graph; this file has points "
+              "or priors", file=sys.stderr)
         return 2
-    result = optimize(graph, _config(args))
+    rejected: dict = {}
+    if args.robust:
+        robust = optimize_robust_factors(graph, _config(args))
+        result, rejected = robust.final, robust.rejected
+        result.time_s = robust.time_s
+    else:
+        result = optimize(graph, _config(args))
     if args.output:
-        write_factor_graph(graph.with_estimate(result.poses, result.points), args.output)
+        out = graph.without(rejected.get("loop_closures"), rejected.get("pose_priors"),
+                            rejected.get("position_priors"))
+        write_factor_graph(out.with_estimate(result.poses, result.points), args.output)
     if args.json:
-        print(json.dumps(summary(graph, result, report)))
+        info = summary(graph, result, report, len(rejected.get("loop_closures", ())))
+        if args.robust:
+            info["rejected_pose_priors"] = int(rejected["pose_priors"].size)
+            info["rejected_position_priors"] = int(rejected["position_priors"].size)
+        else:
+            info["rejected_loop_closures"] = None
+        print(json.dumps(info))
     else:
         print(f"{args.input}: {graph.poses.num_poses} poses, {graph.num_points} points, "
               f"{graph.num_factors} factors, {result.status} after {result.iterations} "
