@@ -48,6 +48,7 @@ import numpy as np
 
 from graph_slam_backend.geometry import se2, se3
 from graph_slam_backend.graph.factor_graph import IDENTITY_OFFSET, FactorGraph
+from graph_slam_backend.graph.pose_graph import PoseGraph
 from graph_slam_backend.io.atomic_file import atomic_write_text
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport, format_g2o, parse_g2o
 from graph_slam_backend.io.g2o_rows import FACTOR_TAGS, FactorRows, collect_rows, upper
@@ -154,6 +155,23 @@ def read_factor_graph(path: str | os.PathLike, report: G2oReport | None = None,
     return graph
 
 
+def read_g2o_graph(path: str | os.PathLike, report: G2oReport | None = None,
+                   indefinite: str = "repair") -> PoseGraph | FactorGraph:
+    """Read a g2o file once, as the kind of graph it holds.
+
+    A :class:`FactorGraph` when it has points or priors, else the :class:`PoseGraph` of
+    :func:`graph_slam_backend.io.g2o.read_g2o`.
+    """
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as exc:
+        raise G2oParseError(f"{path} is not a text file: {exc}") from None
+    graph, seen = (parse_factor_graph if has_factor_tags(text) else parse_g2o)(text, indefinite)
+    if report is not None:
+        report.__dict__.update(seen.__dict__)
+    return graph
+
+
 def _written_point_ids(graph: FactorGraph) -> np.ndarray:
     ids = graph.point_ids
     pose_ids = graph.poses.vertex_ids
@@ -207,4 +225,4 @@ def write_factor_graph(graph: FactorGraph, path: str | os.PathLike) -> None:
 
 
 __all__ = ["IDENTITY_OFFSET", "format_factor_graph", "has_factor_tags", "parse_factor_graph",
-           "read_factor_graph", "write_factor_graph"]
+           "read_factor_graph", "read_g2o_graph", "write_factor_graph"]

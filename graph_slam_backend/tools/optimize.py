@@ -27,16 +27,11 @@ import argparse
 import json
 import logging
 import sys
-from pathlib import Path
 
 from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
-from graph_slam_backend.io.g2o import G2oParseError, G2oReport, read_g2o, write_g2o
-from graph_slam_backend.io.g2o_factors import (
-    has_factor_tags,
-    read_factor_graph,
-    write_factor_graph,
-)
+from graph_slam_backend.io.g2o import G2oParseError, G2oReport, write_g2o
+from graph_slam_backend.io.g2o_factors import read_g2o_graph, write_factor_graph
 from graph_slam_backend.io.toro import read_toro, write_toro
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
@@ -185,11 +180,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = G2oReport()
     try:
-        read = read_toro if is_toro(args.input) else read_g2o
-        if not is_toro(args.input) and has_factor_tags(Path(args.input).read_text()):
-            read = read_factor_graph
+        read = read_toro if is_toro(args.input) else read_g2o_graph
         graph = read(args.input, report, indefinite=args.indefinite_information)
-    except (OSError, G2oParseError, GraphError, UnicodeDecodeError) as exc:  # bad input
+    except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, no traceback
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
     if isinstance(graph, FactorGraph):
