@@ -77,7 +77,10 @@ def undetermined_points(graph: FactorGraph) -> np.ndarray:
     if obs.count:
         _, _, j_point = observation_terms(dim, graph.poses.poses, graph.points, obs.pose,
                                           obs.point, obs.measurement, obs.offset)
-        np.add.at(block, obs.point, np.swapaxes(j_point, 1, 2) @ obs.information @ j_point)
+        own = (np.swapaxes(j_point, 1, 2) @ obs.information @ j_point).reshape(obs.count, -1)
+        for entry in range(dim * dim):  # dim^2 bincounts, not a loop over points
+            block.reshape(-1, dim * dim)[:, entry] = np.bincount(
+                obs.point, own[:, entry], minlength=graph.num_points)
     eig = np.linalg.eigvalsh(block) if graph.num_points else np.zeros((0, dim))
     top = np.maximum(eig[:, -1], 0.0) if graph.num_points else np.zeros(0)
     return ~(eig[:, 0] > UNDETERMINED_RATIO * np.maximum(top, 1e-300))
@@ -221,24 +224,27 @@ class FactorLinearization:
         """Return ``b`` over the free variables (computed on first use)."""
         if self._gradient is None:
             p = self.problem
-            grad = np.zeros(p.pattern.num_vars)
             if p.graph.poses.num_edges:
                 a, b = self._edge_jacobians()
-                grad += gradient_values(p.pattern, a, b, p.graph.poses.information,
-                                        self.edge_errors, self._weights)
-            self._gradient = grad + self._kind_sums(hessian=False)
+                grad = gradient_values(p.pattern, a, b, p.graph.poses.information,
+                                       self.edge_errors, self._weights)
+            else:
+                grad = np.zeros(p.pattern.num_vars)
+            grad += self._kind_sums(hessian=False)
+            self._gradient = grad
         return self._gradient
 
     def system(self) -> tuple[np.ndarray, np.ndarray]:
         """Return ``(H data, b)`` (computed on first use)."""
         if self._h_data is None:
             p = self.problem
-            nnz = p.pattern.nnz
-            h = np.zeros(nnz)
             if p.graph.poses.num_edges:
                 a, b = self._edge_jacobians()
-                h += hessian_values(p.pattern, a, b, p.graph.poses.information, self._weights)
-            self._h_data = h + self._kind_sums(hessian=True)
+                h = hessian_values(p.pattern, a, b, p.graph.poses.information, self._weights)
+            else:
+                h = np.zeros(p.pattern.nnz)
+            h += self._kind_sums(hessian=True)
+            self._h_data = h
         return self._h_data, self.gradient()
 
     def _kind_sums(self, hessian: bool) -> np.ndarray | float:
