@@ -10,7 +10,11 @@ import numpy as np
 import pytest
 
 from graph_slam_backend.geometry import se2, se3
-from graph_slam_backend.solver.point_factors import observation_estimate, observation_terms
+from graph_slam_backend.solver.point_factors import (
+    bearing_range_terms,
+    observation_estimate,
+    observation_terms,
+)
 from graph_slam_backend.solver.prior_factors import pose_prior_terms, position_prior_terms
 
 EPS = 1e-6
@@ -117,3 +121,28 @@ def test_position_prior_jacobians(dim: int, near_pi: bool) -> None:
     num = _numeric(lambda x: position_prior_terms(dim, x, idx, z, False)[0], poses,
                    j.shape[-1], lambda x, dd: _retract(dim, x, dd))
     np.testing.assert_allclose(j, num, atol=1e-6)
+
+
+@pytest.mark.parametrize("near_pi", [False, True])
+def test_bearing_range_jacobians(near_pi: bool) -> None:
+    rng = np.random.default_rng(21 + near_pi)
+    k = 40
+    poses = _poses(2, rng, near_pi, k)
+    points = poses[:, :2] + rng.uniform(1.0, 5.0, (k, 1)) * rng.normal(size=(k, 2))
+    z = np.column_stack([rng.uniform(-np.pi, np.pi, k), rng.uniform(1, 5, k)])
+    idx = np.arange(k)
+    _, j_pose, j_point = bearing_range_terms(poses, points, idx, idx, z)
+    num_pose = _numeric(lambda x: bearing_range_terms(x, points, idx, idx, z, False)[0],
+                        poses, 3, lambda x, dd: _retract(2, x, dd))
+    num_point = _numeric(lambda p: bearing_range_terms(poses, p, idx, idx, z, False)[0],
+                         points, 2, lambda p, dd: p + dd)
+    # the bearing error wraps: compare derivatives away from the wrap point
+    np.testing.assert_allclose(j_pose, num_pose, atol=1e-5)
+    np.testing.assert_allclose(j_point, num_point, atol=1e-5)
+
+
+def test_bearing_range_at_zero_range_is_finite() -> None:
+    poses = np.zeros((1, 3))
+    e, j_pose, j_point = bearing_range_terms(poses, np.zeros((1, 2)), np.zeros(1, int),
+                                             np.zeros(1, int), np.array([[0.1, 1.0]]))
+    assert np.all(np.isfinite(e)) and not j_pose.any() and not j_point.any()

@@ -155,7 +155,7 @@ def test_cli_optimizes_and_writes_a_factor_graph(tmp_path, capsys) -> None:  # n
     written = read_factor_graph(out)
     assert optimize(written).chi2_initial == pytest.approx(summary["chi2_final"], rel=1e-12)
     assert main([str(src), "-o", str(tmp_path / "out.graph")]) == 2
-    assert "takes a pose graph" in capsys.readouterr().err
+    assert "a TORO output holds poses, landmarks" in capsys.readouterr().err
 
 
 #: g2o GN's final chi2 (g2opy 2.3.0, Gauss-Newton, BlockSolverX with Eigen's sparse LLT,

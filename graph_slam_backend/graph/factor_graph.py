@@ -8,6 +8,9 @@ factor kind is a stack of arrays, one row per factor. Pose-pose edges stay in th
 * :class:`PointObservations`: a point measured in the sensor frame of a pose (g2o
   ``EDGE_SE2_XY``; ``EDGE_SE3_TRACKXYZ`` with its ``PARAMS_SE3OFFSET`` sensor offset),
   error ``e = (X P)^-1 l - z`` (``P`` the sensor pose in the body frame, identity in 2D).
+* ``bearing_ranges`` (2D, a :class:`PointObservations` stack): the bearing and range of a
+  point from a pose (GTSAM's ``BR`` lines), error ``(wrap(atan2(y) - b), |y| - r)`` with
+  ``y = X^-1 l`` (GTSAM's ``BearingRangeFactor<Pose2, Point2>``).
 * :class:`PosePriors`: a full pose prior (g2o ``EDGE_PRIOR_SE2``, ``EDGE_SE3_PRIOR`` with an
   offset), error ``t2v(Z^-1 X P)`` as the pose-pose edges' (translation first; 3D the vector
   part of the error quaternion, ``w >= 0``).
@@ -133,6 +136,7 @@ class FactorGraph:
     points: np.ndarray = None  # type: ignore[assignment]
     point_ids: np.ndarray = None  # type: ignore[assignment]
     observations: PointObservations = None  # type: ignore[assignment]
+    bearing_ranges: PointObservations = None  # type: ignore[assignment]
     pose_priors: PosePriors = None  # type: ignore[assignment]
     position_priors: PositionPriors = None  # type: ignore[assignment]
     offsets: dict[int, np.ndarray] = field(default_factory=dict)
@@ -145,6 +149,7 @@ class FactorGraph:
         if self.point_ids is None:
             self.point_ids = np.arange(self.points.shape[0], dtype=np.int64)
         self.observations = self.observations or _empty_observations(dim)
+        self.bearing_ranges = self.bearing_ranges or _empty_observations(dim)
         self.pose_priors = self.pose_priors or _empty_pose_priors(dim)
         self.position_priors = self.position_priors or _empty_position_priors(dim)
 
@@ -161,8 +166,8 @@ class FactorGraph:
     @property
     def num_factors(self) -> int:
         """Factors of every kind, pose-pose edges included."""
-        return (self.poses.num_edges + self.observations.count + self.pose_priors.count
-                + self.position_priors.count)
+        return (self.poses.num_edges + self.observations.count + self.bearing_ranges.count
+                + self.pose_priors.count + self.position_priors.count)
 
     @property
     def has_absolute_factors(self) -> bool:
@@ -172,8 +177,8 @@ class FactorGraph:
     @property
     def pose_only(self) -> bool:
         """Whether the graph is a plain pose graph (no points, no other factor kinds)."""
-        return not (self.num_points or self.observations.count or self.pose_priors.count
-                    or self.position_priors.count)
+        return not (self.num_points or self.observations.count or self.bearing_ranges.count
+                    or self.pose_priors.count or self.position_priors.count)
 
     def add_observations(self, pose: np.ndarray, point: np.ndarray, measurement: np.ndarray,
                          information: np.ndarray, offset: np.ndarray | None = None,
@@ -188,6 +193,21 @@ class FactorGraph:
                                 np.asarray(information, float).reshape(k, dim, dim),
                                 _offsets(k, offset), _param_ids(k, param_id))
         self.observations = _concat(self.observations, new)
+
+    def add_bearing_ranges(self, pose: np.ndarray, point: np.ndarray,
+                           measurement: np.ndarray, information: np.ndarray) -> None:
+        """Append 2D bearing-range observations ``(bearing, range)`` (internal indices)."""
+        if self.dim != 2:
+            raise GraphError("bearing-range observations are 2D")
+        pose, point = np.asarray(pose, np.int64).reshape(-1), np.asarray(point, np.int64)
+        k = pose.shape[0]
+        self._check_poses(pose)
+        if point.shape != (k,) or (k and (point.min() < 0 or point.max() >= self.num_points)):
+            raise GraphError("an observation refers to an unknown point")
+        new = PointObservations(pose, point, np.asarray(measurement, float).reshape(k, 2),
+                                np.asarray(information, float).reshape(k, 2, 2),
+                                _offsets(k, None), _param_ids(k, None))
+        self.bearing_ranges = _concat(self.bearing_ranges, new)
 
     def add_pose_priors(self, pose: np.ndarray, measurement: np.ndarray,
                         information: np.ndarray, offset: np.ndarray | None = None,

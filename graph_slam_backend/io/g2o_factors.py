@@ -48,7 +48,7 @@ import numpy as np
 
 from graph_slam_backend.geometry import se2, se3
 from graph_slam_backend.graph.factor_graph import IDENTITY_OFFSET, FactorGraph
-from graph_slam_backend.graph.pose_graph import PoseGraph
+from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.io.atomic_file import atomic_write_text
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport, format_g2o, parse_g2o
 from graph_slam_backend.io.g2o_rows import FACTOR_TAGS, FactorRows, collect_rows, upper
@@ -185,7 +185,17 @@ def _numbers(values: np.ndarray) -> list[str]:
 
 
 def format_factor_graph(graph: FactorGraph) -> str:
-    """Return the g2o text of a factor graph (17 significant digits)."""
+    """Return the g2o text of a factor graph (17 significant digits).
+
+    Raises
+    ------
+    GraphError
+        When the graph has bearing-range observations: g2o has no tag for them (they are
+        written to TORO-style files, :mod:`graph_slam_backend.io.toro_landmarks`).
+
+    """
+    if graph.bearing_ranges.count:
+        raise GraphError("bearing-range observations have no g2o tag; write a .graph file")
     pose_text = format_g2o(graph.poses).splitlines()
     fix = [line for line in pose_text if line.startswith("FIX")]
     lines = [line for line in pose_text if not line.startswith("FIX")]

@@ -37,7 +37,7 @@ from graph_slam_backend.solver.linear_system import (
     hessian_values,
 )
 from graph_slam_backend.solver.linearization import Objective
-from graph_slam_backend.solver.point_factors import observation_terms
+from graph_slam_backend.solver.point_factors import bearing_range_terms, observation_terms
 from graph_slam_backend.solver.prior_factors import pose_prior_terms, position_prior_terms
 from graph_slam_backend.solver.residuals import edge_terms, linearize, weighted_squares
 
@@ -46,6 +46,11 @@ LOG = logging.getLogger(__name__)
 #: A point's own information (the sum of ``J_l^T Omega J_l`` over its observations) whose
 #: smallest eigenvalue is below this fraction of its largest cannot be determined.
 UNDETERMINED_RATIO = 1e-10
+
+#: The kinds beside the pose-pose edges, in the order of every per-kind list here.
+KINDS = ("observations", "bearing_ranges", "pose_priors", "position_priors")
+#: Index in ``prior_weights`` of the kinds that take the prior kernel and weights.
+_PRIOR_SLOT = {2: 0, 3: 1}
 
 
 class UndeterminedError(ValueError):
@@ -69,17 +74,25 @@ def undetermined_points(graph: FactorGraph) -> np.ndarray:
 
     A point is determined when its own information block, the sum of ``J_l^T Omega J_l``
     over its observations, is positive definite: never observed, observed only along one
-    direction (e.g. a bearing without range), or with a singular information, it is not.
+    direction (e.g. a bearing without range), at zero range, or with a singular
+    information, it is not.
     """
-    obs = graph.observations
     dim = graph.dim
     block = np.zeros((graph.num_points, dim, dim))
-    if obs.count:
-        _, _, j_point = observation_terms(dim, graph.poses.poses, graph.points, obs.pose,
-                                          obs.point, obs.measurement, obs.offset)
+    x = graph.poses.poses
+    for obs in (graph.observations, graph.bearing_ranges):
+        if not obs.count:
+            continue
+        if obs is graph.observations:
+            _, _, j_point = observation_terms(dim, x, graph.points, obs.pose, obs.point,
+                                              obs.measurement, obs.offset)
+        else:
+            _, _, j_point = bearing_range_terms(x, graph.points, obs.pose, obs.point,
+                                                obs.measurement)
         own = (np.swapaxes(j_point, 1, 2) @ obs.information @ j_point).reshape(obs.count, -1)
+        own = np.where(np.isfinite(own), own, 0.0)
         for entry in range(dim * dim):  # dim^2 bincounts, not a loop over points
-            block.reshape(-1, dim * dim)[:, entry] = np.bincount(
+            block.reshape(-1, dim * dim)[:, entry] += np.bincount(
                 obs.point, own[:, entry], minlength=graph.num_points)
     eig = np.linalg.eigvalsh(block) if graph.num_points else np.zeros((0, dim))
     top = np.maximum(eig[:, -1], 0.0) if graph.num_points else np.zeros(0)
@@ -127,7 +140,9 @@ class FactorProblem:
         layout = variable_layout(graph.poses.num_poses, graph.poses.tangent_size,
                                  graph.num_points, dim, factor_gauge(graph), held)
         obs, pp, xp = graph.observations, graph.pose_priors, graph.position_priors
+        br = graph.bearing_ranges
         slots = [FactorSlots((layout.pose_node(obs.pose), layout.point_node(obs.point))),
+                 FactorSlots((layout.pose_node(br.pose), layout.point_node(br.point))),
                  FactorSlots((layout.pose_node(pp.pose),)),
                  FactorSlots((layout.pose_node(xp.pose),))]
         pattern, kinds, ordering = factor_pattern(layout, graph.poses.edge_i,
@@ -138,14 +153,15 @@ class FactorProblem:
 
     def kind_costs(self, terms: list) -> tuple[float, list]:
         """Return the other kinds' objective and per-factor IRLS weights (``None``: 1)."""
-        total, weights = 0.0, [None, None, None]
+        total, weights = 0.0, [None] * len(KINDS)
         kernel = self.objective.kernels.priors
         for index, kind in enumerate(terms):
             if kind is None:
                 continue
             s = weighted_squares(kind[0], kind[2])
-            fixed = self.prior_weights[index - 1] if index else None
-            if index and kernel.name != "none":
+            prior = index in _PRIOR_SLOT
+            fixed = self.prior_weights[_PRIOR_SLOT[index]] if prior else None
+            if prior and kernel.name != "none":
                 s, w = kernel.cost_and_weight(s)
                 weights[index] = w if fixed is None else w * fixed
             elif fixed is not None:
@@ -157,7 +173,8 @@ class FactorProblem:
         """Return the number of scalar residuals of every factor."""
         g = self.graph
         return (g.poses.num_edges * g.poses.tangent_size + g.observations.count * g.dim
-                + g.pose_priors.count * g.poses.tangent_size + g.position_priors.count * g.dim)
+                + g.bearing_ranges.count * 2 + g.pose_priors.count * g.poses.tangent_size
+                + g.position_priors.count * g.dim)
 
     def kind_terms(self, poses: np.ndarray, points: np.ndarray, jacobians: bool) -> list:
         """Return ``(errors, jacobians per slot, information)`` of every other kind.
@@ -165,19 +182,23 @@ class FactorProblem:
         An empty kind is ``None`` (nothing is evaluated for it).
         """
         g, dim = self.graph, self.graph.dim
-        obs, pp, xp = g.observations, g.pose_priors, g.position_priors
-        out: list = [None, None, None]
+        obs, pp, xp, br = g.observations, g.pose_priors, g.position_priors, g.bearing_ranges
+        out: list = [None] * len(KINDS)
         if obs.count:
             e_o, jx, jl = observation_terms(dim, poses, points, obs.pose, obs.point,
                                             obs.measurement, obs.offset, jacobians)
             out[0] = (e_o, (jx, jl), obs.information)
+        if br.count:
+            e_b, jx, jl = bearing_range_terms(poses, points, br.pose, br.point,
+                                              br.measurement, jacobians)
+            out[1] = (e_b, (jx, jl), br.information)
         if pp.count:
             e_p, jp = pose_prior_terms(dim, poses, pp.pose, pp.measurement, pp.offset,
                                        jacobians)
-            out[1] = (e_p, (jp,), pp.information)
+            out[2] = (e_p, (jp,), pp.information)
         if xp.count:
             e_x, jq = position_prior_terms(dim, poses, xp.pose, xp.measurement, jacobians)
-            out[2] = (e_x, (jq,), xp.information)
+            out[3] = (e_x, (jq,), xp.information)
         return out
 
     def start(self, poses: np.ndarray | None = None, points: np.ndarray | None = None

@@ -10,13 +10,19 @@ point. With ``y = R^T (l - t)`` the point in the body frame:
 * 3D (right increments ``X v2t(dt, dv)``, ``dv`` the quaternion vector part):
   ``de/ddt = -R_p^T``, ``de/ddv = 2 R_p^T [y]x``, ``de/dl = R_p^T R^T`` (g2o's
   ``EdgeSE3PointXYZ::linearizeOplus``).
+
+Bearing-range (2D, GTSAM's ``BearingRangeFactor<Pose2, Point2>``): with the same ``y``,
+``e = (wrap(atan2(y_2, y_1) - b), |y| - r)``; ``d bearing / dy = (-y_2, y_1) / |y|^2``,
+``d range / dy = y^T / |y|``, chained with ``dy/dx`` and ``dy/dl`` above. At zero range it
+is undefined: the Jacobians are zero there and such a point is reported as undetermined,
+never solved.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from graph_slam_backend.geometry import se3
+from graph_slam_backend.geometry import se2, se3
 
 
 def observation_terms(dim: int, poses: np.ndarray, points: np.ndarray, pose: np.ndarray,
@@ -72,3 +78,20 @@ def observation_estimate(dim: int, poses: np.ndarray, pose: np.ndarray, z: np.nd
                          x[:, 1] + s * z[:, 0] + c * z[:, 1]], 1)
     sensor = se3.compose(x, offset)
     return sensor[:, :3] + se3.rotate(sensor[:, 3:], z)
+
+
+def bearing_range_terms(poses: np.ndarray, points: np.ndarray, pose: np.ndarray,
+                        point: np.ndarray, z: np.ndarray, jacobians: bool = True
+                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Return 2D bearing-range errors ``(K, 2)`` and, when asked, ``de/dx``, ``de/dl``."""
+    y, j_pose, j_point = _terms_2d(poses[pose], points[point], np.zeros((pose.shape[0], 2)),
+                                   jacobians)
+    r2 = np.einsum("ki,ki->k", y, y)
+    r = np.sqrt(r2)
+    e = np.stack([se2.wrap_angle(np.arctan2(y[:, 1], y[:, 0]) - z[:, 0]), r - z[:, 1]], 1)
+    if not jacobians:
+        return e, None, None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.stack([np.stack([-y[:, 1] / r2, y[:, 0] / r2], 1), y / r[:, None]], 1)
+    d = np.where(np.isfinite(d), d, 0.0)  # zero range: no gradient (the point is reported)
+    return e, d @ j_pose, d @ j_point

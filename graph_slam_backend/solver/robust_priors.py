@@ -56,12 +56,13 @@ def _consistent(graph: FactorGraph, result: OptimizationResult, thresholds: tupl
              | (weighted_squares(lin.edge_errors, pg.information) <= thresholds[0]))
     terms = problem.kind_terms(result.poses, result.points, jacobians=False)
     out = [edges]
-    for index, count in ((1, graph.pose_priors.count), (2, graph.position_priors.count)):
+    for index, count, limit in ((2, graph.pose_priors.count, thresholds[1]),
+                                (3, graph.position_priors.count, thresholds[2])):
         if not count:
             out.append(np.ones(0, bool))
             continue
         errors, _, info = terms[index]
-        out.append(weighted_squares(errors, info) <= thresholds[index])
+        out.append(weighted_squares(errors, info) <= limit)
     return out[0], out[1], out[2]
 
 

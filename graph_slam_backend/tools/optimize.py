@@ -14,7 +14,9 @@ A g2o file with points or priors (``VERTEX_XY``/``EDGE_SE2_XY``, ``VERTEX_TRACKX
 estimate (missing vertices started from the measurements) and written back as g2o; with
 ``--robust`` its loop closures and priors (position fixes) may be wrong
 (:func:`graph_slam_backend.solver.robust_priors.optimize_robust_factors`), and the dropped
-ones are left out of the output.
+ones are left out of the output. A TORO-style file with GTSAM's ``BR`` / ``LANDMARK`` /
+``VERTEX_XY`` lines (:mod:`graph_slam_backend.io.toro_landmarks`) is read and written the
+same way (as ``.graph``: g2o has no bearing-range tag).
 Edges between consecutive vertex ids are odometry, all others loop closures. With wrong loop
 closures in the file, ``--robust`` runs
 :func:`graph_slam_backend.solver.robust_pipeline.optimize_robust`
@@ -27,12 +29,18 @@ import argparse
 import json
 import logging
 import sys
+from pathlib import Path
 
 from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.io.g2o import G2oParseError, G2oReport, write_g2o
 from graph_slam_backend.io.g2o_factors import read_g2o_graph, write_factor_graph
-from graph_slam_backend.io.toro import read_toro, write_toro
+from graph_slam_backend.io.toro import parse_toro, write_toro
+from graph_slam_backend.io.toro_landmarks import (
+    has_landmark_lines,
+    parse_toro_landmarks,
+    write_toro_landmarks,
+)
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
 from graph_slam_backend.solver.process_setup import prepare_solver_process
@@ -103,6 +111,7 @@ def summary(graph: PoseGraph | FactorGraph, result: OptimizationResult, report: 
         extra = {"points": graph.num_points, "undetermined_points": result.undetermined_points,
                  "factors": {"pose_pose": graph.poses.num_edges,
                              "observations": graph.observations.count,
+                             "bearing_ranges": graph.bearing_ranges.count,
                              "pose_priors": graph.pose_priors.count,
                              "position_priors": graph.position_priors.count}}
     poses = graph.poses if isinstance(graph, FactorGraph) else graph
@@ -127,6 +136,25 @@ def summary(graph: PoseGraph | FactorGraph, result: OptimizationResult, report: 
     }
 
 
+def _read(path: str, report: G2oReport, indefinite: str) -> PoseGraph | FactorGraph:
+    """Read a g2o or TORO file: a factor graph when it has points, priors or landmarks."""
+    if not is_toro(path):
+        return read_g2o_graph(path, report, indefinite=indefinite)
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as exc:
+        raise G2oParseError(f"{path} is not a text file: {exc}") from None
+    parse = parse_toro_landmarks if has_landmark_lines(text) else parse_toro
+    graph, seen = parse(text, indefinite=indefinite)
+    report.__dict__.update(seen.__dict__)
+    return graph
+
+
+def _write(graph: FactorGraph, path: str) -> None:
+    """Write a factor graph: TORO-style with landmark lines, or g2o, by the file name."""
+    (write_toro_landmarks if is_toro(path) else write_factor_graph)(graph, path)
+
+
 def _config(args: argparse.Namespace) -> SolverConfig:
     tolerance = {} if args.relative_tolerance is None else {
         "relative_tolerance": args.relative_tolerance}
@@ -138,10 +166,14 @@ def _config(args: argparse.Namespace) -> SolverConfig:
 
 def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
                            report: G2oReport) -> int:
-    """Optimize a graph with points or priors (a TORO output takes poses only)."""
-    if args.output and is_toro(args.output):
-        print(f"optimize: {args.input}: a TORO output takes a pose graph; this file has points "
-              "or priors", file=sys.stderr)
+    """Optimize a graph with points, priors or landmarks, written as its format can hold."""
+    toro_out = args.output and is_toro(args.output)
+    if (toro_out and (graph.observations.count or graph.pose_priors.count
+                      or graph.position_priors.count)) or (
+            args.output and not toro_out and graph.bearing_ranges.count):
+        what = ("a TORO output holds poses, landmarks and bearing-range lines only" if toro_out
+                else "g2o has no tag for bearing-range observations (write a .graph file)")
+        print(f"optimize: {args.input}: {what}", file=sys.stderr)
         return 2
     rejected: dict = {}
     if args.robust:
@@ -153,7 +185,7 @@ def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
     if args.output:
         out = graph.without(rejected.get("loop_closures"), rejected.get("pose_priors"),
                             rejected.get("position_priors"))
-        write_factor_graph(out.with_estimate(result.poses, result.points), args.output)
+        _write(out.with_estimate(result.poses, result.points), args.output)
     if args.json:
         info = summary(graph, result, report, len(rejected.get("loop_closures", ())))
         if args.robust:
@@ -180,8 +212,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = G2oReport()
     try:
-        read = read_toro if is_toro(args.input) else read_g2o_graph
-        graph = read(args.input, report, indefinite=args.indefinite_information)
+        graph = _read(args.input, report, args.indefinite_information)
     except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, no traceback
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
