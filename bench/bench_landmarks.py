@@ -12,7 +12,9 @@ same estimate, all stopping at a relative chi2 decrease of ``--tolerance`` (1e-6
 ``bench_datasets.py``). Times are the optimization only, best of ``--repeat``, the runs of
 ours and the peers interleaved; ``ours/peer`` is our time over the peer's (target: at most
 0.7 against the faster peer). Every final estimate is scored with our chi2; ``Δ vs g2o`` is
-relative to g2o GN's estimate.
+relative to g2o GN's estimate (to GTSAM GN's on a ``.graph`` file with GTSAM's ``BR`` lines,
+which g2o cannot read: e.g. GTSAM's ``examples/Data/example.graph``, read with
+``frame="gtsam"`` as GTSAM reads it).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ limit_blas_threads(1)
 import landmark_peers  # noqa: E402
 
 from graph_slam_backend.io.g2o_factors import read_factor_graph  # noqa: E402
+from graph_slam_backend.io.toro_landmarks import read_toro_landmarks  # noqa: E402
 from graph_slam_backend.solver.factor_linearization import FactorProblem  # noqa: E402
 from graph_slam_backend.solver.kernels import RobustKernels  # noqa: E402
 from graph_slam_backend.solver.linearization import Objective  # noqa: E402
@@ -52,15 +55,21 @@ def our_chi2(graph, poses, points) -> float:  # noqa: ANN001
 
 def run_file(path: Path, repeat: int, tolerance: float, workdir: Path) -> list[dict]:
     """Return one row per solver for a file."""
-    graph = read_factor_graph(path)
+    toro = path.suffix == ".graph"
+    graph = read_toro_landmarks(path, frame="gtsam") if toro else read_factor_graph(path)
     config = SolverConfig(relative_tolerance=tolerance)
-    runs: dict[str, list] = {"ours": [], "g2o-gn": [], "gtsam-gn": []}
+    runs: dict[str, list] = {"ours": [], "gtsam-gn": []} if toro else {
+        "ours": [], "g2o-gn": [], "gtsam-gn": []}
     for _ in range(repeat):
         runs["ours"].append(optimize(graph, config))
+        if toro:
+            runs["gtsam-gn"].append(landmark_peers.run_gtsam_load2d(graph, path, tolerance))
+            continue
         runs["g2o-gn"].append(landmark_peers.run_g2o(graph, workdir, tolerance))
         runs["gtsam-gn"].append(landmark_peers.run_gtsam(graph, tolerance))
     best = {name: min(r.time_s for r in results) for name, results in runs.items()}
-    g2o_chi2 = our_chi2(graph, runs["g2o-gn"][-1].poses, runs["g2o-gn"][-1].points)
+    reference = runs["gtsam-gn" if toro else "g2o-gn"][-1]
+    g2o_chi2 = our_chi2(graph, reference.poses, reference.points)
     rows = []
     for name, results in runs.items():
         last = results[-1]
@@ -84,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
     if not files:
         print(f"no files given and none in {DEFAULT_DIR}", file=sys.stderr)
         return 2
-    print("| file | solver | time [ms] | ours/this | iters | chi2 (ours) | Δ vs g2o |")
+    print("| file | solver | time [ms] | ours/this | iters | chi2 (ours) | Δ vs g2o (.graph: "
+          "vs GTSAM) |")
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     with tempfile.TemporaryDirectory() as tmp:
         for path in files:

@@ -15,6 +15,11 @@
   upper bound of what the C++ factor would take); a prior of sigma 1e-6 on the first pose.
   Timed: optimizer construction and ``optimize``.
 
+For TORO-style files with GTSAM's ``BR`` lines (:func:`run_gtsam_load2d`): GTSAM's own
+``load2D`` (``NoiseFormatTORO``: the information as written, our ``frame="gtsam"``) and its
+C++ ``BearingRangeFactor``, a prior of sigma 1e-6 on the first pose; g2o has no
+bearing-range edge.
+
 Every final estimate is scored with our chi2 (``FactorProblem.start``) by the caller.
 Benchmark harness code only.
 """
@@ -191,3 +196,28 @@ def run_gtsam(graph: FactorGraph, rel_tol: float = 1e-6, max_iterations: int = 1
 def _quat_xyzw(rot) -> np.ndarray:  # noqa: ANN001 - gtsam.Rot3
     q = rot.toQuaternion()
     return np.array([q.x(), q.y(), q.z(), q.w()])
+
+
+def run_gtsam_load2d(graph: FactorGraph, path: Path, rel_tol: float = 1e-6,
+                     max_iterations: int = 100) -> LandmarkPeerResult:
+    """Run GTSAM GN on GTSAM's own reading of a ``.graph`` file with ``BR`` lines."""
+    import gtsam
+
+    fg, values = gtsam.load2D(str(path), None, 0, False, True,
+                              gtsam.NoiseFormat.NoiseFormatTORO)
+    first = int(graph.poses.vertex_ids[0])
+    fg.add(gtsam.PriorFactorPose2(first, values.atPose2(first),
+                                  gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_SIGMA)))
+    params = gtsam.GaussNewtonParams()
+    params.setRelativeErrorTol(rel_tol)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(max_iterations)
+    start = time.perf_counter()
+    optimizer = gtsam.GaussNewtonOptimizer(fg, values, params)
+    result = optimizer.optimize()
+    elapsed = time.perf_counter() - start
+    poses = np.array([[result.atPose2(k).x(), result.atPose2(k).y(), result.atPose2(k).theta()]
+                      for k in graph.poses.vertex_ids.tolist()])
+    points = np.array([result.atPoint2(gtsam.symbol("l", k)) for k in graph.point_ids.tolist()])
+    return LandmarkPeerResult("gtsam-gn", elapsed, int(optimizer.iterations()),
+                              2.0 * fg.error(result), poses, points.reshape(-1, 2))

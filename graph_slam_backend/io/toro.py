@@ -32,7 +32,9 @@ What is read and written, field for field (``R(a)`` is the 2D rotation by ``a``)
 
 Lines whose first word is none of these (``EQUIV``, ``FIX``, comments, ...) are skipped,
 counted in :attr:`~graph_slam_backend.io.g2o.G2oReport.unknown_tags` and warned about.
-``EQUIV id1 id2`` (TORO merges the two vertices) is skipped as GTSAM skips it.  A file
+``EQUIV id1 id2`` (TORO merges the two vertices) is skipped as GTSAM skips it.  GTSAM's
+landmark lines (``BR``, ``LANDMARK``, ``VERTEX_XY``) are read and written by
+:mod:`graph_slam_backend.io.toro_landmarks` into a factor graph.  A file
 holds 2D or 3D tags, not both.  Fixed poses cannot be written (the format has no such
 line; a warning says so).  Malformed lines raise :class:`ToroParseError` naming the line.
 
