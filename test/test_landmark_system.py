@@ -22,7 +22,7 @@ from graph_slam_backend.solver.linearization import Objective
 from graph_slam_backend.solver.optimizer import SolverConfig, optimize
 from graph_slam_backend.solver.point_factors import observation_terms
 from graph_slam_backend.solver.prior_factors import pose_prior_terms, position_prior_terms
-from graph_slam_backend.solver.residuals import edge_errors
+from graph_slam_backend.solver.residuals import edge_errors, linearize
 
 
 def _whitened(graph: FactorGraph, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -70,8 +70,7 @@ def test_normal_equations_match_a_dense_assembly(dim: int) -> None:
     lay = problem.layout
     rows = []
     d = graph.poses.tangent_size
-    _, a_e, b_e = __import__("graph_slam_backend.solver.residuals",
-                             fromlist=["linearize"]).linearize(graph.poses, graph.poses.poses)
+    _, a_e, b_e = linearize(graph.poses, graph.poses.poses)
     blocks = [([(i, a_e[k]), (j, b_e[k])], graph.poses.information[k])
               for k, (i, j) in enumerate(zip(graph.poses.edge_i, graph.poses.edge_j,
                                              strict=True))]

@@ -131,10 +131,14 @@ class FactorRows:
 
     def _pose_index(self, graph: FactorGraph, ids: np.ndarray, lines: list) -> np.ndarray:
         known = graph.poses.vertex_ids
+        if not ids.size:
+            return np.zeros(0, np.int64)
+        if not known.size:
+            raise G2oParseError(f"a factor names unknown pose {ids[0]}", lines[0])
         order = np.argsort(known)
-        at = np.minimum(np.searchsorted(known[order], ids), max(known.shape[0] - 1, 0))
-        ok = known.shape[0] > 0 and known[order][at] == ids if ids.size else np.ones(0, bool)
-        if ids.size and not np.all(ok):
+        at = np.minimum(np.searchsorted(known[order], ids), known.shape[0] - 1)
+        ok = known[order][at] == ids
+        if not ok.all():
             bad = int(np.flatnonzero(~ok)[0])
             raise G2oParseError(f"a factor names unknown pose {ids[bad]}", lines[bad])
         return order[at]
@@ -149,10 +153,8 @@ class FactorRows:
 
     def fill(self, graph: FactorGraph) -> None:
         """Add the points, observations and priors to ``graph`` (poses already in it)."""
-        dim = graph.dim
         self._fill_points(graph)
         self._fill_priors(graph)
-        del dim
 
     def _fill_points(self, graph: FactorGraph) -> None:
         dim = graph.dim
