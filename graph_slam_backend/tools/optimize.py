@@ -7,6 +7,16 @@ also ``python -m graph_slam_backend.optimize`` and ``ros2 run graph_slam_backend
 A file ending in ``.graph`` is TORO (:mod:`graph_slam_backend.io.toro`: ``VERTEX2``/``EDGE2``,
 ``VERTEX3``/``EDGE3``), any other g2o (:mod:`graph_slam_backend.io.g2o`), for the input and
 for ``-o`` alike, so ``optimize in.graph -o out.g2o`` converts as it optimizes.
+A g2o file with points or priors (``VERTEX_XY``/``EDGE_SE2_XY``, ``VERTEX_TRACKXYZ``/
+``EDGE_SE3_TRACKXYZ``/``PARAMS_SE3OFFSET``, ``EDGE_PRIOR_SE2``, ``EDGE_PRIOR_SE2_XY``,
+``EDGE_SE3_PRIOR``, ``EDGE_SE3_XYZ_PRIOR``, GTSAM's ``LANDMARK2``;
+:mod:`graph_slam_backend.io.g2o_factors`) is read as a factor graph, optimized from its
+estimate (missing vertices started from the measurements) and written back as g2o; with
+``--robust`` its loop closures and priors (position fixes) may be wrong
+(:func:`graph_slam_backend.solver.robust_priors.optimize_robust_factors`), and the dropped
+ones are left out of the output. A TORO-style file with GTSAM's ``BR`` / ``LANDMARK`` /
+``VERTEX_XY`` lines (:mod:`graph_slam_backend.io.toro_landmarks`) is read and written the
+same way (as ``.graph``: g2o has no bearing-range tag).
 Edges between consecutive vertex ids are odometry, all others loop closures. With wrong loop
 closures in the file, ``--robust`` runs
 :func:`graph_slam_backend.solver.robust_pipeline.optimize_robust`
@@ -19,14 +29,23 @@ import argparse
 import json
 import logging
 import sys
+from pathlib import Path
 
+from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
-from graph_slam_backend.io.g2o import G2oParseError, G2oReport, read_g2o, write_g2o
-from graph_slam_backend.io.toro import read_toro, write_toro
+from graph_slam_backend.io.g2o import G2oParseError, G2oReport, write_g2o
+from graph_slam_backend.io.g2o_factors import read_g2o_graph, write_factor_graph
+from graph_slam_backend.io.toro import parse_toro, write_toro
+from graph_slam_backend.io.toro_landmarks import (
+    has_landmark_lines,
+    parse_toro_landmarks,
+    write_toro_landmarks,
+)
 from graph_slam_backend.solver.kernels import RobustKernel, RobustKernels
 from graph_slam_backend.solver.optimizer import OptimizationResult, SolverConfig, optimize
 from graph_slam_backend.solver.process_setup import prepare_solver_process
 from graph_slam_backend.solver.robust_pipeline import optimize_robust
+from graph_slam_backend.solver.robust_priors import optimize_robust_factors
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,14 +99,28 @@ def _kernel(text: str) -> RobustKernel:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
+def summary(graph: PoseGraph | FactorGraph, result: OptimizationResult, report: G2oReport,
             rejected: int | None = None) -> dict:
-    """Return the JSON summary of a run (``rejected``: loop closures dropped by --robust)."""
+    """Return the JSON summary of a run (``rejected``: loop closures dropped by --robust).
+
+    For a factor graph ``vertices`` counts poses and points, ``edges`` every factor, and
+    ``factors`` gives the count per kind.
+    """
+    extra = {}
+    if isinstance(graph, FactorGraph):
+        extra = {"points": graph.num_points, "undetermined_points": result.undetermined_points,
+                 "factors": {"pose_pose": graph.poses.num_edges,
+                             "observations": graph.observations.count,
+                             "bearing_ranges": graph.bearing_ranges.count,
+                             "pose_priors": graph.pose_priors.count,
+                             "position_priors": graph.position_priors.count}}
+    poses = graph.poses if isinstance(graph, FactorGraph) else graph
     return {
         "rejected_loop_closures": rejected,
-        "vertices": graph.num_poses,
-        "edges": graph.num_edges,
-        "dimension": graph.dim,
+        "vertices": poses.num_poses + (graph.num_points if extra else 0),
+        "edges": graph.num_factors if extra else poses.num_edges,
+        "dimension": poses.dim,
+        **extra,
         "iterations": result.iterations,
         "chi2_initial": result.chi2_initial,
         "chi2_final": result.chi2_final,
@@ -103,6 +136,72 @@ def summary(graph: PoseGraph, result: OptimizationResult, report: G2oReport,
     }
 
 
+def _read(path: str, report: G2oReport, indefinite: str) -> PoseGraph | FactorGraph:
+    """Read a g2o or TORO file: a factor graph when it has points, priors or landmarks."""
+    if not is_toro(path):
+        return read_g2o_graph(path, report, indefinite=indefinite)
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as exc:
+        raise G2oParseError(f"{path} is not a text file: {exc}") from None
+    parse = parse_toro_landmarks if has_landmark_lines(text) else parse_toro
+    graph, seen = parse(text, indefinite=indefinite)
+    report.__dict__.update(seen.__dict__)
+    return graph
+
+
+def _write(graph: FactorGraph, path: str) -> None:
+    """Write a factor graph: TORO-style with landmark lines, or g2o, by the file name."""
+    (write_toro_landmarks if is_toro(path) else write_factor_graph)(graph, path)
+
+
+def _config(args: argparse.Namespace) -> SolverConfig:
+    tolerance = {} if args.relative_tolerance is None else {
+        "relative_tolerance": args.relative_tolerance}
+    return SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
+                        initialization=args.initialization, linear_solver=args.linear_solver,
+                        kernels=RobustKernels(args.odometry_kernel, args.loop_kernel),
+                        **tolerance)
+
+
+def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
+                           report: G2oReport) -> int:
+    """Optimize a graph with points, priors or landmarks, written as its format can hold."""
+    toro_out = args.output and is_toro(args.output)
+    if (toro_out and (graph.observations.count or graph.pose_priors.count
+                      or graph.position_priors.count)) or (
+            args.output and not toro_out and graph.bearing_ranges.count):
+        what = ("a TORO output holds poses, landmarks and bearing-range lines only" if toro_out
+                else "g2o has no tag for bearing-range observations (write a .graph file)")
+        print(f"optimize: {args.input}: {what}", file=sys.stderr)
+        return 2
+    rejected: dict = {}
+    if args.robust:
+        robust = optimize_robust_factors(graph, _config(args))
+        result, rejected = robust.final, robust.rejected
+        result.time_s = robust.time_s
+    else:
+        result = optimize(graph, _config(args))
+    if args.output:
+        out = graph.without(rejected.get("loop_closures"), rejected.get("pose_priors"),
+                            rejected.get("position_priors"))
+        _write(out.with_estimate(result.poses, result.points), args.output)
+    if args.json:
+        info = summary(graph, result, report, len(rejected.get("loop_closures", ())))
+        if args.robust:
+            info["rejected_pose_priors"] = int(rejected["pose_priors"].size)
+            info["rejected_position_priors"] = int(rejected["position_priors"].size)
+        else:
+            info["rejected_loop_closures"] = None
+        print(json.dumps(info))
+    else:
+        print(f"{args.input}: {graph.poses.num_poses} poses, {graph.num_points} points, "
+              f"{graph.num_factors} factors, {result.status} after {result.iterations} "
+              f"iterations ({result.algorithm}, {result.linear_solver}), chi2 "
+              f"{result.chi2_initial:.6g} -> {result.chi2_final:.10g} in {result.time_s:.3f} s")
+    return 0 if result.status in ("converged", "max_iterations") else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command; return the exit status (0 converged, 1 not converged, 2 bad input)."""
     args = build_parser().parse_args(argv)
@@ -113,17 +212,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = G2oReport()
     try:
-        read = read_toro if is_toro(args.input) else read_g2o
-        graph = read(args.input, report, indefinite=args.indefinite_information)
-    except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, never a traceback
+        graph = _read(args.input, report, args.indefinite_information)
+    except (OSError, G2oParseError, GraphError) as exc:  # bad input: one line, no traceback
         print(f"optimize: {args.input}: {exc}", file=sys.stderr)
         return 2
-    tolerance = {} if args.relative_tolerance is None else {
-        "relative_tolerance": args.relative_tolerance}
-    config = SolverConfig(algorithm=args.algorithm, max_iterations=args.max_iterations,
-                          initialization=args.initialization, linear_solver=args.linear_solver,
-                          kernels=RobustKernels(args.odometry_kernel, args.loop_kernel),
-                          **tolerance)
+    if isinstance(graph, FactorGraph):
+        return _optimize_factor_graph(args, graph, report)
+    config = _config(args)
     rejected = None
     if args.robust:
         robust = optimize_robust(graph, config)
