@@ -167,19 +167,11 @@ def _pose3(x: np.ndarray):  # noqa: ANN202 - gtsam type
 def run_gtsam(graph: FactorGraph, rel_tol: float = 1e-6, max_iterations: int = 100
               ) -> LandmarkPeerResult:
     """Run GTSAM GN on the same factors (see the module docstring)."""
-    import gtsam
 
     if graph.pose_priors.count or graph.position_priors.count:
         raise ValueError("the GTSAM peer builds pose-pose edges and observations only")
     fg, values = _gtsam_graph(graph)
-    params = gtsam.GaussNewtonParams()
-    params.setRelativeErrorTol(rel_tol)
-    params.setAbsoluteErrorTol(1e-12)
-    params.setMaxIterations(max_iterations)
-    start = time.perf_counter()
-    optimizer = gtsam.GaussNewtonOptimizer(fg, values, params)
-    result = optimizer.optimize()
-    elapsed = time.perf_counter() - start
+    result, elapsed, iterations = _gauss_newton(fg, values, rel_tol, max_iterations)
     n = graph.poses.num_poses
     if graph.dim == 2:
         poses = np.array([[p.x(), p.y(), p.theta()] for p in
@@ -189,8 +181,23 @@ def run_gtsam(graph: FactorGraph, rel_tol: float = 1e-6, max_iterations: int = 1
         poses = np.array([np.r_[result.atPose3(k).translation(),
                                 _quat_xyzw(result.atPose3(k).rotation())] for k in range(n)])
         points = np.array([result.atPoint3(n + k) for k in range(graph.num_points)])
-    return LandmarkPeerResult("gtsam-gn", elapsed, int(optimizer.iterations()),
+    return LandmarkPeerResult("gtsam-gn", elapsed, iterations,
                               2.0 * fg.error(result), poses, points.reshape(-1, graph.dim))
+
+
+def _gauss_newton(fg, values, rel_tol: float, max_iterations: int):  # noqa: ANN001, ANN202
+    """Run GTSAM's Gauss-Newton (the stopping rule of ``peers``); return the values, s, its
+    iterations."""
+    import gtsam
+
+    params = gtsam.GaussNewtonParams()
+    params.setRelativeErrorTol(rel_tol)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(max_iterations)
+    start = time.perf_counter()
+    optimizer = gtsam.GaussNewtonOptimizer(fg, values, params)
+    result = optimizer.optimize()
+    return result, time.perf_counter() - start, int(optimizer.iterations())
 
 
 def _quat_xyzw(rot) -> np.ndarray:  # noqa: ANN001 - gtsam.Rot3
@@ -208,16 +215,9 @@ def run_gtsam_load2d(graph: FactorGraph, path: Path, rel_tol: float = 1e-6,
     first = int(graph.poses.vertex_ids[0])
     fg.add(gtsam.PriorFactorPose2(first, values.atPose2(first),
                                   gtsam.noiseModel.Isotropic.Sigma(3, PRIOR_SIGMA)))
-    params = gtsam.GaussNewtonParams()
-    params.setRelativeErrorTol(rel_tol)
-    params.setAbsoluteErrorTol(1e-12)
-    params.setMaxIterations(max_iterations)
-    start = time.perf_counter()
-    optimizer = gtsam.GaussNewtonOptimizer(fg, values, params)
-    result = optimizer.optimize()
-    elapsed = time.perf_counter() - start
+    result, elapsed, iterations = _gauss_newton(fg, values, rel_tol, max_iterations)
     poses = np.array([[result.atPose2(k).x(), result.atPose2(k).y(), result.atPose2(k).theta()]
                       for k in graph.poses.vertex_ids.tolist()])
     points = np.array([result.atPoint2(gtsam.symbol("l", k)) for k in graph.point_ids.tolist()])
-    return LandmarkPeerResult("gtsam-gn", elapsed, int(optimizer.iterations()),
+    return LandmarkPeerResult("gtsam-gn", elapsed, iterations,
                               2.0 * fg.error(result), poses, points.reshape(-1, 2))

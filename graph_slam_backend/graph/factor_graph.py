@@ -49,51 +49,45 @@ def _param_ids(count: int, param_id: np.ndarray | None) -> np.ndarray:
 
 
 @dataclass
-class PointObservations:
-    """Points measured in the sensor frame of poses, one row per observation."""
+class PoseFactorRows:
+    """A factor kind on poses, one row per factor: ``pose`` is the pose each row is on."""
 
     pose: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """Number of factors (rows)."""
+        return int(self.pose.shape[0])
+
+
+@dataclass
+class PointObservations(PoseFactorRows):
+    """Points measured in the sensor frame of poses, one row per observation."""
+
     point: np.ndarray
     measurement: np.ndarray
     information: np.ndarray
     offset: np.ndarray
     param_id: np.ndarray
 
-    @property
-    def count(self) -> int:
-        """Number of observations."""
-        return int(self.pose.shape[0])
-
 
 @dataclass
-class PosePriors:
+class PosePriors(PoseFactorRows):
     """Priors on whole poses, one row per prior."""
 
-    pose: np.ndarray
     measurement: np.ndarray
     information: np.ndarray
     offset: np.ndarray
     param_id: np.ndarray
 
-    @property
-    def count(self) -> int:
-        """Number of priors."""
-        return int(self.pose.shape[0])
-
 
 @dataclass
-class PositionPriors:
+class PositionPriors(PoseFactorRows):
     """Priors on the position of poses, one row per prior."""
 
-    pose: np.ndarray
     measurement: np.ndarray
     information: np.ndarray
     param_id: np.ndarray
-
-    @property
-    def count(self) -> int:
-        """Number of priors."""
-        return int(self.pose.shape[0])
 
 
 def _empty_observations(dim: int) -> PointObservations:

@@ -100,7 +100,7 @@ def parse_vertex_id(token: str, line_number: int, tag: str) -> int:
     return value
 
 
-def _upper_to_matrix(values: np.ndarray, d: int) -> np.ndarray:
+def upper_to_matrix(values: np.ndarray, d: int) -> np.ndarray:
     """Expand upper-triangular rows ``(M, d(d+1)/2)`` to symmetric ``(M, d, d)``."""
     rows, cols = np.triu_indices(d)
     out = np.zeros((values.shape[0], d, d))
@@ -299,7 +299,7 @@ def build_graph(dim: int, v_ids: list, v_vals: list, v_lines: list, e_ids: list,
         meas = edges[:, :p]
         if dim == 3:
             meas[:, 3:] = _check_quaternions(meas[:, 3:], e_lines, "edge")
-        info = _upper_to_matrix(edges[:, p:], graph.tangent_size)
+        info = upper_to_matrix(edges[:, p:], graph.tangent_size)
         info, report.indefinite_information = _handle_indefinite(info, e_lines, indefinite)
         graph.add_edges(ij[:, 0], ij[:, 1], meas, info, _edge_kinds(graph, ij),
                         check_definite=False)
@@ -373,11 +373,21 @@ def read_g2o(path: str | os.PathLike, report: G2oReport | None = None,
         The graph, poses in file order, FIX vertices held fixed.
 
     """
+    return read_parsed(path, parse_g2o, report, indefinite)
+
+
+def read_parsed(path: str | os.PathLike, parse, report: G2oReport | None,  # noqa: ANN001
+                *options: str, error: type[ValueError] = G2oParseError):  # noqa: ANN201
+    """Read a graph file's text and ``parse(text, *options) -> (graph, report)`` it.
+
+    The parser's report is copied into ``report`` when one is given; a file that is not text
+    raises ``error`` (the format's parse error).
+    """
     try:
         text = Path(path).read_text()
     except UnicodeDecodeError as exc:
-        raise G2oParseError(f"{path} is not a text file: {exc}") from None
-    graph, seen = parse_g2o(text, indefinite)
+        raise error(f"{path} is not a text file: {exc}") from None
+    graph, seen = parse(text, *options)
     if report is not None:
         report.__dict__.update(seen.__dict__)
     return graph
@@ -410,4 +420,5 @@ def write_g2o(graph: PoseGraph, path: str | os.PathLike) -> None:
 __all__ = ["G2oParseError", "G2oReport", "parse_g2o", "read_g2o", "format_g2o", "write_g2o",
            "GraphError",
            # the parsing steps the other text formats share (io.toro)
-           "build_graph", "parse_floats", "parse_vertex_id", "value_columns"]
+           "build_graph", "parse_floats", "parse_vertex_id", "read_parsed", "upper_to_matrix",
+           "value_columns"]

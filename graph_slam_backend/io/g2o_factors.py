@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import logging
 import os
-from pathlib import Path
 
 import numpy as np
 
@@ -50,7 +49,12 @@ from graph_slam_backend.geometry import se2, se3
 from graph_slam_backend.graph.factor_graph import IDENTITY_OFFSET, FactorGraph
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
 from graph_slam_backend.io.atomic_file import atomic_write_text
-from graph_slam_backend.io.g2o import G2oParseError, G2oReport, format_g2o, parse_g2o
+from graph_slam_backend.io.g2o import (
+    G2oReport,
+    format_g2o,
+    parse_g2o,
+    read_parsed,
+)
 from graph_slam_backend.io.g2o_rows import FACTOR_TAGS, FactorRows, collect_rows, upper
 
 LOG = logging.getLogger(__name__)
@@ -145,14 +149,7 @@ def parse_factor_graph(text: str, indefinite: str = "repair"
 def read_factor_graph(path: str | os.PathLike, report: G2oReport | None = None,
                       indefinite: str = "repair") -> FactorGraph:
     """Read a g2o file (any of the tags of this module and :mod:`~.g2o`)."""
-    try:
-        text = Path(path).read_text()
-    except UnicodeDecodeError as exc:
-        raise G2oParseError(f"{path} is not a text file: {exc}") from None
-    graph, seen = parse_factor_graph(text, indefinite)
-    if report is not None:
-        report.__dict__.update(seen.__dict__)
-    return graph
+    return read_parsed(path, parse_factor_graph, report, indefinite)
 
 
 def read_g2o_graph(path: str | os.PathLike, report: G2oReport | None = None,
@@ -162,14 +159,13 @@ def read_g2o_graph(path: str | os.PathLike, report: G2oReport | None = None,
     A :class:`FactorGraph` when it has points or priors, else the :class:`PoseGraph` of
     :func:`graph_slam_backend.io.g2o.read_g2o`.
     """
-    try:
-        text = Path(path).read_text()
-    except UnicodeDecodeError as exc:
-        raise G2oParseError(f"{path} is not a text file: {exc}") from None
-    graph, seen = (parse_factor_graph if has_factor_tags(text) else parse_g2o)(text, indefinite)
-    if report is not None:
-        report.__dict__.update(seen.__dict__)
-    return graph
+    return read_parsed(path, parse_any_graph, report, indefinite)
+
+
+def parse_any_graph(text: str, indefinite: str = "repair"
+                    ) -> tuple[PoseGraph | FactorGraph, G2oReport]:
+    """Parse g2o text as a :class:`FactorGraph` when it has points or priors, else a pose graph."""
+    return (parse_factor_graph if has_factor_tags(text) else parse_g2o)(text, indefinite)
 
 
 def _written_point_ids(graph: FactorGraph) -> np.ndarray:
@@ -214,18 +210,13 @@ def format_factor_graph(graph: FactorGraph) -> str:
             head.append(str(obs.param_id[k]))
         lines.append(" ".join([tag] + head + _numbers(obs.measurement[k])
                               + _numbers(upper(obs.information[k]))))
-    pp = graph.pose_priors
-    for k in range(pp.count):
-        head = [str(vids[pp.pose[k]])] + ([] if dim == 2 else [str(pp.param_id[k])])
-        tag = "EDGE_PRIOR_SE2" if dim == 2 else "EDGE_SE3_PRIOR"
-        lines.append(" ".join([tag] + head + _numbers(pp.measurement[k])
-                              + _numbers(upper(pp.information[k]))))
-    xp = graph.position_priors
-    for k in range(xp.count):
-        head = [str(vids[xp.pose[k]])] + ([] if dim == 2 else [str(xp.param_id[k])])
-        tag = "EDGE_PRIOR_SE2_XY" if dim == 2 else "EDGE_SE3_XYZ_PRIOR"
-        lines.append(" ".join([tag] + head + _numbers(xp.measurement[k])
-                              + _numbers(upper(xp.information[k]))))
+    for priors, tag in ((graph.pose_priors, "EDGE_PRIOR_SE2" if dim == 2 else "EDGE_SE3_PRIOR"),
+                        (graph.position_priors,
+                         "EDGE_PRIOR_SE2_XY" if dim == 2 else "EDGE_SE3_XYZ_PRIOR")):
+        for k in range(priors.count):  # the 3D tags name their offset parameter
+            head = [str(vids[priors.pose[k]])] + ([] if dim == 2 else [str(priors.param_id[k])])
+            lines.append(" ".join([tag] + head + _numbers(priors.measurement[k])
+                                  + _numbers(upper(priors.information[k]))))
     return "\n".join(lines + fix) + "\n"
 
 

@@ -15,7 +15,12 @@ import numpy as np
 
 from graph_slam_backend.geometry import se3
 from graph_slam_backend.graph.factor_graph import FactorGraph
-from graph_slam_backend.io.g2o import G2oParseError, parse_floats, parse_vertex_id
+from graph_slam_backend.io.g2o import (
+    G2oParseError,
+    parse_floats,
+    parse_vertex_id,
+    upper_to_matrix,
+)
 from graph_slam_backend.solver.point_factors import observation_estimate
 
 
@@ -50,15 +55,6 @@ _VERTICES = ("VERTEX_XY", "VERTEX_TRACKXYZ")
 def upper(matrix: np.ndarray) -> np.ndarray:
     """Return the upper triangle of a square matrix, row by row."""
     return matrix[np.triu_indices(matrix.shape[-1])]
-
-
-def _matrix(values: np.ndarray, d: int) -> np.ndarray:
-    """Return ``(K, d, d)`` symmetric matrices from upper triangles ``(K, d(d+1)/2)``."""
-    rows, cols = np.triu_indices(d)
-    out = np.zeros((values.shape[0], d, d))
-    out[:, rows, cols] = values
-    out[:, cols, rows] = values
-    return out
 
 
 @dataclass
@@ -167,7 +163,7 @@ class FactorRows:
             pose.append(self._pose_index(graph, ids[:, 0], ln))
             point.append(ids[:, 1])
             z.append(vals[:, :dim])
-            info.append(_matrix(vals[:, dim:], dim))
+            info.append(upper_to_matrix(vals[:, dim:], dim))
             offset.append(self._offset_rows(par, ln) if dim == 3 else
                           np.tile(np.array([0, 0, 0, 0, 0, 0, 1.0]), (ids.shape[0], 1)))
             params.append(par)
@@ -201,7 +197,7 @@ class FactorRows:
             meas = vals[:, :p].copy()
             if dim == 3:
                 meas[:, 3:] = se3.normalize_quat(meas[:, 3:])
-            info = _matrix(vals[:, p:], d)
+            info = upper_to_matrix(vals[:, p:], d)
             _check_information(info, ln)
             offsets = self._offset_rows(par, ln) if dim == 3 else None
             graph.add_pose_priors(self._pose_index(graph, ids[:, 0], ln), meas, info,
@@ -211,7 +207,7 @@ class FactorRows:
         if ids.shape[0]:
             if dim == 3:
                 self._offset_rows(par, ln)  # the parameter must exist, as in g2o
-            info = _matrix(vals[:, dim:], dim)
+            info = upper_to_matrix(vals[:, dim:], dim)
             _check_information(info, ln)
             graph.add_position_priors(self._pose_index(graph, ids[:, 0], ln), vals[:, :dim],
                                       info, par)

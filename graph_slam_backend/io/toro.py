@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import logging
 import os
-from pathlib import Path
 
 import numpy as np
 
@@ -73,6 +72,7 @@ from graph_slam_backend.io.g2o import (
     build_graph,
     parse_floats,
     parse_vertex_id,
+    read_parsed,
     value_columns,
 )
 from graph_slam_backend.noise.charts import J_DIAG
@@ -307,14 +307,7 @@ def _to_graph_values(dim: int, vertices: np.ndarray, edges: np.ndarray, frame: s
 def read_toro(path: str | os.PathLike, report: G2oReport | None = None, frame: str = "toro",
               indefinite: str = "repair") -> PoseGraph:
     """Read a TORO ``.graph`` file (see :func:`parse_toro`); ``report`` is filled if given."""
-    try:
-        text = Path(path).read_text()
-    except UnicodeDecodeError as exc:
-        raise ToroParseError(f"{path} is not a text file: {exc}") from None
-    graph, seen = parse_toro(text, frame, indefinite)
-    if report is not None:
-        report.__dict__.update(seen.__dict__)
-    return graph
+    return read_parsed(path, parse_toro, report, frame, indefinite, error=ToroParseError)
 
 
 # ----------------------------------------------------------------- writing

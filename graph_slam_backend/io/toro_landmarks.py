@@ -25,13 +25,18 @@ reading of the example files is ``frame="gtsam"``).
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
 from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.io.atomic_file import atomic_write_text
-from graph_slam_backend.io.g2o import G2oParseError, G2oReport, parse_floats, parse_vertex_id
+from graph_slam_backend.io.g2o import (
+    G2oParseError,
+    G2oReport,
+    parse_floats,
+    parse_vertex_id,
+    read_parsed,
+)
 from graph_slam_backend.io.toro import ToroParseError, format_toro, parse_toro
 
 LANDMARK_TAGS = ("BR", "LANDMARK", "VERTEX_XY")
@@ -121,10 +126,8 @@ def parse_toro_landmarks(text: str, frame: str = "toro", indefinite: str = "repa
 def read_toro_landmarks(path: str | os.PathLike, report: G2oReport | None = None,
                         frame: str = "toro", indefinite: str = "repair") -> FactorGraph:
     """Read a TORO-style file with GTSAM's landmark lines."""
-    graph, seen = parse_toro_landmarks(Path(path).read_text(), frame, indefinite)
-    if report is not None:
-        report.__dict__.update(seen.__dict__)
-    return graph
+    return read_parsed(path, parse_toro_landmarks, report, frame, indefinite,
+                       error=ToroParseError)
 
 
 def format_toro_landmarks(graph: FactorGraph, frame: str = "toro") -> str:

@@ -29,7 +29,9 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from graph_slam_backend.graph.factor_graph import FactorGraph
 from graph_slam_backend.graph.pose_graph import GraphError, PoseGraph
@@ -164,6 +166,20 @@ def _config(args: argparse.Namespace) -> SolverConfig:
                         **tolerance)
 
 
+def _solve(args: argparse.Namespace, graph: PoseGraph | FactorGraph,
+           robust_solver: Callable) -> tuple[OptimizationResult, Any]:
+    """Optimize; return the result and what ``--robust`` rejected (``None`` without it).
+
+    With ``--robust`` the graph goes through ``robust_solver`` and the time is the whole
+    pipeline's.
+    """
+    if not args.robust:
+        return optimize(graph, _config(args)), None
+    robust = robust_solver(graph, _config(args))
+    robust.final.time_s = robust.time_s
+    return robust.final, robust.rejected
+
+
 def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
                            report: G2oReport) -> int:
     """Optimize a graph with points, priors or landmarks, written as its format can hold."""
@@ -175,13 +191,8 @@ def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
                 else "g2o has no tag for bearing-range observations (write a .graph file)")
         print(f"optimize: {args.input}: {what}", file=sys.stderr)
         return 2
-    rejected: dict = {}
-    if args.robust:
-        robust = optimize_robust_factors(graph, _config(args))
-        result, rejected = robust.final, robust.rejected
-        result.time_s = robust.time_s
-    else:
-        result = optimize(graph, _config(args))
+    result, rejected = _solve(args, graph, optimize_robust_factors)
+    rejected = rejected or {}
     if args.output:
         out = graph.without(rejected.get("loop_closures"), rejected.get("pose_priors"),
                             rejected.get("position_priors"))
@@ -218,14 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if isinstance(graph, FactorGraph):
         return _optimize_factor_graph(args, graph, report)
-    config = _config(args)
-    rejected = None
-    if args.robust:
-        robust = optimize_robust(graph, config)
-        result, rejected = robust.final, robust.rejected
-        result.time_s = robust.time_s
-    else:
-        result = optimize(graph, config)
+    result, rejected = _solve(args, graph, optimize_robust)
     if args.output:
         out = graph.copy()
         out.set_poses(result.poses)
