@@ -15,7 +15,6 @@ import re
 import subprocess
 import sys
 import tokenize
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -197,19 +196,46 @@ def test_ros_free_tiers_load_no_ros_module():
     assert "scipy" in loaded and "numpy" in loaded  # the check did import the core
 
 
-def _loads_rclpy(module: str) -> bool:
-    code = f"import sys, {module}; print('rclpy' in sys.modules)"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=True, cwd=REPO)
-    return done.stdout.strip() == "True"
+#: Imports each module named on its command line after ``--`` in a forked child of a
+#: process that has loaded the modules named before it (the ROS-free tiers: none of them
+#: loads rclpy, which it checks) and prints, per module, whether the child's import loaded
+#: rclpy: what ``python -c "import <module>"`` would say, without a new interpreter and
+#: numpy per module.
+_FORK_IMPORTS = """
+import os, sys
+split = sys.argv.index("--")
+for module in sys.argv[1:split]:
+    __import__(module)
+assert "rclpy" not in sys.modules
+for module in sys.argv[split + 1:]:
+    pid = os.fork()
+    if pid == 0:
+        try:
+            __import__(module)
+        except BaseException:
+            os._exit(2)
+        os._exit(10 if "rclpy" in sys.modules else 0)
+    _, status = os.waitpid(pid, 0)
+    code = os.waitstatus_to_exitcode(status)
+    assert code in (0, 10), f"importing {module} failed (exit {code})"
+    print(module, code == 10)
+"""
+
+
+def _modules_loading_rclpy(modules: list[str], preload: list[str]) -> list[str]:
+    done = subprocess.run([sys.executable, "-c", _FORK_IMPORTS, *preload, "--", *modules],
+                          capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    flags = dict(line.split() for line in done.stdout.splitlines())
+    assert sorted(flags) == sorted(modules)
+    return [m for m in modules if flags[m] == "True"]
 
 
 def test_few_modules_load_rclpy_when_imported_alone():
     """The rclpy dependency stays in a handful of modules (at most 6)."""
     candidates = [m for m, _ in _modules() if _tier(m) not in ROS_FREE]
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        flags = list(pool.map(_loads_rclpy, candidates))
-    loading = [m for m, flag in zip(candidates, flags, strict=True) if flag]
+    ros_free = [m for m, _ in _modules() if _tier(m) in ROS_FREE]
+    loading = _modules_loading_rclpy(candidates, ros_free)
     assert len(loading) <= 6, f"{len(loading)} modules load rclpy: {loading}"
 
 
