@@ -235,6 +235,7 @@ def test_compaction_keeps_every_link_in_the_live_tree() -> None:
     compaction after it failed with an IndexError in the recall bench)."""
     graph = _graph(2, 1500)
     sm = IncrementalSmoother(2)
+    sm.tree.compact_slack = 16  # compact often (no full re-elimination clears the tree here)
     compactions, slots = [0], [0]
 
     def check(sm: IncrementalSmoother, n: int) -> None:

@@ -77,6 +77,7 @@ class BayesTree(CliqueChunks):
     _SLOT_FIELDS = ("parent", "nf", "ns", "var_off", "mat_off", "chunk", "upd_off",
                     "first_child", "next_sibling")
     _LINK_FIELDS = ("parent", "first_child", "next_sibling")  # slots, renumbered on compaction
+    compact_slack = 1024  # dead slots are dropped once they outnumber 3x the live ones + this
 
     def __init__(self, d: int, max_frontal: int = 64, relax: int = 2) -> None:
         self.d = int(d)
@@ -342,7 +343,7 @@ class BayesTree(CliqueChunks):
         self.fresh_from = min(self.fresh_from, base)
         self.var_clique[frontal] = np.repeat(slots, nf)
         self._release_chunks()
-        if self.num_slots > 4 * int(self.alive.sum()) + 1024:
+        if self.num_slots > 4 * int(self.alive.sum()) + self.compact_slack:
             self._compact()
         self.live_entries = int(self._entries()[self.alive].sum())
 

@@ -37,6 +37,7 @@ from graph_slam_backend.solver.estimate_cache import EstimateCache
 from graph_slam_backend.solver.linear_system import edge_blocks
 from graph_slam_backend.solver.ordering import pose_ordering
 from graph_slam_backend.solver.placement import place_new_poses
+from graph_slam_backend.solver.relinearization import largest_components, over_threshold
 from graph_slam_backend.solver.residuals import edge_terms, retract, weighted_squares
 from graph_slam_backend.solver.smoother_config import (
     CLIMB_FRACTIONS,
@@ -253,16 +254,27 @@ class IncrementalSmoother:
         gi = np.where(i_fixed[:, None], gj, gi)
         return FactorBlocks(pose_i, pose_j, hii, hij, hjj, gi, gj)
 
+    def _stale(self, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(over, size)``: the free poses to relinearize at ``threshold``, and their size.
+
+        :func:`~graph_slam_backend.solver.relinearization.over_threshold`: a rotation
+        component over ``threshold`` or a translation component over
+        ``relinearize_translation_factor`` times it.
+        """
+        over, size = over_threshold(self.dim, self.delta, threshold,
+                                    self.config.relinearize_translation_factor)
+        return over & ~self.fixed, size
+
     def _over(self, threshold: float) -> np.ndarray:
-        """Return a mask over poses: free, with a ``delta`` component above ``threshold``."""
-        return (largest_components(self.delta) > threshold) & ~self.fixed
+        """Return a mask over poses: free, to relinearize at ``threshold`` (:meth:`_stale`)."""
+        return self._stale(threshold)[0]
 
     def _relinearize(self, count_limit: int, threshold: float) -> int:
-        """Move ``theta`` of the poses whose ``delta`` exceeds ``threshold``; mark them."""
-        over = np.flatnonzero(self._over(threshold))
+        """Move ``theta`` of the poses :meth:`_stale` names, largest first; mark them."""
+        stale, size = self._stale(threshold)
+        over = np.flatnonzero(stale)
         if count_limit and over.size > count_limit:
-            size = np.abs(self.delta[over]).max(axis=1)
-            over = over[np.argsort(-size, kind="stable")[:count_limit]]
+            over = over[np.argsort(-size[over], kind="stable")[:count_limit]]
         if not over.size:
             return 0
         self.theta[over] = retract(self.dim, self.theta[over], self.delta[over])
@@ -447,22 +459,15 @@ class IncrementalSmoother:
         return self.tree.factor_entries > cfg.reorder_ratio * fresh
 
 
-def largest_components(delta: np.ndarray) -> np.ndarray:
-    """Return each row's largest ``|delta|`` component (0 for none; NaN where one is NaN).
-
-    ``np.abs(delta).max(axis=1, initial=0.0)``, exactly, a column at a time: numpy's
-    reduction along a short last axis costs many times as much (``bench/README.md``, "A
-    tick's O(map) work").
-    """
-    size = np.abs(delta)
-    out = np.zeros(delta.shape[0])
-    for column in range(delta.shape[1]):  # the tangent's 3 or 6 components, not poses
-        np.maximum(out, size[:, column], out=out)
-    return out
-
-
 def fresh_fill(smoother: IncrementalSmoother) -> int:
-    """Return the factor entries a fresh AMD ordering of the whole graph would give."""
+    """Return the scalars the tree would hold were the whole graph re-eliminated now.
+
+    A fresh AMD order of the free poses, postordered, grouped into cliques as
+    :class:`~graph_slam_backend.solver.bayes_tree.BayesTree` groups them (``find_cliques``
+    with its ``max_frontal`` and ``relax``), each clique's ``(f + s) f``: the tree's own
+    count (:attr:`~graph_slam_backend.solver.bayes_tree.BayesTree.factor_entries`), so the
+    two compare like for like.
+    """
     free = ~smoother.fixed
     index = np.full(smoother.num_poses, -1, np.int64)
     index[free] = np.arange(int(free.sum()))
@@ -470,12 +475,20 @@ def fresh_fill(smoother: IncrementalSmoother) -> int:
     pair = (i >= 0) & (j >= 0) & (i != j)
     n = int(free.sum())
     order = pose_ordering(n, i[pair], j[pair])
+    tree = smoother.tree
+    kernels = tree.kernels
     position = np.empty(n, np.int64)
     position[order] = np.arange(n)
     pi, pj = position[i[pair]], position[j[pair]]
-    ptr, idx = csc(n, np.minimum(pi, pj), np.maximum(pi, pj))
-    _, sptr, _ = smoother.tree.kernels["symbolic_structure"](n, ptr, idx)
-    d = smoother.d
-    count = np.diff(sptr) + 1
-    return int((count * d * d).sum())
-
+    lo, hi = np.minimum(pi, pj), np.maximum(pi, pj)
+    post = kernels["postorder"](kernels["elimination_tree"](n, *csc(n, hi, lo)))
+    relabel = np.empty(n, np.int64)
+    relabel[post] = np.arange(n)
+    lo, hi = relabel[lo], relabel[hi]
+    ptr, idx = csc(n, np.minimum(lo, hi), np.maximum(lo, hi))
+    parent, sptr, _ = kernels["symbolic_structure"](n, ptr, idx)
+    count = np.diff(sptr)
+    _, first = kernels["find_cliques"](parent, count, tree.max_frontal, tree.relax)
+    last = np.append(first[1:], n) - 1
+    f, sep = (last - first + 1) * smoother.d, count[last] * smoother.d
+    return int(((f + sep) * f).sum())

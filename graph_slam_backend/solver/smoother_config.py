@@ -25,7 +25,17 @@ class SmootherConfig:
     Attributes
     ----------
     relinearize_threshold : float
-        A pose whose ``delta`` has a component above this is relinearized (iSAM2's 0.1).
+        A pose is relinearized when a rotation component of its ``delta`` is above this,
+        or a translation component above ``relinearize_translation_factor`` times this
+        (:mod:`~graph_slam_backend.solver.relinearization`; iSAM2's 0.1, which iSAM2
+        compares with every component).
+    relinearize_translation_factor : float
+        The translation components' bound over ``relinearize_threshold``; 1: iSAM2's
+        test.  A translation step adds no error to the linear model (the errors are linear
+        in the translations at fixed rotations); a long loop's closure moves the far poses
+        so: on the 3D scale drive (10k keyframes, a tick per 100) every relinearization by
+        iSAM2's test was a translation over 0.1, none a rotation (``bench/README.md``,
+        "Issue 24: the top's size").
     max_relinearized : int
         Most poses relinearized per round, largest ``delta`` first (0: no limit).
     weight_threshold : float
@@ -68,6 +78,7 @@ class SmootherConfig:
     """
 
     relinearize_threshold: float = 0.1
+    relinearize_translation_factor: float = 3.0
     max_relinearized: int = 0
     weight_threshold: float = 0.05
     max_rounds: int = 2
