@@ -211,8 +211,8 @@
     # (incremental when the compiled kernels are in use, else batch). One of: auto,
     # incremental, batch.
     optimizer: "auto"
-    # Incremental: a keyframe whose correction has a component above this (m, rad) is
-    # relinearized.
+    # Incremental: a keyframe whose correction turns it by more than this (rad, a component)
+    # or moves it by more than 3x this (m) is relinearized.
     relinearize_threshold: 0.1
 
     # --- Resume (Backend.load) ------------------------------------------------------------

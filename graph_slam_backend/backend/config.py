@@ -376,8 +376,8 @@ class BackendConfig(_StreamParameters):
         "'auto' (incremental when the compiled kernels are in use, else batch).",
         choices=OPTIMIZERS)
     relinearize_threshold: float = _param(
-        0.1, "Incremental: a keyframe whose correction has a component above this (m, rad) "
-        "is relinearized.", positive=True)
+        0.1, "Incremental: a keyframe whose correction turns it by more than this (rad, a "
+        "component) or moves it by more than 3x this (m) is relinearized.", positive=True)
     resume_odometry: str = _param(
         "continue",
         "After Backend.load: 'continue' = the odometry continues in the same odom frame "
