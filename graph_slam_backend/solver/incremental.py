@@ -8,7 +8,8 @@ factorization held by a :class:`~graph_slam_backend.solver.bayes_tree.BayesTree`
 1. takes the poses and edges added (or removed: the consistency gate) since the last one;
 2. relinearizes the poses whose ``delta`` has a rotation component over
    ``relinearize_threshold`` or a translation component over
-   ``relinearize_translation_factor`` times it (:mod:`~graph_slam_backend.solver.relinearization`; largest first, up to
+   ``relinearize_translation_factor`` times it
+   (:mod:`~graph_slam_backend.solver.relinearization`; largest first, up to
    ``max_relinearized``), and re-weights the edges whose robust-kernel weight moved by
    more than ``weight_threshold`` (a weight change is a relinearization of that edge);
 3. re-eliminates only the cliques of the poses those changes touch and their ancestors,
