@@ -90,6 +90,9 @@ def _built_workspace(root: Path, copy_package: Callable[[Path], Path], *options:
     env["COLCON_HOME"] = str(root / "colcon_home")  # no user defaults / mixins
     for var in ("AMENT_PREFIX_PATH", "COLCON_PREFIX_PATH"):  # no foreign overlays
         env.pop(var, None)
+    # The compiled loops at -O0: these tests check how colcon builds and installs them, not
+    # their speed, and gcc compiles them 4-5x faster so (about 4 s instead of 17 s a build).
+    env["CFLAGS"] = f"{env.get('CFLAGS', '')} -O0".strip()
     workspace = Workspace(root, env)
     build = workspace.colcon(
         "build", "--base-paths", "src", "--event-handlers", "console_direct+", *options

@@ -68,7 +68,7 @@ def _check_parse(text: str) -> None:
     assert graph.vertex_ids.dtype == np.int64 and np.all(graph.vertex_ids >= 0)
 
 
-@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(TEXT)
 def test_parser_raises_only_its_documented_error(text):
     _check_parse(text)

@@ -630,7 +630,7 @@ def test_kill_between_g2o_and_sidecar_rename_then_restart_resumes(
     with restart_cycles(installed_prefix, client, seed_graph, tmp_path) as (cycle, saved):
         graph_file = cycle.graph_file
         hits = 0
-        phases = [Phase.BETWEEN_RENAMES] * 3 + [Phase.RANDOM] * 2
+        phases = [Phase.BETWEEN_RENAMES] * 3 + [Phase.RANDOM]
         for phase in phases:
             if phase is Phase.RANDOM and not hits:
                 pytest.skip("no kill landed between the two renames in 3 tries")

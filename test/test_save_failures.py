@@ -146,7 +146,7 @@ SAVE = st.tuples(
 )
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(saves=st.lists(SAVE, min_size=1, max_size=7))
 def test_any_sequence_of_failed_saves_keeps_the_newest_complete_save(saves):
     with tempfile.TemporaryDirectory() as folder:

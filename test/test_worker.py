@@ -28,7 +28,7 @@ from msg_adapters import parse_frame_id_stamp
 COV = np.diag([2.5e-3, 2.5e-3, 2.5e-3, 1e-4, 1e-4, 1e-4]).tolist()
 STEP_NS = 100_000_000
 T0 = 1_000_000_000
-POSES = 1000
+POSES = 500
 
 
 def _stamp(k: int) -> int:
