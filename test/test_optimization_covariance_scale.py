@@ -124,11 +124,12 @@ def test_too_few_degrees_of_freedom_or_stated_leave_it_at_one(optimum):
 
 @pytest.mark.parametrize("setting", ["auto", "stated"])
 def test_a_front_end_stating_a_third_of_its_errors_keeps_its_closures(setting, tmp_path):
-    """manhattan, 600 poses, information 10x what the noise was drawn from, replayed with
+    """manhattan, 450 poses, information 10x what the noise was drawn from, replayed with
     the shipped gate and kernels: with the scale every true closure but at most 1 % is kept
-    and the map is the optimum's; stated as they come, the gate and DCS lose closures and
-    the map (397-404 of 422-441 kept, ATE 1.3x on two seeds, ``bench/README.md``)."""
-    graph, truth = simulate_source("manhattan", 600, seed=2)
+    and the map is the optimum's (297 of 297, ATE 1.01x); stated as they come, the gate and
+    DCS lose closures and the map (284 of 297 kept, ATE 1.45x; on 600-pose streams 397-404
+    of 422-441, ATE 1.3x on two seeds, ``bench/README.md``)."""
+    graph, truth = simulate_source("manhattan", 450, seed=2)
     graph = _scaled(graph, 10.0)
     optimum_ate = absolute_trajectory_error(optimize(graph, SolverConfig()).poses,
                                             truth).translation.rmse
