@@ -42,44 +42,18 @@ nothing extra is saved.  The intake also says when a clock reset starts an epoch
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from graph_slam_backend.backend.counters import LOG, Counters
-from graph_slam_backend.backend.measurements import edge_information
+from graph_slam_backend.backend.counters import Counters
+from graph_slam_backend.backend.measurements import CovarianceRules
 from graph_slam_backend.geometry import group, se3
 from graph_slam_backend.graph.growable import GrowableArray
 from graph_slam_backend.graph.pose_graph import EdgeKind, PoseGraph
-from graph_slam_backend.noise.information import (
-    CovarianceLimits,
-    InvalidCovarianceError,
-    cleared_information,
-)
-from graph_slam_backend.noise.propagation import stddev_covariance
 from graph_slam_backend.params.config import BackendConfig
 
-__all__ = ["CovarianceRules", "KeyframeStore", "renumbered"]
-
-
-@dataclass(frozen=True)
-class CovarianceRules:
-    """How the store turns the covariances of its pending edges into information.
-
-    ``limits``: the variance bounds of every input covariance; ``odometry_default``: the
-    ``odometry_stddev`` covariance, whose information an odometry edge gets when its
-    interval covariance is unusable (counted ``odometry_default_covariance``, warned).
-    """
-
-    limits: CovarianceLimits
-    odometry_default: np.ndarray
-
-    @classmethod
-    def from_config(cls, config: BackendConfig) -> CovarianceRules:
-        """Return the rules of ``config``: its variance bounds and ``odometry_stddev``."""
-        return cls(CovarianceLimits(config.min_variance, config.max_variance),
-                   stddev_covariance(config.odometry_stddev, config.dim))
+__all__ = ["KeyframeStore", "renumbered"]
 
 
 def renumbered(edges: np.ndarray, removed: np.ndarray) -> np.ndarray:
@@ -173,37 +147,15 @@ class KeyframeStore:
         self.rules = CovarianceRules.from_config(config)
 
     def _converted(self) -> None:
-        """Turn the covariances of the pending edges into information.
-
-        In one batch (:func:`~graph_slam_backend.noise.information.cleared_information`);
-        a row the batch does not clear is converted on its own (:meth:`_information_of`).
-        """
+        """Turn the covariances of the pending edges into information (:attr:`rules`)."""
         if self._covariances:
             positions = list(self._covariances)
-            pending = [self._covariances[k] for k in positions]
-            infos, converted = cleared_information(np.array(pending), self.dim,
-                                                   self.rules.limits)
-            for k, cov, info, ok in zip(positions, pending, infos, converted.tolist(),
-                                        strict=True):
-                self._information[k] = info if ok else self._information_of(cov, self._kinds[k])
+            infos = self.rules.information([self._covariances[k] for k in positions],
+                                           [self._kinds[k] for k in positions], self.dim,
+                                           self._counters)
+            for k, info in zip(positions, infos, strict=True):
+                self._information[k] = info
             self._covariances.clear()
-
-    def _information_of(self, cov: np.ndarray, kind: int) -> np.ndarray:
-        """Information of one pending edge's covariance.
-
-        An odometry interval covariance that is unusable gives the ``odometry_stddev``
-        information (counted, warned); a closure's was checked definite when it was added.
-        """
-        limits = self.rules.limits
-        if kind != EdgeKind.ODOMETRY:
-            return edge_information(cov, self.dim, limits, "loop closure covariance")
-        try:
-            return edge_information(cov, self.dim, limits, "odometry interval covariance")
-        except InvalidCovarianceError as exc:
-            self._counters.count("odometry_default_covariance")
-            LOG.warning("odometry edge covariance unusable (%s): using odometry_stddev", exc)
-            return edge_information(self.rules.odometry_default, self.dim, limits,
-                                    "odometry_stddev")
 
     def add_segment_start(
         self, stamp: int, pose: np.ndarray, link: np.ndarray, information: np.ndarray

@@ -1,9 +1,10 @@
 """From validated ROS inputs to graph quantities: internal poses, covariance blocks, information.
 
-Both input paths (odometry in :mod:`.intake`, loop closures in :mod:`.closures`) run the same
-checks of :mod:`graph_slam_backend.validation` through :func:`checked_covariance`, and a
-covariance becomes an information matrix once, when its edge is made
-(:func:`edge_information`, :func:`~graph_slam_backend.noise.information.covariance_to_information`).
+Both input paths (odometry in :mod:`.odometry.intake`, loop closures in :mod:`.closures.book`)
+run the same checks of :mod:`graph_slam_backend.validation` through :func:`checked_covariance`,
+and a covariance becomes an information matrix once, when its edge is made
+(:func:`edge_information`, :func:`~graph_slam_backend.noise.information.covariance_to_information`;
+the keyframe store's pending edges in one batch by their :class:`CovarianceRules`).
 
 Variances above ``max_variance`` (ROS "unused axis" values such as 1e10) are lowered to it,
 keeping the correlations, before a covariance is compounded or re-anchored.
@@ -12,17 +13,24 @@ keeping the correlations, before a covariance is compounded or re-anchored.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from graph_slam_backend.backend.counters import LOG, Counters
 from graph_slam_backend.geometry import se2
+from graph_slam_backend.graph.pose_graph import EdgeKind
 from graph_slam_backend.noise.information import (
     CovarianceLimits,
+    InvalidCovarianceError,
+    cleared_information,
     covariance_to_information,
     embed_2d,
 )
+from graph_slam_backend.noise.propagation import stddev_covariance
+from graph_slam_backend.params.config import BackendConfig
 from graph_slam_backend.validation.covariance import (
     clamp_large_variances,
     covariance_block,
@@ -33,6 +41,7 @@ from graph_slam_backend.validation.reasons import Reason
 
 __all__ = [
     "INTERNAL_POSE",
+    "CovarianceRules",
     "checked_covariance",
     "covariance_message",
     "edge_information",
@@ -132,3 +141,50 @@ def edge_information(
     """
     cov6 = embed_2d(cov) if dim == 2 else cov
     return covariance_to_information(cov6, f"{dim}d", limits, field)
+
+
+@dataclass(frozen=True)
+class CovarianceRules:
+    """How the covariances of pending edges become information.
+
+    ``limits``: the variance bounds of every input covariance; ``odometry_default``: the
+    ``odometry_stddev`` covariance, whose information an odometry edge gets when its
+    interval covariance is unusable (counted ``odometry_default_covariance``, warned).
+    """
+
+    limits: CovarianceLimits
+    odometry_default: np.ndarray
+
+    @classmethod
+    def from_config(cls, config: BackendConfig) -> CovarianceRules:
+        """Return the rules of ``config``: its variance bounds and ``odometry_stddev``."""
+        return cls(CovarianceLimits(config.min_variance, config.max_variance),
+                   stddev_covariance(config.odometry_stddev, config.dim))
+
+    def information(self, covariances: Sequence[np.ndarray], kinds: Sequence[int], dim: int,
+                    counters: Counters) -> list[np.ndarray]:
+        """Return the information of each edge's covariance (``kinds``: its ``EdgeKind``).
+
+        In one batch (:func:`~graph_slam_backend.noise.information.cleared_information`);
+        a row the batch does not clear is converted on its own (:meth:`information_of`).
+        """
+        infos, converted = cleared_information(np.array(covariances), dim, self.limits)
+        return [info if ok else self.information_of(cov, kind, dim, counters)
+                for cov, kind, info, ok in zip(covariances, kinds, infos, converted.tolist(),
+                                               strict=True)]
+
+    def information_of(self, cov: np.ndarray, kind: int, dim: int,
+                       counters: Counters) -> np.ndarray:
+        """Return the information of one edge's covariance.
+
+        An odometry interval covariance that is unusable gives the ``odometry_stddev``
+        information (counted, warned); a closure's was checked definite when it was added.
+        """
+        if kind != EdgeKind.ODOMETRY:
+            return edge_information(cov, dim, self.limits, "loop closure covariance")
+        try:
+            return edge_information(cov, dim, self.limits, "odometry interval covariance")
+        except InvalidCovarianceError as exc:
+            counters.count("odometry_default_covariance")
+            LOG.warning("odometry edge covariance unusable (%s): using odometry_stddev", exc)
+            return edge_information(self.odometry_default, dim, self.limits, "odometry_stddev")

@@ -13,7 +13,8 @@ import math
 from dataclasses import dataclass
 
 from graph_slam_backend.backend.counters import Counters
-from graph_slam_backend.backend.keyframe_store import CovarianceRules, KeyframeStore
+from graph_slam_backend.backend.keyframe_store import KeyframeStore
+from graph_slam_backend.backend.measurements import CovarianceRules
 from graph_slam_backend.backend.odometry_history import OdometryHistory
 from graph_slam_backend.geometry import group
 from graph_slam_backend.noise.information import CovarianceLimits
