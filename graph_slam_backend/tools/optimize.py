@@ -206,10 +206,20 @@ def _optimize_factor_graph(args: argparse.Namespace, graph: FactorGraph,
             info["rejected_loop_closures"] = None
         print(json.dumps(info))
     else:
-        print(f"{args.input}: {graph.poses.num_poses} poses, {graph.num_points} points, "
-              f"{graph.num_factors} factors, {result.status} after {result.iterations} "
-              f"iterations ({result.algorithm}, {result.linear_solver}), chi2 "
-              f"{result.chi2_initial:.6g} -> {result.chi2_final:.10g} in {result.time_s:.3f} s")
+        _say(args, f"{graph.poses.num_poses} poses, {graph.num_points} points, "
+                   f"{graph.num_factors} factors", result)
+    return _exit_status(result)
+
+
+def _say(args: argparse.Namespace, size: str, result: OptimizationResult) -> None:
+    """Print the one-line result (without ``--json``); ``size`` says what was optimized."""
+    print(f"{args.input}: {size}, {result.status} after {result.iterations} iterations "
+          f"({result.algorithm}, {result.linear_solver}), chi2 {result.chi2_initial:.6g} -> "
+          f"{result.chi2_final:.10g} in {result.time_s:.3f} s")
+
+
+def _exit_status(result: OptimizationResult) -> int:
+    """0 converged (or stopped at the iteration cap), 1 not converged."""
     return 0 if result.status in ("converged", "max_iterations") else 1
 
 
@@ -240,11 +250,8 @@ def main(argv: list[str] | None = None) -> int:
         count = None if rejected is None else int(rejected.size)
         print(json.dumps(summary(graph, result, report, count)))
     else:
-        print(f"{args.input}: {graph.num_poses} vertices, {graph.num_edges} edges, "
-              f"{result.status} after {result.iterations} iterations "
-              f"({result.algorithm}, {result.linear_solver}), chi2 {result.chi2_initial:.6g} -> "
-              f"{result.chi2_final:.10g} in {result.time_s:.3f} s")
-    return 0 if result.status in ("converged", "max_iterations") else 1
+        _say(args, f"{graph.num_poses} vertices, {graph.num_edges} edges", result)
+    return _exit_status(result)
 
 
 if __name__ == "__main__":
